@@ -1,0 +1,377 @@
+//! `anneal bench env`: the bridge against its peers, measured in the same run.
+//!
+//! - throughput: env steps/s with uniformly random actions, one env through the bridge vs. a
+//!   plain in-process gymnasium loop, and W × N envs through the bridge vs. gymnasium's
+//!   AsyncVectorEnv with the same number of envs (and vs. the single in-process loop);
+//! - latency: round-trip percentiles of a no-op step (small payload, and a 100 KB u8
+//!   observation) vs. a multiprocessing Pipe round trip of the same payload.
+//!
+//! The peers are `python -m anneal_sim.bench_peers` processes, run one at a time between
+//! our own measurements so that no two measurements share the machine.
+
+use crate::sim::RandomActions;
+use crate::table::Table;
+use anyhow::{bail, Context, Result};
+use clap::Args;
+use serde_json::{json, Value};
+use sim_bridge::{PoolConfig, SpinPolicy, VecEnv};
+use std::path::PathBuf;
+use std::process::Command;
+use std::time::Instant;
+
+#[derive(Args)]
+pub struct BenchEnvArgs {
+    /// The env for the throughput figures.
+    #[arg(long, default_value = "Hopper-v5")]
+    pub env: String,
+    /// Sidecars (W) for the vectorised figures.
+    #[arg(long, default_value_t = 2)]
+    pub workers: usize,
+    /// Envs per sidecar (N).
+    #[arg(long, default_value_t = 4)]
+    pub envs_per_worker: usize,
+    /// Env steps per throughput measurement.
+    #[arg(long, default_value_t = 40_000)]
+    pub steps: usize,
+    /// Round trips per latency measurement.
+    #[arg(long, default_value_t = 20_000)]
+    pub iters: usize,
+    /// Throughput figures are measured this many times, interleaved with their peers, and
+    /// the median of each is reported (the machines here are shared and noisy).
+    #[arg(long, default_value_t = 3)]
+    pub rounds: usize,
+    /// A short run (a few seconds per figure, one round) for smoke tests and the demo.
+    #[arg(long)]
+    pub quick: bool,
+    /// The Rust side's spin budget in µs, 0 to block at once (default: the pool's).
+    #[arg(long)]
+    pub spin_us: Option<u64>,
+    /// The sidecars' spin budget in µs (default: the pool's).
+    #[arg(long)]
+    pub sidecar_spin_us: Option<u32>,
+    /// Write raw figures and ratios as JSON here.
+    #[arg(long)]
+    pub json: Option<PathBuf>,
+}
+
+/// One peer measurement from `python -m anneal_sim.bench_peers`.
+fn peer(args: &[&str]) -> Result<Value> {
+    let python = sim_bridge::default_python();
+    let out = Command::new(&python)
+        .args(["-m", "anneal_sim.bench_peers"])
+        .args(args)
+        .output()
+        .with_context(|| format!("running {} -m anneal_sim.bench_peers", python.display()))?;
+    if !out.status.success() {
+        bail!(
+            "peer benchmark {args:?} failed ({}):\n{}",
+            out.status,
+            String::from_utf8_lossy(&out.stderr)
+        );
+    }
+    let text = String::from_utf8_lossy(&out.stdout);
+    let line = text
+        .lines()
+        .rev()
+        .find(|l| l.trim_start().starts_with('{'))
+        .with_context(|| format!("peer benchmark {args:?} printed no JSON: {text}"))?;
+    serde_json::from_str(line).with_context(|| format!("peer benchmark output: {line}"))
+}
+
+fn num(v: &Value, key: &str) -> Result<f64> {
+    v.get(key)
+        .and_then(Value::as_f64)
+        .with_context(|| format!("peer result has no number `{key}`: {v}"))
+}
+
+/// Env steps/s through the bridge with W × N envs and random actions.
+fn bridge_steps_per_s(
+    env: &str,
+    w: usize,
+    n: usize,
+    steps: usize,
+    spin_us: Option<u64>,
+    sidecar_spin_us: Option<u32>,
+) -> Result<f64> {
+    let mut cfg = PoolConfig::new(env).workers(w).envs_per_worker(n);
+    if let Some(us) = spin_us {
+        cfg.spin = match us {
+            0 => SpinPolicy::Block,
+            us => SpinPolicy::Fixed(std::time::Duration::from_micros(us)),
+        };
+    }
+    if let Some(us) = sidecar_spin_us {
+        cfg.sidecar_spin_us = us;
+    }
+    let mut pool =
+        VecEnv::start(cfg).with_context(|| format!("starting {w}×{n} sidecars of {env}"))?;
+    let total = pool.num_envs();
+    pool.reset(&vec![None; total])?;
+    let mut actions = RandomActions::new(&pool.spec().action, total, 1);
+    let batches = (steps / total).max(1);
+    for _ in 0..(batches / 10).clamp(10, 200) {
+        pool.step(actions.sample())?;
+    }
+    let t0 = Instant::now();
+    for _ in 0..batches {
+        pool.step(actions.sample())?;
+    }
+    let secs = t0.elapsed().as_secs_f64();
+    pool.close()?;
+    Ok((batches * total) as f64 / secs)
+}
+
+/// Round-trip percentiles (µs) of one no-op step through the bridge.
+fn bridge_latency(kwargs: &str, iters: usize) -> Result<Value> {
+    let mut pool = VecEnv::start(PoolConfig::new("anneal/Noop-v0").env_kwargs(kwargs))?;
+    pool.reset(&[None])?;
+    let act = [0.0f32];
+    for _ in 0..iters / 10 {
+        pool.step(sim_bridge::Actions::Box(&act))?;
+    }
+    let mut t = Vec::with_capacity(iters);
+    for _ in 0..iters {
+        let t0 = Instant::now();
+        pool.step(sim_bridge::Actions::Box(&act))?;
+        t.push(t0.elapsed().as_secs_f64() * 1e6);
+    }
+    pool.close()?;
+    Ok(percentiles(t))
+}
+
+fn median(v: &[f64]) -> f64 {
+    let mut v = v.to_vec();
+    v.sort_by(f64::total_cmp);
+    v[v.len() / 2]
+}
+
+fn percentiles(mut t: Vec<f64>) -> Value {
+    t.sort_by(f64::total_cmp);
+    let at = |q: f64| t[((t.len() - 1) as f64 * q).round() as usize];
+    json!({"p50_us": at(0.5), "p99_us": at(0.99), "mean_us": t.iter().sum::<f64>() / t.len() as f64})
+}
+
+fn machine() -> Value {
+    let cpu = std::fs::read_to_string("/proc/cpuinfo")
+        .ok()
+        .and_then(|s| {
+            s.lines()
+                .find(|l| l.starts_with("model name"))
+                .and_then(|l| l.split(':').nth(1))
+                .map(|s| s.trim().to_string())
+        })
+        .unwrap_or_else(|| "unknown".into());
+    let mem_gib = std::fs::read_to_string("/proc/meminfo")
+        .ok()
+        .and_then(|s| {
+            s.lines()
+                .find(|l| l.starts_with("MemTotal"))
+                .and_then(|l| l.split_whitespace().nth(1))
+                .and_then(|k| k.parse::<f64>().ok())
+        })
+        .map(|kb| kb / 1024.0 / 1024.0);
+    json!({
+        "cpu": cpu,
+        "cores": std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1),
+        "memory_gib": mem_gib,
+    })
+}
+
+pub fn run(a: BenchEnvArgs) -> Result<()> {
+    let (steps, iters) = if a.quick {
+        (a.steps.min(4_000), a.iters.min(3_000))
+    } else {
+        (a.steps, a.iters)
+    };
+    let (w, n) = (a.workers, a.envs_per_worker);
+    let env = a.env.as_str();
+    let steps_s = steps.to_string();
+    let total_s = (w * n).to_string();
+    let say = |what: &str| eprintln!("bench env: {what} ...");
+
+    let rounds = if a.quick { 1 } else { a.rounds.max(1) };
+    let (mut b1, mut ip, mut bwn, mut av) = (vec![], vec![], vec![], vec![]);
+    for r in 1..=rounds {
+        let round = format!("round {r}/{rounds}");
+        say(&format!("{round}: {env}, 1 env through the bridge"));
+        b1.push(bridge_steps_per_s(
+            env,
+            1,
+            1,
+            steps / 2,
+            a.spin_us,
+            a.sidecar_spin_us,
+        )?);
+        say(&format!("{round}: {env}, 1 env in-process gymnasium loop"));
+        let half = (steps / 2).to_string();
+        ip.push(num(
+            &peer(&["inproc", "--env", env, "--steps", &half])?,
+            "steps_per_s",
+        )?);
+        say(&format!("{round}: {env}, {w}×{n} envs through the bridge"));
+        bwn.push(bridge_steps_per_s(
+            env,
+            w,
+            n,
+            steps,
+            a.spin_us,
+            a.sidecar_spin_us,
+        )?);
+        say(&format!("{round}: {env}, AsyncVectorEnv({})", w * n));
+        let args = [
+            "async",
+            "--env",
+            env,
+            "--num-envs",
+            &total_s,
+            "--steps",
+            &steps_s,
+        ];
+        av.push(num(&peer(&args)?, "steps_per_s")?);
+    }
+    let (bridge1, inproc, bridge_wn, asyncv) =
+        (median(&b1), median(&ip), median(&bwn), median(&av));
+
+    // A no-op STEP reply with a [4] f32 observation is 96 bytes on the wire.
+    let small_bytes = 96usize;
+    let big_bytes = 100 * 1024usize;
+    say("no-op round trip, small payload, bridge");
+    let lat_small = bridge_latency(r#"{"obs_shape": [4]}"#, iters)?;
+    say("no-op round trip, small payload, Pipe");
+    let iters_s = iters.to_string();
+    let pipe_small = peer(&[
+        "pipe",
+        "--bytes",
+        &small_bytes.to_string(),
+        "--iters",
+        &iters_s,
+    ])?;
+    say("no-op round trip, 100 KB u8 observation, bridge");
+    let lat_big = bridge_latency(
+        &format!(r#"{{"obs_shape": [{big_bytes}], "obs_dtype": "uint8"}}"#),
+        iters,
+    )?;
+    say("no-op round trip, 100 KB payload, Pipe");
+    let pipe_big = peer(&[
+        "pipe",
+        "--bytes",
+        &big_bytes.to_string(),
+        "--iters",
+        &iters_s,
+    ])?;
+
+    let r1 = bridge1 / inproc;
+    let r_async = bridge_wn / asyncv;
+    let r_inproc = bridge_wn / inproc;
+    let lat_ratio_small = num(&pipe_small, "p50_us")? / num(&lat_small, "p50_us")?;
+    let lat_ratio_big = num(&pipe_big, "p50_us")? / num(&lat_big, "p50_us")?;
+
+    let mut t = Table::new(&[
+        "measurement",
+        "anneal bridge",
+        "peer",
+        "peer value",
+        "ratio",
+        "target",
+    ]);
+    let f0 = |x: f64| format!("{x:.0}");
+    let mark =
+        |r: f64, target: f64| format!("≥ {target}× {}", if r >= target { "met" } else { "MISSED" });
+    t.row(vec![
+        format!("{env} steps/s, 1 env"),
+        f0(bridge1),
+        "in-process gymnasium loop".into(),
+        f0(inproc),
+        format!("{r1:.2}×"),
+        mark(r1, 0.95),
+    ]);
+    t.row(vec![
+        format!("{env} steps/s, {w}×{n} envs"),
+        f0(bridge_wn),
+        format!("AsyncVectorEnv({})", w * n),
+        f0(asyncv),
+        format!("{r_async:.2}×"),
+        mark(r_async, 2.5),
+    ]);
+    t.row(vec![
+        format!("{env} steps/s, {w}×{n} envs"),
+        f0(bridge_wn),
+        "in-process gymnasium loop".into(),
+        f0(inproc),
+        format!("{r_inproc:.2}×"),
+        mark(r_inproc, 1.5),
+    ]);
+    let us = |v: &Value| {
+        format!(
+            "{:.1} / {:.1}",
+            num(v, "p50_us").unwrap_or(f64::NAN),
+            num(v, "p99_us").unwrap_or(f64::NAN)
+        )
+    };
+    t.row(vec![
+        "no-op round trip p50 / p99 µs, small".into(),
+        us(&lat_small),
+        format!("multiprocessing Pipe, {small_bytes} B"),
+        us(&pipe_small),
+        format!("{lat_ratio_small:.1}× faster"),
+        mark(lat_ratio_small, 10.0),
+    ]);
+    t.row(vec![
+        "no-op round trip p50 / p99 µs, 100 KB u8 obs".into(),
+        us(&lat_big),
+        format!("multiprocessing Pipe, {big_bytes} B"),
+        us(&pipe_big),
+        format!("{lat_ratio_big:.1}× faster"),
+        "-".into(),
+    ]);
+    let m = machine();
+    println!(
+        "machine: {} ({} cores, {:.1} GiB)\n",
+        m["cpu"].as_str().unwrap_or("?"),
+        m["cores"],
+        m["memory_gib"].as_f64().unwrap_or(0.0)
+    );
+    println!("{}", t.render());
+    println!("(throughput: median of {rounds} interleaved round(s); latency: {iters} round trips)");
+
+    if let Some(path) = a.json {
+        let doc = json!({
+            "benchmark": "env",
+            "machine": m,
+            "env": env,
+            "workers": w,
+            "envs_per_worker": n,
+            "steps": steps,
+            "iters": iters,
+            "quick": a.quick,
+            "rounds": rounds,
+            "per_round": {
+                "bridge_1env_steps_per_s": b1,
+                "inprocess_1env_steps_per_s": ip,
+                "bridge_vec_steps_per_s": bwn,
+                "async_vector_env_steps_per_s": av,
+            },
+            "figures": {
+                "bridge_1env_steps_per_s": bridge1,
+                "inprocess_1env_steps_per_s": inproc,
+                "bridge_vec_steps_per_s": bridge_wn,
+                "async_vector_env_steps_per_s": asyncv,
+                "bridge_noop_small": lat_small,
+                "pipe_small": pipe_small,
+                "bridge_noop_100kb_u8": lat_big,
+                "pipe_100kb": pipe_big,
+            },
+            "ratios": {
+                "bridge_1env_vs_inprocess": r1,
+                "bridge_vec_vs_async_vector_env": r_async,
+                "bridge_vec_vs_inprocess": r_inproc,
+                "pipe_p50_over_bridge_p50_small": lat_ratio_small,
+                "pipe_p50_over_bridge_p50_100kb": lat_ratio_big,
+            },
+        });
+        std::fs::write(&path, serde_json::to_string_pretty(&doc)? + "\n")
+            .with_context(|| format!("writing {}", path.display()))?;
+        println!("\nwrote {}", path.display());
+    }
+    Ok(())
+}

@@ -1,0 +1,74 @@
+//! `anneal`: the one binary of anneal. Each subcommand is a thin layer over a library crate;
+//! this is the edge where errors get their context and where process-wide choices are made
+//! (logging, the Ctrl-C handler).
+
+mod bench_env;
+mod sim;
+mod table;
+
+use anyhow::Result;
+use clap::{Parser, Subcommand};
+
+#[derive(Parser)]
+#[command(
+    name = "anneal",
+    version,
+    about = "Batch reinforcement learning through continuation",
+    long_about = "Batch (offline) reinforcement learning through the continuation method.\n\
+                  Environments run in Python sidecars (python-sim) driven over iceoryx2 shared memory."
+)]
+struct Cli {
+    /// Log filter (e.g. `info`, `sim_bridge=debug`); `RUST_LOG` is used when not given.
+    #[arg(long, global = true)]
+    log: Option<String>,
+    #[command(subcommand)]
+    cmd: Cmd,
+}
+
+#[derive(Subcommand)]
+enum Cmd {
+    /// Environments through the sim bridge.
+    Sim {
+        #[command(subcommand)]
+        cmd: sim::SimCmd,
+    },
+    /// Benchmarks: figures and ratios against peers measured in the same run.
+    Bench {
+        #[command(subcommand)]
+        cmd: BenchCmd,
+    },
+}
+
+#[derive(Subcommand)]
+enum BenchCmd {
+    /// Env steps/s through the bridge against in-process gymnasium and AsyncVectorEnv,
+    /// and round-trip latency against a multiprocessing Pipe.
+    Env(bench_env::BenchEnvArgs),
+}
+
+fn main() {
+    let cli = Cli::parse();
+    let filter = cli
+        .log
+        .clone()
+        .or_else(|| std::env::var("RUST_LOG").ok())
+        .unwrap_or_else(|| "warn".into());
+    tracing_subscriber::fmt()
+        .with_env_filter(tracing_subscriber::EnvFilter::new(filter))
+        .with_writer(std::io::stderr)
+        .init();
+    sim_bridge::install_ctrlc_handler();
+    if let Err(e) = run(cli) {
+        eprintln!("error: {e:#}");
+        std::process::exit(1);
+    }
+}
+
+fn run(cli: Cli) -> Result<()> {
+    match cli.cmd {
+        Cmd::Sim { cmd } => sim::run(cmd),
+        Cmd::Bench { cmd } => match cmd {
+            BenchCmd::Env(a) => bench_env::run(a),
+        },
+    }
+}

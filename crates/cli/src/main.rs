@@ -3,6 +3,9 @@
 //! (logging, the Ctrl-C handler).
 
 mod bench_env;
+mod data;
+mod expert;
+mod gridworld;
 mod sim;
 mod table;
 
@@ -31,6 +34,23 @@ enum Cmd {
     Sim {
         #[command(subcommand)]
         cmd: sim::SimCmd,
+    },
+    /// The paper's 9×9 grid world: exact-gradient and batch experiments (Figures 1, 2, 5, 6).
+    Gridworld {
+        #[command(subcommand)]
+        cmd: gridworld::GridworldCmd,
+    },
+    /// Expert policies (θ_opt of the MuJoCo datasets).
+    Expert {
+        #[command(subcommand)]
+        cmd: expert::ExpertCmd,
+    },
+    /// Collect a dataset with the behavior mixture of an expert (section 4.1).
+    Collect(data::CollectArgs),
+    /// Inspect datasets.
+    Dataset {
+        #[command(subcommand)]
+        cmd: data::DatasetCmd,
     },
     /// Benchmarks: figures and ratios against peers measured in the same run.
     Bench {
@@ -67,6 +87,10 @@ fn main() {
 fn run(cli: Cli) -> Result<()> {
     match cli.cmd {
         Cmd::Sim { cmd } => sim::run(cmd),
+        Cmd::Expert { cmd } => expert::run(cmd),
+        Cmd::Collect(a) => data::run_collect(a),
+        Cmd::Dataset { cmd } => data::run_dataset(cmd),
+        Cmd::Gridworld { cmd } => gridworld::run(cmd),
         Cmd::Bench { cmd } => match cmd {
             BenchCmd::Env(a) => bench_env::run(a),
         },

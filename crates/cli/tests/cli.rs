@@ -96,3 +96,144 @@ fn bench_env_writes_figures_and_ratios() {
     );
     assert!(text.contains("AsyncVectorEnv(2)"), "{text}");
 }
+
+/// A zero-policy expert file for the counting env (obs 4, act 1).
+fn counting_expert(dir: &std::path::Path) -> std::path::PathBuf {
+    let zeros =
+        serde_json::json!({"obs_dim": 4, "act_dim": 1, "w": [0.0, 0.0, 0.0, 0.0], "b": [0.0]});
+    let doc = serde_json::json!({
+        "env_id": "anneal/Counting-v0", "theta_opt": zeros, "theta_0": zeros,
+        "command": "test", "seed": 0, "training": null,
+        "evaluation": {"episodes": 0, "mean": 0.0, "std": 0.0, "min": 0.0, "max": 0.0,
+                       "mean_length": 0.0, "actions": "mean action", "seed": 0},
+        "anneal_version": "test"
+    });
+    let p = dir.join("counting-expert.json");
+    std::fs::write(&p, serde_json::to_string(&doc).unwrap()).unwrap();
+    p
+}
+
+#[test]
+fn collect_then_dataset_info() {
+    let dir = tempfile::tempdir().unwrap();
+    let expert = counting_expert(dir.path());
+    let out = dir.path().join("c.anneal");
+    let st = anneal()
+        .args([
+            "collect",
+            "--env",
+            "anneal/Counting-v0",
+            "--alpha",
+            "0.5",
+            "--samples",
+            "500",
+        ])
+        .arg("--expert")
+        .arg(&expert)
+        .arg("--out")
+        .arg(&out)
+        .output()
+        .unwrap();
+    assert!(
+        st.status.success(),
+        "{}",
+        String::from_utf8_lossy(&st.stderr)
+    );
+    let info = anneal()
+        .args(["dataset", "info"])
+        .arg(&out)
+        .output()
+        .unwrap();
+    let text = String::from_utf8_lossy(&info.stdout);
+    assert!(
+        info.status.success(),
+        "{text}{}",
+        String::from_utf8_lossy(&info.stderr)
+    );
+    assert!(text.contains("transitions:   500"), "{text}");
+    assert!(text.contains("alpha:         0.5"), "{text}");
+    assert!(text.contains("above mean+1σ"), "{text}");
+}
+
+#[test]
+fn a_collection_killed_midway_leaves_no_file() {
+    let dir = tempfile::tempdir().unwrap();
+    let expert = counting_expert(dir.path());
+    let out = dir.path().join("big.anneal");
+    let mut child = anneal()
+        .args([
+            "collect",
+            "--env",
+            "anneal/Counting-v0",
+            "--alpha",
+            "0.5",
+            "--samples",
+            "50000000",
+        ])
+        .arg("--expert")
+        .arg(&expert)
+        .arg("--out")
+        .arg(&out)
+        .spawn()
+        .unwrap();
+    std::thread::sleep(std::time::Duration::from_millis(2500));
+    assert!(
+        child.try_wait().unwrap().is_none(),
+        "the collection should still be running"
+    );
+    child.kill().unwrap();
+    child.wait().unwrap();
+    assert!(
+        !out.exists(),
+        "a killed collection must not leave a file that looks complete"
+    );
+}
+
+#[test]
+fn collect_refuses_a_missing_expert_and_a_bad_alpha() {
+    let out = anneal()
+        .args([
+            "collect",
+            "--env",
+            "anneal/Counting-v0",
+            "--alpha",
+            "0.5",
+            "--samples",
+            "10",
+        ])
+        .args([
+            "--expert",
+            "/nonexistent.json",
+            "--out",
+            "/tmp/never.anneal",
+        ])
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        !out.status.success() && err.contains("nonexistent.json"),
+        "{err}"
+    );
+    let dir = tempfile::tempdir().unwrap();
+    let expert = counting_expert(dir.path());
+    let out = anneal()
+        .args([
+            "collect",
+            "--env",
+            "anneal/Counting-v0",
+            "--alpha",
+            "1.5",
+            "--samples",
+            "10",
+        ])
+        .arg("--expert")
+        .arg(&expert)
+        .args(["--out", "/tmp/never.anneal"])
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        !out.status.success() && err.contains("alpha must be in [0, 1]"),
+        "{err}"
+    );
+}

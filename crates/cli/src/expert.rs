@@ -1,0 +1,207 @@
+//! `anneal expert train`: a linear expert θ_opt by Augmented Random Search through the bridge.
+
+use anneal_datasets::ars::{self, ArsConfig};
+use anneal_datasets::policy::{Evaluation, ExpertFile};
+use anneal_datasets::rollout::summarize;
+use anyhow::{Context, Result};
+use clap::{Args, Subcommand};
+use indicatif::{ProgressBar, ProgressStyle};
+use sim_bridge::{PoolConfig, VecEnv};
+use std::io::Write;
+use std::path::PathBuf;
+
+#[derive(Subcommand)]
+pub enum ExpertCmd {
+    /// Train a policy with linear mean online (ARS) and write the expert file.
+    Train(TrainArgs),
+}
+
+#[derive(Args)]
+pub struct TrainArgs {
+    #[arg(long)]
+    pub env: String,
+    /// Expert file to write (JSON), e.g. assets/experts/Hopper-v5.json.
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Learning curve CSV (default: next to --out, `.csv`).
+    #[arg(long)]
+    pub curve: Option<PathBuf>,
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    #[arg(long, default_value_t = 2)]
+    pub workers: usize,
+    #[arg(long, default_value_t = 8)]
+    pub envs_per_worker: usize,
+    /// Random directions per iteration (ARS N); default per env.
+    #[arg(long)]
+    pub directions: Option<usize>,
+    /// Best directions used per update (ARS b); default per env.
+    #[arg(long)]
+    pub top: Option<usize>,
+    /// Step size (ARS α); default per env.
+    #[arg(long)]
+    pub step_size: Option<f64>,
+    /// Exploration noise (ARS ν); default per env.
+    #[arg(long)]
+    pub noise: Option<f64>,
+    #[arg(long, default_value_t = 100_000)]
+    pub iterations: usize,
+    /// Stop after this many training env steps.
+    #[arg(long, default_value_t = 50_000_000)]
+    pub max_env_steps: u64,
+    /// Stop after this many minutes of training.
+    #[arg(long, default_value_t = 30.0)]
+    pub max_minutes: f64,
+    /// JSON kwargs of the TRAINING env only (default for Hopper-v5 and Walker2d-v5:
+    /// `{"healthy_reward": 0}`, the survival bonus removed as in the ARS paper).
+    #[arg(long)]
+    pub train_env_kwargs: Option<String>,
+    /// Episodes of the final evaluation (mean action, unchanged env).
+    #[arg(long, default_value_t = 50)]
+    pub eval_episodes: usize,
+}
+
+pub fn run(cmd: ExpertCmd) -> Result<()> {
+    match cmd {
+        ExpertCmd::Train(a) => train(a),
+    }
+}
+
+fn train(a: TrainArgs) -> Result<()> {
+    let command = std::env::args().collect::<Vec<_>>().join(" ");
+    let mut cfg = ArsConfig::for_env(&a.env);
+    cfg.seed = a.seed;
+    cfg.iterations = a.iterations;
+    cfg.max_env_steps = a.max_env_steps;
+    cfg.max_seconds = a.max_minutes * 60.0;
+    if let Some(v) = a.directions {
+        cfg.directions = v;
+    }
+    if let Some(v) = a.top {
+        cfg.top = v;
+    }
+    if let Some(v) = a.step_size {
+        cfg.step_size = v;
+    }
+    if let Some(v) = a.noise {
+        cfg.noise = v;
+    }
+    let train_kwargs = a.train_env_kwargs.clone().or_else(|| {
+        matches!(a.env.as_str(), "Hopper-v5" | "Walker2d-v5")
+            .then(|| r#"{"healthy_reward": 0}"#.to_string())
+    });
+    let mut tcfg = PoolConfig::new(&a.env)
+        .workers(a.workers)
+        .envs_per_worker(a.envs_per_worker)
+        .seed(a.seed);
+    tcfg.env_kwargs = train_kwargs.clone();
+    let mut train_pool = VecEnv::start(tcfg).context("starting the training sidecars")?;
+    let mut eval_pool = VecEnv::start(
+        PoolConfig::new(&a.env)
+            .workers(1)
+            .envs_per_worker(cfg.eval_episodes.clamp(1, 5)),
+    )
+    .context("starting the evaluation sidecar")?;
+
+    let curve = a
+        .curve
+        .clone()
+        .unwrap_or_else(|| a.out.with_extension("csv"));
+    if let Some(d) = curve.parent() {
+        std::fs::create_dir_all(d).ok();
+    }
+    let mut csv = std::io::BufWriter::new(
+        std::fs::File::create(&curve).with_context(|| format!("creating {}", curve.display()))?,
+    );
+    writeln!(
+        csv,
+        "iteration,env_steps,seconds,train_return,eval_return,eval_std,best_eval"
+    )?;
+    let bar = ProgressBar::new(cfg.max_env_steps);
+    bar.set_style(
+        ProgressStyle::with_template(
+            "{spinner} ARS {msg} [{elapsed_precise}] {bar:30} {pos}/{len} env steps",
+        )
+        .unwrap(),
+    );
+    let mut csv_err = None;
+    let result = ars::train(&cfg, &mut train_pool, &mut eval_pool, |l| {
+        bar.set_position(l.env_steps);
+        bar.set_message(format!(
+            "it {} train {:.0} best eval {:.0}",
+            l.iteration, l.train_return, l.best_eval
+        ));
+        let opt = |x: Option<f64>| x.map(|v| format!("{v:.3}")).unwrap_or_default();
+        let r = writeln!(
+            csv,
+            "{},{},{:.2},{:.3},{},{},{:.3}",
+            l.iteration,
+            l.env_steps,
+            l.seconds,
+            l.train_return,
+            opt(l.eval_return),
+            opt(l.eval_std),
+            l.best_eval
+        )
+        .and_then(|_| csv.flush());
+        if let Err(e) = r {
+            csv_err.get_or_insert(e);
+        }
+    })?;
+    bar.finish();
+    if let Some(e) = csv_err {
+        return Err(e).context("writing the learning curve");
+    }
+    drop(train_pool);
+
+    println!(
+        "evaluating θ_opt over {} episodes (mean action, unchanged env) ...",
+        a.eval_episodes
+    );
+    let seeds: Vec<u64> = (0..a.eval_episodes as u64).collect();
+    let ev = ars::evaluate(&mut eval_pool, &result.theta_opt, &seeds)?;
+    let rets: Vec<f64> = ev.iter().map(|r| r.ret).collect();
+    let (mean, std, min, max) = summarize(&rets);
+    let mean_len = ev.iter().map(|r| r.len as f64).sum::<f64>() / ev.len() as f64;
+    let last = result.log.last();
+    let expert = ExpertFile {
+        env_id: a.env.clone(),
+        theta_opt: result.theta_opt,
+        theta_0: result.theta_0,
+        command,
+        seed: a.seed,
+        training: serde_json::json!({
+            "method": "ARS V2-t (Mania et al. 2018), observation normalisation folded into W s + b",
+            "config": cfg,
+            "train_env_kwargs": train_kwargs,
+            "workers": a.workers,
+            "envs_per_worker": a.envs_per_worker,
+            "iterations": last.map(|l| l.iteration),
+            "env_steps": last.map(|l| l.env_steps),
+            "seconds": last.map(|l| l.seconds),
+            "best_periodic_eval": result.best_eval,
+            "learning_curve": curve.display().to_string(),
+        }),
+        evaluation: Evaluation {
+            episodes: ev.len(),
+            mean,
+            std,
+            min,
+            max,
+            mean_length: mean_len,
+            actions: "mean action".into(),
+            seed: 0,
+        },
+        anneal_version: env!("CARGO_PKG_VERSION").into(),
+    };
+    expert.save(&a.out)?;
+    println!(
+        "{}: θ_opt returns {mean:.1} ± {std:.1} (min {min:.1}, max {max:.1}, mean length {mean_len:.0}) \
+         over {} episodes\nwrote {} and {}",
+        a.env,
+        ev.len(),
+        a.out.display(),
+        curve.display()
+    );
+    Ok(())
+}

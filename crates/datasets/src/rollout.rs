@@ -1,0 +1,128 @@
+//! Running whole episodes through a pool: the engine under expert training, evaluation of
+//! linear policies, and (with per-transition hooks) collection.
+//!
+//! Episodes are handed to envs as they free up, so W × N envs stay busy. When episode `i` is
+//! given a seed, it starts from `reset(seed_i)` on whichever env runs it, so its result does
+//! not depend on how many workers or envs there are.
+
+#![allow(clippy::needless_range_loop)] // index-parallel numeric loops read best with indices
+
+use crate::DatasetError;
+use sim_bridge::{Actions, ObsBuf, VecEnv};
+
+/// Return and length of one finished episode.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct EpisodeStats {
+    pub ret: f64,
+    pub len: usize,
+    pub terminated: bool,
+}
+
+/// Mean, standard deviation, min and max.
+pub fn summarize(xs: &[f64]) -> (f64, f64, f64, f64) {
+    if xs.is_empty() {
+        return (f64::NAN, f64::NAN, f64::NAN, f64::NAN);
+    }
+    let n = xs.len() as f64;
+    let mean = xs.iter().sum::<f64>() / n;
+    let var = xs.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / n;
+    let min = xs.iter().cloned().fold(f64::INFINITY, f64::min);
+    let max = xs.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
+    (mean, var.sqrt(), min, max)
+}
+
+pub(crate) fn f32_obs(obs: &ObsBuf) -> Result<&[f32], DatasetError> {
+    match obs {
+        ObsBuf::F32(v) => Ok(v),
+        ObsBuf::U8(_) => Err(DatasetError::Unsupported(
+            "this needs vector (f32) observations; the env has u8 frames".into(),
+        )),
+    }
+}
+
+/// Runs `n_episodes` episodes. `act(i, obs, out)` writes the action of episode `i` for the
+/// observation `obs`; `visit(obs)` sees every observation acted on. With `seeds`, episode
+/// `i` starts from `reset(seeds[i])`; without, from the env's own stream.
+pub fn run_episodes(
+    pool: &mut VecEnv,
+    n_episodes: usize,
+    seeds: Option<&[u64]>,
+    mut act: impl FnMut(usize, &[f32], &mut [f32]),
+    mut visit: impl FnMut(&[f32]),
+) -> Result<Vec<EpisodeStats>, DatasetError> {
+    if let Some(s) = seeds {
+        assert_eq!(s.len(), n_episodes, "one seed per episode");
+    }
+    let n_envs = pool.num_envs();
+    let obs_dim = pool.spec().obs.len();
+    let act_dim = pool.spec().action.len();
+    if pool.spec().action.is_discrete() {
+        return Err(DatasetError::Unsupported(
+            "linear-policy rollouts need a Box action space".into(),
+        ));
+    }
+    let mut results: Vec<Option<EpisodeStats>> = vec![None; n_episodes];
+    // episode running on each env, with its return and length so far
+    let mut running: Vec<Option<(usize, f64, usize)>> = vec![None; n_envs];
+    let mut next = 0usize;
+    let first: Vec<usize> = (0..n_envs.min(n_episodes)).collect();
+    let start_seeds: Vec<Option<u64>> = (0..n_envs)
+        .map(|g| seeds.and_then(|s| s.get(g).copied()))
+        .collect();
+    pool.reset(&start_seeds)?;
+    for &g in &first {
+        running[g] = Some((next, 0.0, 0));
+        next += 1;
+    }
+    let mut actions = vec![0.0f32; n_envs * act_dim];
+    let mut done = 0usize;
+    while done < n_episodes {
+        {
+            let obs = f32_obs(pool.obs())?;
+            for g in 0..n_envs {
+                let a = &mut actions[g * act_dim..(g + 1) * act_dim];
+                match running[g] {
+                    Some((ep, _, _)) => {
+                        let o = &obs[g * obs_dim..(g + 1) * obs_dim];
+                        visit(o);
+                        act(ep, o, a);
+                    }
+                    None => a.fill(0.0),
+                }
+            }
+        }
+        let out = pool.step(Actions::Box(&actions))?;
+        let mut reseed: Vec<(usize, u64)> = Vec::new();
+        for g in 0..n_envs {
+            if let Some((ep, ret, len)) = running[g].as_mut() {
+                *ret += out.reward[g];
+                *len += 1;
+                if out.terminated[g] || out.truncated[g] {
+                    results[*ep] = Some(EpisodeStats {
+                        ret: *ret,
+                        len: *len,
+                        terminated: out.terminated[g],
+                    });
+                    done += 1;
+                    running[g] = None;
+                    if next < n_episodes {
+                        running[g] = Some((next, 0.0, 0));
+                        if let Some(s) = seeds {
+                            reseed.push((g, s[next]));
+                        }
+                        next += 1;
+                    }
+                }
+            }
+        }
+        if !reseed.is_empty() {
+            let envs: Vec<usize> = reseed.iter().map(|r| r.0).collect();
+            let s: Vec<Option<u64>> = reseed.iter().map(|r| Some(r.1)).collect();
+            pool.reset_envs(&envs, &s)?;
+        }
+    }
+    Ok(results
+        .into_iter()
+        .map(|r| r.expect("every episode ran"))
+        .collect())
+}

@@ -199,12 +199,9 @@ fn info(file: &std::path::Path) -> Result<()> {
     }
     println!("transitions:   {}", ds.len());
     println!("observation:   {:?} f32", m.obs_shape);
-    println!(
-        "action:        {:?} f32, bounds [{:?}, {:?}]",
-        m.act_shape,
-        m.act_low.first(),
-        m.act_high.first()
-    );
+    let lo = m.act_low.iter().cloned().fold(f64::INFINITY, f64::min);
+    let hi = m.act_high.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
+    println!("action:        {:?} f32, bounds [{lo}, {hi}]", m.act_shape);
     println!(
         "episodes:      {} complete, {} cut off at the end; {} terminations, {} truncations",
         st.episodes, st.incomplete, st.terminations, st.truncations

@@ -4,6 +4,7 @@
 
 mod bench_env;
 mod data;
+mod eval;
 mod expert;
 mod gridworld;
 mod sim;
@@ -52,6 +53,8 @@ enum Cmd {
         #[command(subcommand)]
         cmd: data::DatasetCmd,
     },
+    /// Evaluate a policy through a pool of sidecars (mean ± std, D4RL-normalised score).
+    Eval(eval::EvalArgs),
     /// Benchmarks: figures and ratios against peers measured in the same run.
     Bench {
         #[command(subcommand)]
@@ -89,6 +92,7 @@ fn run(cli: Cli) -> Result<()> {
         Cmd::Sim { cmd } => sim::run(cmd),
         Cmd::Expert { cmd } => expert::run(cmd),
         Cmd::Collect(a) => data::run_collect(a),
+        Cmd::Eval(a) => eval::run(a),
         Cmd::Dataset { cmd } => data::run_dataset(cmd),
         Cmd::Gridworld { cmd } => gridworld::run(cmd),
         Cmd::Bench { cmd } => match cmd {

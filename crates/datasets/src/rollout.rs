@@ -50,15 +50,36 @@ pub fn run_episodes(
     mut act: impl FnMut(usize, &[f32], &mut [f32]),
     mut visit: impl FnMut(&[f32]),
 ) -> Result<Vec<EpisodeStats>, DatasetError> {
+    let obs_dim = pool.spec().obs.len();
+    let act_dim = pool.spec().action.len();
+    run_episodes_batched(pool, n_episodes, seeds, |episodes, obs, out| {
+        for (g, ep) in episodes.iter().enumerate() {
+            if let Some(ep) = *ep {
+                let o = &obs[g * obs_dim..(g + 1) * obs_dim];
+                visit(o);
+                act(ep, o, &mut out[g * act_dim..(g + 1) * act_dim]);
+            }
+        }
+    })
+}
+
+/// [`run_episodes`] for a batched policy: `act(episodes, obs, out)` sees the observations of
+/// all envs (`num_envs × obs_dim`), with `episodes[g]` the episode env `g` is running (`None`:
+/// idle, its action is ignored), and writes all actions (`num_envs × act_dim`) at once.
+pub fn run_episodes_batched(
+    pool: &mut VecEnv,
+    n_episodes: usize,
+    seeds: Option<&[u64]>,
+    mut act: impl FnMut(&[Option<usize>], &[f32], &mut [f32]),
+) -> Result<Vec<EpisodeStats>, DatasetError> {
     if let Some(s) = seeds {
         assert_eq!(s.len(), n_episodes, "one seed per episode");
     }
     let n_envs = pool.num_envs();
-    let obs_dim = pool.spec().obs.len();
     let act_dim = pool.spec().action.len();
     if pool.spec().action.is_discrete() {
         return Err(DatasetError::Unsupported(
-            "linear-policy rollouts need a Box action space".into(),
+            "these rollouts need a Box action space".into(),
         ));
     }
     let mut results: Vec<Option<EpisodeStats>> = vec![None; n_episodes];
@@ -75,19 +96,18 @@ pub fn run_episodes(
         next += 1;
     }
     let mut actions = vec![0.0f32; n_envs * act_dim];
+    let mut episodes: Vec<Option<usize>> = vec![None; n_envs];
     let mut done = 0usize;
     while done < n_episodes {
         {
             let obs = f32_obs(pool.obs())?;
-            for g in 0..n_envs {
-                let a = &mut actions[g * act_dim..(g + 1) * act_dim];
-                match running[g] {
-                    Some((ep, _, _)) => {
-                        let o = &obs[g * obs_dim..(g + 1) * obs_dim];
-                        visit(o);
-                        act(ep, o, a);
-                    }
-                    None => a.fill(0.0),
+            for (e, r) in episodes.iter_mut().zip(&running) {
+                *e = r.map(|(ep, _, _)| ep);
+            }
+            act(&episodes, obs, &mut actions);
+            for (g, e) in episodes.iter().enumerate() {
+                if e.is_none() {
+                    actions[g * act_dim..(g + 1) * act_dim].fill(0.0);
                 }
             }
         }

@@ -1,0 +1,92 @@
+//! `anneal eval --policy FILE`: evaluate a shipped expert or a behavior mixture through a pool.
+
+use anyhow::{bail, Context, Result};
+use anneal_datasets::policy::ExpertFile;
+use anneal_evaluators::{evaluate, EvalConfig, LinearGaussian};
+use clap::Args;
+use sim_bridge::{PoolConfig, VecEnv};
+use std::path::PathBuf;
+use std::time::Instant;
+
+#[derive(Args)]
+pub struct EvalArgs {
+    /// An expert file (assets/experts/ENV.json); evaluates θ_opt, or the behavior mixture
+    /// (1−α)θ_opt + αθ_0 with --alpha.
+    #[arg(long)]
+    pub policy: PathBuf,
+    /// Mixture weight of θ_0 (section 4.1); 0 evaluates θ_opt itself.
+    #[arg(long, default_value_t = 0.0)]
+    pub alpha: f64,
+    #[arg(long, default_value_t = 100)]
+    pub episodes: usize,
+    #[arg(long, default_value_t = 1)]
+    pub workers: usize,
+    #[arg(long, default_value_t = 4)]
+    pub envs_per_worker: usize,
+    /// Act with the mean action (the default).
+    #[arg(long, conflicts_with = "stochastic")]
+    pub deterministic: bool,
+    /// Sample actions from N(mean, σ²I) with σ² = --action-variance (the behavior policy).
+    #[arg(long)]
+    pub stochastic: bool,
+    #[arg(long, default_value_t = 0.5)]
+    pub action_variance: f64,
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Write the report (every episode's return and length) as JSON.
+    #[arg(long)]
+    pub json: Option<PathBuf>,
+}
+
+pub fn run(a: EvalArgs) -> Result<()> {
+    if !(0.0..=1.0).contains(&a.alpha) {
+        bail!("--alpha must be in [0, 1], got {}", a.alpha);
+    }
+    let expert = ExpertFile::load(&a.policy)?;
+    let mut pool = VecEnv::start(
+        PoolConfig::new(&expert.env_id)
+            .workers(a.workers)
+            .envs_per_worker(a.envs_per_worker),
+    )
+    .with_context(|| format!("starting sidecars for {}", expert.env_id))?;
+    let spec = pool.spec();
+    expert.theta_opt.check(spec.obs.len(), spec.action.len())?;
+    let mut policy = LinearGaussian {
+        policy: expert.theta_opt.mix(&expert.theta_0, a.alpha),
+        log_std: (0.5 * a.action_variance.ln()) as f32,
+    };
+    let cfg = EvalConfig {
+        episodes: a.episodes,
+        seed: a.seed,
+        deterministic: !a.stochastic,
+    };
+    let t0 = Instant::now();
+    let r = evaluate(&mut pool, &mut policy, &cfg)?;
+    let secs = t0.elapsed().as_secs_f64();
+    let steps: usize = r.lengths.iter().sum();
+    pool.close()?;
+    let what = if a.alpha == 0.0 {
+        "θ_opt".to_string()
+    } else {
+        format!("β mixture α={}", a.alpha)
+    };
+    let mode = if cfg.deterministic { "mean action" } else { "sampled actions" };
+    println!(
+        "{} {what} ({mode}), {} episodes, seed {}:\n  return {:.1} ± {:.1} (min {:.1}, max {:.1}), mean length {:.1}",
+        r.env_id, r.episodes, r.seed, r.mean, r.std, r.min, r.max, r.mean_length
+    );
+    if let Some((m, s)) = r.normalized {
+        println!("  D4RL-normalised score {m:.1} ± {s:.1}");
+    }
+    println!(
+        "  {secs:.1} s: {:.1} episodes/s, {:.0} env steps/s",
+        r.episodes as f64 / secs,
+        steps as f64 / secs
+    );
+    if let Some(p) = a.json {
+        std::fs::write(&p, serde_json::to_string_pretty(&r)? + "\n")
+            .with_context(|| format!("writing {}", p.display()))?;
+        println!("wrote {}", p.display());
+    }
+    Ok(())
+}

@@ -118,6 +118,39 @@ def pipe(nbytes: int, iters: int) -> dict:
     }
 
 
+def evalloop(policy_file: str, episodes: int, seed: int) -> dict:
+    """A plain gymnasium evaluation of an anneal expert (``a = W s + b`` in numpy, mean
+    action), one env, ``episodes`` episodes: the peer of ``anneal bench eval``."""
+    import numpy as np
+
+    doc = json.load(open(policy_file))
+    th = doc["theta_opt"]
+    W = np.asarray(th["w"], dtype=np.float64).reshape(th["act_dim"], th["obs_dim"])
+    b = np.asarray(th["b"], dtype=np.float64)
+    env = _make(doc["env_id"], {})
+    steps, returns = 0, []
+    t0 = time.perf_counter()
+    for i in range(episodes):
+        obs, _ = env.reset(seed=seed + i)
+        done, ret = False, 0.0
+        while not done:
+            a = (W @ obs + b).astype(np.float32)
+            obs, r, term, trunc, _ = env.step(a)
+            ret += r
+            steps += 1
+            done = term or trunc
+        returns.append(ret)
+    secs = time.perf_counter() - t0
+    return {
+        "episodes": episodes,
+        "steps": steps,
+        "seconds": secs,
+        "episodes_per_s": episodes / secs,
+        "steps_per_s": steps / secs,
+        "mean_return": float(np.mean(returns)),
+    }
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="python -m anneal_sim.bench_peers")
     sub = p.add_subparsers(dest="mode", required=True)
@@ -135,12 +168,18 @@ def main(argv=None) -> int:
     c = sub.add_parser("pipe", help="multiprocessing.Pipe round trip")
     c.add_argument("--bytes", type=int, default=64)
     c.add_argument("--iters", type=int, default=20000)
+    d = sub.add_parser("evalloop", help="plain gymnasium evaluation of an expert, numpy policy")
+    d.add_argument("--policy", required=True)
+    d.add_argument("--episodes", type=int, default=100)
+    d.add_argument("--seed", type=int, default=0)
     args = p.parse_args(argv)
     kwargs = json.loads(args.env_kwargs) if getattr(args, "env_kwargs", None) else {}
     if args.mode == "inproc":
         out = inproc(args.env, args.steps, args.seed, kwargs)
     elif args.mode == "async":
         out = async_vec(args.env, args.num_envs, args.steps, args.seed, kwargs)
+    elif args.mode == "evalloop":
+        out = evalloop(args.policy, args.episodes, args.seed)
     else:
         out = pipe(args.bytes, args.iters)
     print(json.dumps(out), flush=True)

@@ -3,6 +3,7 @@
 //! (logging, the Ctrl-C handler).
 
 mod bench_env;
+mod bench_eval;
 mod data;
 mod eval;
 mod expert;
@@ -67,6 +68,8 @@ enum BenchCmd {
     /// Env steps/s through the bridge against in-process gymnasium and AsyncVectorEnv,
     /// and round-trip latency against a multiprocessing Pipe.
     Env(bench_env::BenchEnvArgs),
+    /// Batch evaluation through the bridge against a plain gymnasium loop with a numpy policy.
+    Eval(bench_eval::BenchEvalArgs),
 }
 
 fn main() {
@@ -97,6 +100,7 @@ fn run(cli: Cli) -> Result<()> {
         Cmd::Gridworld { cmd } => gridworld::run(cmd),
         Cmd::Bench { cmd } => match cmd {
             BenchCmd::Env(a) => bench_env::run(a),
+            BenchCmd::Eval(a) => bench_eval::run(a),
         },
     }
 }

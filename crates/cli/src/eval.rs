@@ -1,8 +1,8 @@
 //! `anneal eval --policy FILE`: evaluate a shipped expert or a behavior mixture through a pool.
 
-use anyhow::{bail, Context, Result};
 use anneal_datasets::policy::ExpertFile;
 use anneal_evaluators::{evaluate, EvalConfig, LinearGaussian};
+use anyhow::{bail, Context, Result};
 use clap::Args;
 use sim_bridge::{PoolConfig, VecEnv};
 use std::path::PathBuf;
@@ -70,7 +70,11 @@ pub fn run(a: EvalArgs) -> Result<()> {
     } else {
         format!("β mixture α={}", a.alpha)
     };
-    let mode = if cfg.deterministic { "mean action" } else { "sampled actions" };
+    let mode = if cfg.deterministic {
+        "mean action"
+    } else {
+        "sampled actions"
+    };
     println!(
         "{} {what} ({mode}), {} episodes, seed {}:\n  return {:.1} ± {:.1} (min {:.1}, max {:.1}), mean length {:.1}",
         r.env_id, r.episodes, r.seed, r.mean, r.std, r.min, r.max, r.mean_length

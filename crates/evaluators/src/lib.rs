@@ -35,7 +35,8 @@ impl GaussianPolicy for LinearGaussian {
     fn mean_log_std(&mut self, obs: &[f32], rows: usize, mean: &mut [f32], log_std: &mut [f32]) {
         let (od, ad) = (self.policy.obs_dim, self.policy.act_dim);
         for r in 0..rows {
-            self.policy.mean_into(&obs[r * od..(r + 1) * od], &mut mean[r * ad..(r + 1) * ad]);
+            self.policy
+                .mean_into(&obs[r * od..(r + 1) * od], &mut mean[r * ad..(r + 1) * ad]);
         }
         log_std[..rows * ad].fill(self.log_std);
     }
@@ -96,29 +97,39 @@ pub fn evaluate(
     }
     let n_envs = pool.num_envs();
     let ad = pool.spec().action.len();
-    let reset_seeds: Vec<u64> = (0..cfg.episodes as u64).map(|i| seeds(cfg.seed, i).0).collect();
+    let reset_seeds: Vec<u64> = (0..cfg.episodes as u64)
+        .map(|i| seeds(cfg.seed, i).0)
+        .collect();
     let mut noise: Vec<Option<(usize, rand::rngs::StdRng)>> = (0..n_envs).map(|_| None).collect();
     let (mut mean, mut log_std) = (vec![0.0f32; n_envs * ad], vec![0.0f32; n_envs * ad]);
-    let stats = run_episodes_batched(pool, cfg.episodes, Some(&reset_seeds), |episodes, obs, out| {
-        policy.mean_log_std(obs, episodes.len(), &mut mean, &mut log_std);
-        for (g, ep) in episodes.iter().enumerate() {
-            let Some(ep) = *ep else { continue };
-            let a = &mut out[g * ad..(g + 1) * ad];
-            a.copy_from_slice(&mean[g * ad..(g + 1) * ad]);
-            if cfg.deterministic {
-                continue;
+    let stats = run_episodes_batched(
+        pool,
+        cfg.episodes,
+        Some(&reset_seeds),
+        |episodes, obs, out| {
+            policy.mean_log_std(obs, episodes.len(), &mut mean, &mut log_std);
+            for (g, ep) in episodes.iter().enumerate() {
+                let Some(ep) = *ep else { continue };
+                let a = &mut out[g * ad..(g + 1) * ad];
+                a.copy_from_slice(&mean[g * ad..(g + 1) * ad]);
+                if cfg.deterministic {
+                    continue;
+                }
+                // Each episode draws its noise from its own stream, whichever env runs it.
+                if noise[g].as_ref().map(|n| n.0) != Some(ep) {
+                    noise[g] = Some((
+                        ep,
+                        rand::rngs::StdRng::seed_from_u64(seeds(cfg.seed, ep as u64).1),
+                    ));
+                }
+                let rng = &mut noise[g].as_mut().expect("just set").1;
+                for (j, x) in a.iter_mut().enumerate() {
+                    let e: f64 = StandardNormal.sample(rng);
+                    *x += (log_std[g * ad + j] as f64).exp() as f32 * e as f32;
+                }
             }
-            // Each episode draws its noise from its own stream, whichever env runs it.
-            if noise[g].as_ref().map(|n| n.0) != Some(ep) {
-                noise[g] = Some((ep, rand::rngs::StdRng::seed_from_u64(seeds(cfg.seed, ep as u64).1)));
-            }
-            let rng = &mut noise[g].as_mut().expect("just set").1;
-            for (j, x) in a.iter_mut().enumerate() {
-                let e: f64 = StandardNormal.sample(rng);
-                *x += (log_std[g * ad + j] as f64).exp() as f32 * e as f32;
-            }
-        }
-    })?;
+        },
+    )?;
     let returns: Vec<f64> = stats.iter().map(|s| s.ret).collect();
     let lengths: Vec<usize> = stats.iter().map(|s| s.len).collect();
     let (m, sd, min, max) = summarize(&returns);

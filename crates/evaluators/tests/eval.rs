@@ -22,23 +22,52 @@ fn a_known_policy_on_the_counting_env_evaluates_to_its_exact_return() {
     let mut pool = VecEnv::start(cfg).unwrap();
     let c = 0.25;
     let mut policy = LinearGaussian {
-        policy: LinearPolicy { obs_dim: 4, act_dim: 1, w: vec![0.0; 4], b: vec![c] },
+        policy: LinearPolicy {
+            obs_dim: 4,
+            act_dim: 1,
+            w: vec![0.0; 4],
+            b: vec![c],
+        },
         log_std: 0.0,
     };
-    let ec = EvalConfig { episodes: 5, seed: 3, deterministic: true };
+    let ec = EvalConfig {
+        episodes: 5,
+        seed: 3,
+        deterministic: true,
+    };
     let r = evaluate(&mut pool, &mut policy, &ec).unwrap();
     let want: Vec<f64> = (0..5).map(|k| 600.0 * k as f64 + 6.0 + 3.0 * c).collect();
     assert_eq!(r.returns, want);
     assert_eq!(r.lengths, vec![3; 5]);
     assert_eq!(r.mean, want.iter().sum::<f64>() / 5.0);
-    assert!(r.normalized.is_none(), "no D4RL reference for the counting env");
+    assert!(
+        r.normalized.is_none(),
+        "no D4RL reference for the counting env"
+    );
 }
 
 fn hopper_eval(workers: usize, envs: usize, deterministic: bool) -> anneal_evaluators::EvalReport {
-    let mut pool = VecEnv::start(PoolConfig::new("Hopper-v5").workers(workers).envs_per_worker(envs)).unwrap();
+    let mut pool = VecEnv::start(
+        PoolConfig::new("Hopper-v5")
+            .workers(workers)
+            .envs_per_worker(envs),
+    )
+    .unwrap();
     let e = expert();
-    let mut policy = LinearGaussian { policy: e.theta_opt.mix(&e.theta_0, 0.6), log_std: 0.5f32.sqrt().ln() };
-    evaluate(&mut pool, &mut policy, &EvalConfig { episodes: 7, seed: 11, deterministic }).unwrap()
+    let mut policy = LinearGaussian {
+        policy: e.theta_opt.mix(&e.theta_0, 0.6),
+        log_std: 0.5f32.sqrt().ln(),
+    };
+    evaluate(
+        &mut pool,
+        &mut policy,
+        &EvalConfig {
+            episodes: 7,
+            seed: 11,
+            deterministic,
+        },
+    )
+    .unwrap()
 }
 
 #[test]
@@ -55,16 +84,31 @@ fn results_do_not_depend_on_workers_or_envs() {
 
 #[test]
 fn a_sidecar_killed_mid_evaluation_fails_the_evaluation() {
-    let mut pool = VecEnv::start(PoolConfig::new("Hopper-v5").workers(2).envs_per_worker(1)).unwrap();
+    let mut pool =
+        VecEnv::start(PoolConfig::new("Hopper-v5").workers(2).envs_per_worker(1)).unwrap();
     let pid = pool.worker_pids()[1];
     let killer = std::thread::spawn(move || {
         std::thread::sleep(std::time::Duration::from_millis(300));
         unsafe { libc::kill(pid as i32, libc::SIGKILL) };
     });
     let e = expert();
-    let mut policy = LinearGaussian { policy: e.theta_opt.clone(), log_std: -1.0 };
-    let r = evaluate(&mut pool, &mut policy, &EvalConfig { episodes: 200, seed: 0, deterministic: true });
+    let mut policy = LinearGaussian {
+        policy: e.theta_opt.clone(),
+        log_std: -1.0,
+    };
+    let r = evaluate(
+        &mut pool,
+        &mut policy,
+        &EvalConfig {
+            episodes: 200,
+            seed: 0,
+            deterministic: true,
+        },
+    );
     killer.join().unwrap();
     let err = r.expect_err("a dead sidecar must fail the evaluation, not shorten it");
-    assert!(err.to_string().contains("sidecar 1") && err.to_string().contains("died"), "{err}");
+    assert!(
+        err.to_string().contains("sidecar 1") && err.to_string().contains("died"),
+        "{err}"
+    );
 }

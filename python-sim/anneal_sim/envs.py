@@ -128,3 +128,5 @@ def make(env_id: str, **kwargs: Any) -> gym.Env:
 
 
 register()
+
+from anneal_sim import gridworld as _gridworld  # noqa: E402,F401  (registers anneal/GridWorld-v0)

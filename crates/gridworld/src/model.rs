@@ -588,18 +588,6 @@ mod tests {
             .collect()
     }
 
-    fn sample(p: &[f64; A], rng: &mut StdRng) -> usize {
-        let u: f64 = rng.random();
-        let mut acc = 0.0;
-        for (a, &x) in p.iter().enumerate() {
-            acc += x;
-            if u < acc {
-                return a;
-            }
-        }
-        A - 1
-    }
-
     #[test]
     fn layout_is_the_documented_one() {
         let w = world();
@@ -644,7 +632,7 @@ mod tests {
             loop {
                 let a = match (t, first) {
                     (0, Some(a)) => a,
-                    _ => sample(&pi[s], rng),
+                    _ => crate::batch::sample_action(&pi[s], rng),
                 };
                 // The first action of a Q estimate is given, so it carries no log-ratio.
                 let pen = if t == 0 && first.is_some() {

@@ -44,7 +44,6 @@ pub fn run(cmd: SimCmd) -> Result<()> {
 pub struct RandomActions {
     rng: rand::rngs::StdRng,
     space: ActionSpace,
-    num_envs: usize,
     pub box_buf: Vec<f32>,
     pub disc_buf: Vec<i64>,
 }
@@ -54,7 +53,6 @@ impl RandomActions {
         RandomActions {
             rng: rand::rngs::StdRng::seed_from_u64(seed),
             space: space.clone(),
-            num_envs,
             box_buf: vec![0.0; num_envs * space.len()],
             disc_buf: vec![0; num_envs],
         }
@@ -79,7 +77,6 @@ impl RandomActions {
                 for a in self.disc_buf.iter_mut() {
                     *a = start + self.rng.random_range(0..*n);
                 }
-                let _ = self.num_envs;
                 Actions::Discrete(&self.disc_buf)
             }
         }

@@ -83,7 +83,10 @@ pub struct EvalReport {
 
 /// Seeds of episode `i`'s reset and of its action noise.
 fn seeds(seed: u64, i: u64) -> (u64, u64) {
-    (episode_seed(seed, i), episode_seed(seed ^ 0x5EED_0F_AC7, i))
+    (
+        episode_seed(seed, i),
+        episode_seed(seed ^ 0x0005_EED0_FAC7, i),
+    )
 }
 
 /// Evaluates `policy` for `cfg.episodes` episodes through `pool`.

@@ -4,12 +4,14 @@
 
 mod bench_env;
 mod bench_eval;
+mod bench_train;
 mod data;
 mod eval;
 mod expert;
 mod gridworld;
 mod sim;
 mod table;
+mod train;
 
 use anyhow::Result;
 use clap::{Parser, Subcommand};
@@ -54,6 +56,8 @@ enum Cmd {
         #[command(subcommand)]
         cmd: data::DatasetCmd,
     },
+    /// Train the continuation method (Algorithm 1) or a baseline on a dataset.
+    Train(train::TrainArgs),
     /// Evaluate a policy through a pool of sidecars (mean ± std, D4RL-normalised score).
     Eval(eval::EvalArgs),
     /// Benchmarks: figures and ratios against peers measured in the same run.
@@ -70,6 +74,8 @@ enum BenchCmd {
     Env(bench_env::BenchEnvArgs),
     /// Batch evaluation through the bridge against a plain gymnasium loop with a numpy policy.
     Eval(bench_eval::BenchEvalArgs),
+    /// Full learner updates/s (Flex and NdArray backends) against a PyTorch CPU peer.
+    Train(bench_train::BenchTrainArgs),
 }
 
 fn main() {
@@ -95,12 +101,14 @@ fn run(cli: Cli) -> Result<()> {
         Cmd::Sim { cmd } => sim::run(cmd),
         Cmd::Expert { cmd } => expert::run(cmd),
         Cmd::Collect(a) => data::run_collect(a),
+        Cmd::Train(a) => train::run(a),
         Cmd::Eval(a) => eval::run(a),
         Cmd::Dataset { cmd } => data::run_dataset(cmd),
         Cmd::Gridworld { cmd } => gridworld::run(cmd),
         Cmd::Bench { cmd } => match cmd {
             BenchCmd::Env(a) => bench_env::run(a),
             BenchCmd::Eval(a) => bench_eval::run(a),
+            BenchCmd::Train(a) => bench_train::run(a),
         },
     }
 }

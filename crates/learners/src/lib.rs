@@ -1,9 +1,128 @@
 //! # anneal-learners
 //!
-//! The learners, in burn: the continuation method (Algorithm 1 of the paper, soft policy
-//! iteration with a KL penalty toward the behavior policy whose weight τ is relaxed step by
-//! step, with an ensemble of critics for the stopping rule) and its baselines.
+//! The learners, in burn: the continuation method (Algorithm 1 of the paper: soft policy
+//! iteration with a KL penalty toward a learned behavior policy whose weight τ is relaxed step
+//! by step, an ensemble of critics and the variance stopping rule of section 3.3) and its
+//! baselines "Constant" (fixed τ) and behavior cloning, all on one code path.
 //!
-//! Not for: environments or evaluation rollouts.
+//! Map: [`config`] (the one config struct, the paper's defaults), [`gaussian`] (log-prob,
+//! closed-form KL), [`models`] (policy, behavior model, critic ensemble), [`monitor`] (τ
+//! schedule, var(Q^π) moving average, stopping rule), [`algo`] (one update, read like
+//! Algorithm 1), [`checkpoint`] (atomic checkpoints with a JSON manifest), [`run`] (the
+//! training loop, `metrics.csv`, resume).
 //!
-//! Status: empty. The learners issue fills it; nothing here is usable yet.
+//! The backend is not chosen here: callers pass a [`burn::prelude::Device`] (see [`Backend`],
+//! which the CLI resolves once).
+//!
+//! Not for: environments, data collection or evaluation rollouts (`anneal-datasets`,
+//! `anneal-evaluators`), or drawing figures.
+
+pub mod algo;
+pub mod checkpoint;
+pub mod config;
+pub mod gaussian;
+pub mod models;
+pub mod monitor;
+pub mod run;
+
+pub use config::{Algo, PolicyKind, TrainConfig};
+
+use std::path::{Path, PathBuf};
+
+/// The compute backends a caller can pick. Resolved to a device once, at the edge.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Backend {
+    /// burn-flex, pure-Rust CPU (the default: faster than NdArray here, see `anneal bench train`).
+    Flex,
+    /// burn-ndarray, pure-Rust CPU (deprecated upstream; kept to measure against Flex).
+    NdArray,
+    /// burn-wgpu (feature `wgpu`).
+    Wgpu,
+    /// burn-cuda (feature `cuda`).
+    Cuda,
+}
+
+impl std::str::FromStr for Backend {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "flex" => Ok(Backend::Flex),
+            "ndarray" => Ok(Backend::NdArray),
+            "wgpu" => Ok(Backend::Wgpu),
+            "cuda" => Ok(Backend::Cuda),
+            o => Err(format!(
+                "unknown backend {o:?}: expected flex, ndarray, wgpu or cuda"
+            )),
+        }
+    }
+}
+
+impl Backend {
+    /// The plain (non-autodiff) device of this backend.
+    pub fn device(self) -> Result<burn::prelude::Device, LearnerError> {
+        use burn::prelude::Device;
+        match self {
+            Backend::Flex => Ok(Device::flex()),
+            #[allow(deprecated)]
+            Backend::NdArray => Ok(Device::ndarray()),
+            #[cfg(feature = "wgpu")]
+            Backend::Wgpu => Ok(Device::wgpu(burn::prelude::DeviceKind::DefaultDevice)),
+            #[cfg(not(feature = "wgpu"))]
+            Backend::Wgpu => Err(LearnerError::Config(
+                "this build has no wgpu backend: rebuild with `--features anneal-learners/wgpu`"
+                    .into(),
+            )),
+            #[cfg(feature = "cuda")]
+            Backend::Cuda => Ok(Device::cuda(0)),
+            #[cfg(not(feature = "cuda"))]
+            Backend::Cuda => Err(LearnerError::Config(
+                "this build has no CUDA backend: rebuild with `--features anneal-learners/cuda`"
+                    .into(),
+            )),
+        }
+    }
+}
+
+/// Errors of this crate.
+#[derive(Debug, thiserror::Error)]
+pub enum LearnerError {
+    #[error("{path}: {source}")]
+    Io {
+        path: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error("configuration: {0}")]
+    Config(String),
+    #[error("dataset and config disagree: {0}")]
+    Mismatch(String),
+    #[error("data: {0}")]
+    Data(String),
+    #[error(
+        "training diverged at update {update}: {what}; the last good checkpoint is {last_good}"
+    )]
+    Diverged {
+        update: u64,
+        what: String,
+        last_good: String,
+    },
+    #[error("checkpoint {path}: {msg}")]
+    Checkpoint { path: PathBuf, msg: String },
+    #[error("run directory {path}: {msg}")]
+    RunDir { path: PathBuf, msg: String },
+}
+
+impl LearnerError {
+    pub(crate) fn io(path: &Path, source: std::io::Error) -> Self {
+        LearnerError::Io {
+            path: path.to_path_buf(),
+            source,
+        }
+    }
+    pub(crate) fn ckpt(path: &Path, msg: impl std::fmt::Display) -> Self {
+        LearnerError::Checkpoint {
+            path: path.to_path_buf(),
+            msg: msg.to_string(),
+        }
+    }
+}

@@ -1,0 +1,215 @@
+//! `anneal bench train`: full updates/s of the learner (behavior, critics, actor, targets;
+//! batch 100, K = 4, critics 400-300) on Hopper and Walker2d sizes, for the Flex and NdArray
+//! backends, against the PyTorch CPU peer (`scripts/peers/bench_train_torch.py`) measured in
+//! the same run with the same thread count. Prints a table; `--json FILE` writes the figures.
+
+use anneal_datasets::sample::Batch;
+use anneal_learners::algo::{Learner, Noise};
+use anneal_learners::{Algo, Backend, TrainConfig};
+use anyhow::{Context, Result};
+use clap::Args;
+use rand::{Rng, SeedableRng};
+use std::path::PathBuf;
+use std::time::Instant;
+
+#[derive(Args, Debug)]
+pub struct BenchTrainArgs {
+    /// Write the figures as JSON.
+    #[arg(long)]
+    pub json: Option<PathBuf>,
+    /// Timed updates per configuration.
+    #[arg(long, default_value_t = 300)]
+    pub updates: u64,
+    #[arg(long, default_value_t = 20)]
+    pub warmup: u64,
+    /// Backends to measure (comma-separated).
+    #[arg(long, default_value = "flex,ndarray")]
+    pub backends: String,
+    /// Python with torch for the peer (default: $ANNEAL_PEER_PYTHON, then .venv-peers/bin/python
+    /// from scripts/peers/install-torch, then .venv/bin/python).
+    #[arg(long)]
+    pub python: Option<PathBuf>,
+    /// Threads for the peer (and RAYON_NUM_THREADS for the Rust side when set).
+    #[arg(long)]
+    pub threads: Option<usize>,
+}
+
+/// Matmul FLOPs of one full update: the critics' forward on (s, a) with its backward (≈ 3×
+/// forward), the target critics' forward on (s', a') (1×), the actor's pass through the
+/// critics with the input gradient only (≈ 2×).
+fn flops_per_update(obs: usize, act: usize, cfg: &TrainConfig) -> f64 {
+    let mut sizes = vec![obs + act];
+    sizes.extend(&cfg.critic_hidden);
+    sizes.push(1);
+    let fwd: usize = sizes
+        .windows(2)
+        .map(|w| 2 * cfg.batch_size * w[0] * w[1])
+        .sum::<usize>()
+        * cfg.num_critics;
+    6.0 * fwd as f64
+}
+
+fn measure(
+    backend: Backend,
+    obs: usize,
+    act: usize,
+    cfg: &TrainConfig,
+    warmup: u64,
+    n: u64,
+) -> Result<f64> {
+    let device = backend.device()?;
+    let mut l = Learner::new(cfg, Algo::Continuation, obs, act, 0, &device);
+    let mut rng = rand::rngs::StdRng::seed_from_u64(1);
+    let mut batch = Batch::new(cfg.batch_size, obs, act);
+    for v in batch
+        .obs
+        .iter_mut()
+        .chain(batch.next_obs.iter_mut())
+        .chain(batch.actions.iter_mut())
+    {
+        *v = rng.random_range(-1.0..1.0);
+    }
+    for r in batch.rewards.iter_mut() {
+        *r = rng.random_range(-1.0..1.0);
+    }
+    let mut noise = Noise::new(cfg.batch_size, act);
+    // Updates past J, so every part of the update runs (τ finite, KL in the value).
+    let j0 = cfg.bc_updates;
+    for j in 0..warmup {
+        noise.fill(0, j0 + j);
+        l.update(j0 + j, &batch, &noise);
+    }
+    let t = Instant::now();
+    for j in 0..n {
+        noise.fill(0, j0 + warmup + j);
+        l.update(j0 + warmup + j, &batch, &noise);
+    }
+    Ok(n as f64 / t.elapsed().as_secs_f64())
+}
+
+fn peer(
+    python: &std::path::Path,
+    obs: usize,
+    act: usize,
+    args: &BenchTrainArgs,
+    threads: usize,
+) -> Result<f64, String> {
+    let script =
+        PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../scripts/peers/bench_train_torch.py");
+    let out = std::process::Command::new(python)
+        .arg(&script)
+        .args(["--obs", &obs.to_string(), "--act", &act.to_string()])
+        .args([
+            "--updates",
+            &args.updates.to_string(),
+            "--warmup",
+            &args.warmup.to_string(),
+        ])
+        .args(["--threads", &threads.to_string()])
+        .output()
+        .map_err(|e| format!("cannot run {}: {e}", python.display()))?;
+    if !out.status.success() {
+        let err = String::from_utf8_lossy(&out.stderr);
+        if err.contains("No module named 'torch'") {
+            return Err(format!(
+                "the PyTorch peer is missing: {} has no torch (install it with scripts/peers/install-torch)",
+                python.display()
+            ));
+        }
+        return Err(format!(
+            "the peer failed: {}",
+            err.lines().last().unwrap_or("")
+        ));
+    }
+    let v: serde_json::Value =
+        serde_json::from_slice(&out.stdout).map_err(|e| format!("peer output: {e}"))?;
+    v["updates_per_s"]
+        .as_f64()
+        .ok_or_else(|| "peer output has no updates_per_s".into())
+}
+
+pub fn run(args: BenchTrainArgs) -> Result<()> {
+    let cfg = TrainConfig {
+        bc_updates: 1000,
+        ..TrainConfig::default()
+    };
+    let threads = args
+        .threads
+        .or_else(|| {
+            std::env::var("RAYON_NUM_THREADS")
+                .ok()
+                .and_then(|v| v.parse().ok())
+        })
+        .unwrap_or_else(|| {
+            std::thread::available_parallelism()
+                .map(|n| n.get())
+                .unwrap_or(1)
+        });
+    let root = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../..");
+    let python = args
+        .python
+        .clone()
+        .or_else(|| std::env::var_os("ANNEAL_PEER_PYTHON").map(PathBuf::from))
+        .unwrap_or_else(|| {
+            let peers = root.join(".venv-peers/bin/python");
+            if peers.exists() {
+                peers
+            } else {
+                root.join(".venv/bin/python")
+            }
+        });
+    let backends: Vec<Backend> = args
+        .backends
+        .split(',')
+        .map(|b| b.trim().parse::<Backend>().map_err(anyhow::Error::msg))
+        .collect::<Result<_>>()?;
+    println!(
+        "full update (behavior + {} critics {:?} + actor + targets), batch {}, {} threads, {} timed updates",
+        cfg.num_critics, cfg.critic_hidden, cfg.batch_size, threads, args.updates
+    );
+    println!(
+        "{:<10} {:<10} {:>10} {:>10} {:>14}",
+        "env", "learner", "updates/s", "GFLOP/s", "vs PyTorch"
+    );
+    let mut rows = Vec::new();
+    for (env, obs, act) in [("Hopper", 11usize, 3usize), ("Walker2d", 17, 6)] {
+        let flops = flops_per_update(obs, act, &cfg);
+        let torch = peer(&python, obs, act, &args, threads);
+        let torch_rate = torch.as_ref().ok().copied();
+        match &torch {
+            Ok(r) => println!(
+                "{env:<10} {:<10} {r:>10.1} {:>10.1} {:>14}",
+                "pytorch",
+                r * flops / 1e9,
+                "1.00×"
+            ),
+            Err(e) => println!("{env:<10} {:<10} {e}", "pytorch"),
+        }
+        for b in &backends {
+            let rate = measure(*b, obs, act, &cfg, args.warmup, args.updates)
+                .with_context(|| format!("measuring {b:?} on {env} sizes"))?;
+            let ratio = torch_rate.map(|t| rate / t);
+            println!(
+                "{env:<10} {:<10} {rate:>10.1} {:>10.1} {:>14}",
+                format!("{b:?}").to_lowercase(),
+                rate * flops / 1e9,
+                ratio
+                    .map(|r| format!("{r:.2}×"))
+                    .unwrap_or_else(|| "peer missing".into())
+            );
+            rows.push(serde_json::json!({
+                "env": env, "obs_dim": obs, "act_dim": act, "backend": format!("{b:?}").to_lowercase(),
+                "updates_per_s": rate, "gflops": rate * flops / 1e9, "flops_per_update": flops,
+                "pytorch_updates_per_s": torch_rate, "ratio_vs_pytorch": ratio,
+                "peer_error": torch.as_ref().err(),
+            }));
+        }
+    }
+    println!("target: ≥ 1.5× PyTorch; compare GFLOP/s with the machine's small-sgemm peak (about 170 here)");
+    if let Some(p) = &args.json {
+        let doc = serde_json::json!({ "threads": threads, "updates": args.updates, "rows": rows });
+        std::fs::write(p, serde_json::to_string_pretty(&doc)?)
+            .with_context(|| format!("writing {}", p.display()))?;
+    }
+    Ok(())
+}

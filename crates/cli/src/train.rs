@@ -1,0 +1,138 @@
+//! `anneal train`: trains the continuation method (or a baseline) on a dataset into a run
+//! directory. The backend is chosen here, once.
+
+use anneal_learners::run::{self, Progress, RunOptions};
+use anneal_learners::{Algo, Backend, TrainConfig};
+use anyhow::{Context, Result};
+use clap::Args;
+use indicatif::{ProgressBar, ProgressStyle};
+use std::path::{Path, PathBuf};
+
+#[derive(Args, Debug)]
+pub struct TrainArgs {
+    /// The config (TOML, see configs/): hyper-parameters with the paper's defaults.
+    #[arg(long)]
+    pub config: PathBuf,
+    /// The dataset (`.anneal`, from `anneal collect` or `anneal dataset import`).
+    #[arg(long)]
+    pub dataset: PathBuf,
+    /// The run directory, e.g. runs/NAME.
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Algorithm: continuation, constant or bc; the config's `algo` when not given.
+    #[arg(long)]
+    pub algo: Option<Algo>,
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Continue a killed run from its newest resumable checkpoint.
+    #[arg(long)]
+    pub resume: bool,
+    /// Compute backend: flex (default, CPU), ndarray (CPU), wgpu or cuda (builds with the
+    /// `wgpu` / `cuda` feature of anneal-learners).
+    #[arg(long, default_value = "flex")]
+    pub backend: Backend,
+    /// No progress bar (logs and files only).
+    #[arg(long)]
+    pub quiet: bool,
+}
+
+pub fn run(args: TrainArgs) -> Result<()> {
+    let cfg = TrainConfig::load(&args.config)
+        .with_context(|| format!("reading the config {}", args.config.display()))?;
+    let ds = anneal_datasets::Dataset::load(&args.dataset)
+        .with_context(|| format!("reading the dataset {}", args.dataset.display()))?;
+    let device = args.backend.device().context("choosing the backend")?;
+    let opts = RunOptions {
+        algo: args.algo.unwrap_or(cfg.algo),
+        seed: args.seed,
+        out: args.out.clone(),
+        resume: args.resume,
+        device,
+        dataset_path: Some(args.dataset.clone()),
+    };
+    let bar = if args.quiet {
+        ProgressBar::hidden()
+    } else {
+        ProgressBar::new(cfg.total_updates)
+    };
+    bar.set_style(
+        ProgressStyle::with_template("{bar:30} {pos}/{len} updates  {msg}  eta {eta}")
+            .expect("template"),
+    );
+    let mut on_progress = |p: &Progress| {
+        bar.set_position(p.update);
+        let tau = p
+            .tau
+            .map(|t| format!("{t:.4}"))
+            .unwrap_or_else(|| "∞".into());
+        let ratio = p
+            .var_ratio
+            .map(|r| format!("{r:.3}"))
+            .unwrap_or_else(|| "-".into());
+        bar.set_message(format!(
+            "{:.0} upd/s  τ {tau}  KL {:.4}  y/x {ratio}",
+            p.updates_per_s, p.kl
+        ));
+    };
+    let sel = run::train(&cfg, &ds, &opts, &mut on_progress).with_context(|| {
+        format!(
+            "training {} on {} into {}",
+            opts.algo,
+            args.dataset.display(),
+            args.out.display()
+        )
+    })?;
+    bar.finish_and_clear();
+    let png = args.out.join("curves.png");
+    plot_curves(&args.out.join("metrics.csv"), &png, sel.selected_update)
+        .with_context(|| format!("drawing {}", png.display()))?;
+    println!(
+        "{}: {} updates; selected checkpoint u{:010} ({})\n  {}",
+        args.out.display(),
+        sel.final_update,
+        sel.selected_update,
+        sel.reason,
+        png.display()
+    );
+    Ok(())
+}
+
+/// Training curves from metrics.csv: losses and Q on the left, KL and y/x on the right panel.
+pub fn plot_curves(metrics: &Path, png: &Path, selected: u64) -> Result<()> {
+    use anneal_plot::{Axis, Figure, LineChart, Series};
+    let text = std::fs::read_to_string(metrics)?;
+    let mut lines = text.lines();
+    let header: Vec<&str> = lines.next().unwrap_or_default().split(',').collect();
+    let col = |name: &str| header.iter().position(|h| *h == name);
+    let rows: Vec<Vec<&str>> = lines.map(|l| l.split(',').collect()).collect();
+    let series = |name: &str| -> Vec<(f64, f64)> {
+        let Some(c) = col(name) else { return vec![] };
+        rows.iter()
+            .filter_map(|r| Some((r[0].parse().ok()?, r.get(c)?.parse::<f64>().ok()?)))
+            .filter(|(_, y): &(f64, f64)| y.is_finite())
+            .collect()
+    };
+    let mut left = LineChart::new("Critics and actor")
+        .x_label("update")
+        .y_label("value")
+        .y2_label("critic loss");
+    left.push(Series::line("Q mean", series("q_mean")));
+    left.push(Series::line("critic loss", series("critic_loss")).axis(Axis::Right));
+    let mut right = LineChart::new("Regularisation and uncertainty")
+        .x_label("update")
+        .y_label("KL(π‖β)")
+        .y2_label("y / x");
+    right.push(Series::line("KL", series("kl")));
+    let ratio = series("var_ratio");
+    if !ratio.is_empty() {
+        right.push(Series::line("y/x", ratio).axis(Axis::Right));
+        let x = selected as f64;
+        right.push(Series::dashed("selected", vec![(x, 0.0), (x, 1.5)]).axis(Axis::Right));
+    }
+    Figure::new(1, 2)
+        .title("anneal train")
+        .panel(left)
+        .panel(right)
+        .save_png(png, (1400, 560))?;
+    Ok(())
+}

@@ -1,0 +1,344 @@
+//! `anneal train` end to end: a synthetic linear dataset (fast, no sidecar), resume after a
+//! kill, bad input, and a collected Hopper dataset (behavior cloning, KL growth as τ decays).
+
+use anneal_datasets::{Dataset, EpisodeInfo, Metadata};
+use std::path::{Path, PathBuf};
+use std::process::{Command, Stdio};
+
+fn anneal() -> Command {
+    let mut c = Command::new(env!("CARGO_BIN_EXE_anneal"));
+    if std::env::var_os("ANNEAL_PYTHON").is_none() {
+        c.env("ANNEAL_PYTHON", root().join(".venv/bin/python"));
+    }
+    c
+}
+
+fn root() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../..")
+}
+
+fn quick() -> PathBuf {
+    root().join("configs/quick.toml")
+}
+
+/// A linear system s' = 0.9 s + 0.1 a, r = −|s|², episodes of 50 steps (truncated), β = N(−0.5 s, 0.5²).
+fn synthetic(path: &Path, n: usize, nan: bool) {
+    let (od, ad) = (4usize, 2usize);
+    let mut x: u64 = 12345;
+    let mut rnd = || {
+        x ^= x << 13;
+        x ^= x >> 7;
+        x ^= x << 17;
+        (x >> 11) as f64 / (1u64 << 53) as f64 * 2.0 - 1.0
+    };
+    let (mut obs, mut act, mut rew, mut nobs) = (vec![], vec![], vec![], vec![]);
+    let (mut term, mut trunc, mut ep, mut step, mut bm) = (vec![], vec![], vec![], vec![], vec![]);
+    let mut eps = vec![];
+    let mut s: Vec<f32> = (0..od).map(|_| rnd() as f32).collect();
+    for i in 0..n {
+        let k = (i % 50) as u32;
+        if k == 0 {
+            s = (0..od).map(|_| rnd() as f32).collect();
+            eps.push(EpisodeInfo {
+                id: (i / 50) as u32,
+                start: i as u64,
+                len: 50,
+                ret: 0.0,
+                seed: None,
+                complete: true,
+            });
+        }
+        let m: Vec<f32> = (0..ad).map(|j| -0.5 * s[j]).collect();
+        let a: Vec<f32> = m.iter().map(|&v| v + 0.5 * (rnd() as f32)).collect();
+        let mut s2 = s.clone();
+        for j in 0..od {
+            s2[j] = 0.9 * s[j] + 0.1 * a[j % ad];
+        }
+        obs.extend(&s);
+        act.extend(&a);
+        bm.extend(&m);
+        rew.push(-(s.iter().map(|v| (v * v) as f64).sum::<f64>()));
+        nobs.extend(&s2);
+        term.push(false);
+        trunc.push(k == 49);
+        ep.push((i / 50) as u32);
+        step.push(k);
+        s = s2;
+    }
+    if nan {
+        obs[7] = f32::NAN;
+    }
+    let ds = Dataset {
+        meta: Metadata {
+            env_id: "anneal/Linear-test".into(),
+            obs_shape: vec![od],
+            act_shape: vec![ad],
+            act_low: vec![-1.0; ad],
+            act_high: vec![1.0; ad],
+            max_episode_steps: Some(50),
+            source: "test".into(),
+            command: "tests/train.rs".into(),
+            alpha: None,
+            seed: None,
+            policy_hashes: vec![],
+            behavior_std: Some(0.5),
+            anneal_version: "test".into(),
+            created_unix: 0,
+            extra: vec![],
+        },
+        obs_dim: od,
+        act_dim: ad,
+        obs,
+        actions: act,
+        rewards: rew,
+        next_obs: nobs,
+        terminated: term,
+        truncated: trunc,
+        episode: ep,
+        step,
+        behavior_mean: Some(bm),
+        behavior_log_std: None,
+        episodes: eps,
+    };
+    ds.save(path).unwrap();
+}
+
+fn train(cfg: &Path, ds: &Path, out: &Path, extra: &[&str]) -> std::process::Output {
+    anneal()
+        .args(["train", "--quiet", "--config"])
+        .arg(cfg)
+        .arg("--dataset")
+        .arg(ds)
+        .arg("--out")
+        .arg(out)
+        .args(extra)
+        .output()
+        .unwrap()
+}
+
+fn ok(o: &std::process::Output) {
+    assert!(
+        o.status.success(),
+        "{}\n{}",
+        String::from_utf8_lossy(&o.stdout),
+        String::from_utf8_lossy(&o.stderr)
+    );
+}
+
+fn actor_of(run: &Path) -> serde_json::Value {
+    let v: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(run.join("policy.json")).unwrap()).unwrap();
+    v["actor"].clone()
+}
+
+#[test]
+fn train_writes_a_run_and_resume_after_a_kill_equals_the_uninterrupted_run() {
+    let dir = tempfile::tempdir().unwrap();
+    let ds = dir.path().join("lin.anneal");
+    synthetic(&ds, 3000, false);
+    let a = dir.path().join("a");
+    ok(&train(&quick(), &ds, &a, &["--seed", "3"]));
+    for f in [
+        "config.toml",
+        "run.json",
+        "metrics.csv",
+        "selection.json",
+        "policy.json",
+        "curves.png",
+    ] {
+        assert!(a.join(f).exists(), "{f} missing");
+    }
+    let sel: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(a.join("selection.json")).unwrap()).unwrap();
+    assert!(sel["reason"].as_str().unwrap().contains("y/x"), "{sel}");
+    let ck = a.join("checkpoints");
+    // A checkpoint at the end of behavior cloning and at every τ change: J = 400, I = 200.
+    for u in [400u64, 600, 800, 1000, 1200] {
+        let m: serde_json::Value = serde_json::from_str(
+            &std::fs::read_to_string(ck.join(format!("u{u:010}/manifest.json"))).unwrap(),
+        )
+        .unwrap();
+        assert_eq!(m["kind"], "tau-change");
+        assert!(ck.join(format!("u{u:010}/actor.bpk")).exists());
+    }
+    let rows = std::fs::read_to_string(a.join("metrics.csv"))
+        .unwrap()
+        .lines()
+        .count();
+    assert_eq!(rows, 1 + 1400 / 50);
+
+    // The same run, killed after its first checkpoints, then resumed.
+    let b = dir.path().join("b");
+    let mut child = anneal()
+        .args(["train", "--quiet", "--seed", "3", "--config"])
+        .arg(quick())
+        .arg("--dataset")
+        .arg(&ds)
+        .arg("--out")
+        .arg(&b)
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    let t0 = std::time::Instant::now();
+    while !b.join("checkpoints").join(format!("u{:010}", 600)).exists() {
+        assert!(t0.elapsed().as_secs() < 120, "no checkpoint appeared");
+        assert!(
+            child.try_wait().unwrap().is_none(),
+            "finished before it could be killed"
+        );
+        std::thread::sleep(std::time::Duration::from_millis(20));
+    }
+    child.kill().unwrap();
+    child.wait().unwrap();
+    assert!(!b.join("selection.json").exists(), "killed before the end");
+    let again = train(&quick(), &ds, &b, &["--seed", "3"]);
+    assert!(
+        !again.status.success(),
+        "an existing run is not overwritten without --resume"
+    );
+    assert!(String::from_utf8_lossy(&again.stderr).contains("--resume"));
+    ok(&train(&quick(), &ds, &b, &["--seed", "3", "--resume"]));
+    assert_eq!(
+        actor_of(&a),
+        actor_of(&b),
+        "resumed run differs from the uninterrupted one"
+    );
+    let ma = std::fs::read_to_string(a.join("metrics.csv")).unwrap();
+    let mb = std::fs::read_to_string(b.join("metrics.csv")).unwrap();
+    let strip = |t: &str| {
+        t.lines()
+            .map(|l| l.rsplit_once(',').unwrap().0.to_string())
+            .collect::<Vec<_>>()
+    };
+    assert_eq!(strip(&ma), strip(&mb), "metrics (without updates/s) differ");
+}
+
+#[test]
+fn bad_input_is_refused_with_a_clear_error() {
+    let dir = tempfile::tempdir().unwrap();
+    let ds = dir.path().join("lin.anneal");
+    synthetic(&ds, 600, false);
+    let err = |o: &std::process::Output| {
+        assert!(!o.status.success());
+        let e = String::from_utf8_lossy(&o.stderr).to_string();
+        assert!(!e.contains("panicked"), "{e}");
+        e
+    };
+    let cfg = dir.path().join("typo.toml");
+    std::fs::write(&cfg, "tau0 = 1.0\nbatch_sise = 10\n").unwrap();
+    let e = err(&train(&cfg, &ds, &dir.path().join("r1"), &[]));
+    assert!(e.contains("batch_sise"), "{e}");
+
+    let cfg = dir.path().join("hopper.toml");
+    std::fs::write(&cfg, "obs_dim = 11\nact_dim = 3\n").unwrap();
+    let e = err(&train(&cfg, &ds, &dir.path().join("r2"), &[]));
+    assert!(e.contains("11 observation") && e.contains("has 4"), "{e}");
+
+    let nan = dir.path().join("nan.anneal");
+    synthetic(&nan, 600, true);
+    let e = err(&train(&quick(), &nan, &dir.path().join("r3"), &[]));
+    assert!(e.contains("non-finite observation"), "{e}");
+
+    // Divergence: absurd learning rates blow the critics up; the error names the update and
+    // the last good checkpoint, which is kept.
+    let cfg = dir.path().join("diverge.toml");
+    std::fs::write(
+        &cfg,
+        "total_updates = 2000\nbc_updates = 100\nvar_window = 50\ntau_every = 100\ncritic_hidden = [32, 32]\n\
+         critic_lr = 1000.0\nactor_lr = 1000.0\ngamma = 1.0\npolyak = 1.0\nmax_abs_loss = 1e6\ncheckpoint_every = 1\n",
+    )
+    .unwrap();
+    let out = dir.path().join("r4");
+    let e = err(&train(&cfg, &ds, &out, &[]));
+    assert!(
+        e.contains("diverged at update") && e.contains("last good checkpoint"),
+        "{e}"
+    );
+    let named = e
+        .split("the last good checkpoint is ")
+        .nth(1)
+        .and_then(|t| t.split_whitespace().next())
+        .expect("the error names a checkpoint");
+    assert!(
+        Path::new(named).join("actor.bpk").exists(),
+        "the last good checkpoint {named} is kept: {e}"
+    );
+}
+
+#[test]
+fn on_a_collected_hopper_dataset_bc_recovers_beta_and_kl_grows_as_tau_decays() {
+    let dir = tempfile::tempdir().unwrap();
+    let ds_path = dir.path().join("h.anneal");
+    let o = anneal()
+        .args([
+            "collect",
+            "--env",
+            "Hopper-v5",
+            "--alpha",
+            "0.6",
+            "--samples",
+            "4000",
+            "--expert",
+        ])
+        .arg(root().join("assets/experts/Hopper-v5.json"))
+        .arg("--out")
+        .arg(&ds_path)
+        .output()
+        .unwrap();
+    ok(&o);
+    let ds = Dataset::load(&ds_path).unwrap();
+    let bm = ds
+        .behavior_mean
+        .clone()
+        .expect("collected data records β's mean");
+
+    let bc = dir.path().join("bc");
+    ok(&train(&quick(), &ds_path, &bc, &["--algo", "bc"]));
+    let v: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(bc.join("policy.json")).unwrap()).unwrap();
+    let lin: anneal_datasets::policy::LinearPolicy =
+        serde_json::from_value(v["linear"].clone()).unwrap();
+    let (mut err, mut scale) = (0.0f64, 0.0f64);
+    let mut out = vec![0.0f32; ds.act_dim];
+    for i in 0..ds.len() {
+        lin.mean_into(&ds.obs[i * ds.obs_dim..(i + 1) * ds.obs_dim], &mut out);
+        for j in 0..ds.act_dim {
+            let t = bm[i * ds.act_dim + j] as f64;
+            err += (out[j] as f64 - t).powi(2);
+            scale += t * t;
+        }
+    }
+    let rel = (err / scale).sqrt();
+    assert!(
+        rel < 0.35,
+        "BC mean is {rel:.3} (relative RMS) away from β's"
+    );
+
+    let cont = dir.path().join("cont");
+    ok(&train(&quick(), &ds_path, &cont, &[]));
+    let text = std::fs::read_to_string(cont.join("metrics.csv")).unwrap();
+    let mut by_tau: Vec<(f64, Vec<f64>)> = Vec::new();
+    for l in text.lines().skip(1) {
+        let c: Vec<&str> = l.split(',').collect();
+        let Ok(tau) = c[2].parse::<f64>() else {
+            continue;
+        };
+        if !tau.is_finite() {
+            continue;
+        }
+        let kl: f64 = c[7].parse().unwrap();
+        match by_tau.last_mut() {
+            Some((t, v)) if *t == tau => v.push(kl),
+            _ => by_tau.push((tau, vec![kl])),
+        }
+    }
+    let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len() as f64;
+    assert!(by_tau.len() >= 4, "{by_tau:?}");
+    let first = mean(&by_tau[0].1);
+    let last = mean(&by_tau.last().unwrap().1);
+    assert!(
+        last > 2.0 * first && last > first + 0.05,
+        "KL should grow as τ decays: {by_tau:?}"
+    );
+}

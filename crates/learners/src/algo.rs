@@ -1,0 +1,388 @@
+//! Algorithm 1 of the paper, one update at a time, and its two baselines on the same code path.
+//!
+//! [`Learner::update`] reads top to bottom like Algorithm 1:
+//! line 6 (behavior cloning of β_ψ), lines 8–9 (the critics' TD target with the soft value
+//! `V(s') = mean_k E_{a~π} Q_k(s', a) − τ KL(π(·|s') ‖ β(·|s'))`), line 11 (the actor), then
+//! the target critics' Polyak step. The τ schedule of lines 12–15 is [`TauSchedule`].
+//!
+//! What differs between the algorithms, and nothing else:
+//! - **Continuation**: τ = ∞ for J updates (the actor minimises KL alone), then τ0 λ^m.
+//! - **Constant** (C.2.6): the same, with λ = 1 and τ = `constant_tau` (BRAC, fixed weight).
+//! - **BC**: the actor is fitted to the dataset's actions by maximum likelihood, like β; no
+//!   critic is trained (lines 8–9 and the critic part of 11 are skipped).
+//!
+//! Choices the paper leaves open, made here: during behavior cloning the critics evaluate π
+//! with `V(s') = mean_k E Q_k(s', a')` (the KL weight of the value is 0 while the actor's is
+//! ∞; π ≈ β then, so the penalty would be ≈ 0 anyway), which lets the reference x of the
+//! monitor be measured on a critic of the behavior-cloned policy. Autodiff is used only where
+//! gradients are needed: the TD target is computed on plain tensors from snapshots of π, β and
+//! the target critics; the actor's objective goes through a no-grad view of the critics so only
+//! `∂Q/∂a` flows to θ; one backward pass over the sum of the three losses serves all three
+//! optimisers (each loss depends on its own parameters only).
+
+use crate::config::{Algo, TrainConfig};
+use crate::gaussian;
+use crate::models::{CriticEnsemble, GaussianPolicy};
+use crate::monitor::{Phase, TauSchedule};
+use anneal_datasets::sample::Batch;
+use burn::module::Module;
+use burn::optim::{AdamConfig, GradientsParams, ModuleOptimizer};
+use burn::prelude::*;
+use rand::SeedableRng;
+use rand_distr::{Distribution, StandardNormal};
+
+/// What one update measured (means over the batch).
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct UpdateStats {
+    /// −log β_ψ(a|s).
+    pub bc_loss: f64,
+    /// Σ_k mean (Q_k(s,a) − y)².
+    pub critic_loss: f64,
+    /// The actor's loss (its meaning depends on the phase).
+    pub actor_loss: f64,
+    /// mean_k Q_k(s, a~π).
+    pub q_mean: f64,
+    /// KL(π(·|s) ‖ β(·|s)).
+    pub kl: f64,
+    /// var(Q^π): batch mean of var_k Q_k(s, a~π) (population variance over the K critics).
+    pub var_q: f64,
+}
+
+/// The standard-normal draws of one update: ε for a ~ π(·|s) and ε' for a' ~ π(·|s').
+/// Drawn from a generator seeded by (seed, update), so a resumed run draws the same numbers.
+pub struct Noise {
+    pub eps: Vec<f32>,
+    pub eps_next: Vec<f32>,
+}
+
+impl Noise {
+    pub fn new(batch: usize, act_dim: usize) -> Self {
+        Noise {
+            eps: vec![0.0; batch * act_dim],
+            eps_next: vec![0.0; batch * act_dim],
+        }
+    }
+    pub fn fill(&mut self, seed: u64, update: u64) {
+        let mixed = seed ^ update.wrapping_add(1).wrapping_mul(0x9E37_79B9_7F4A_7C15);
+        let mut rng = rand::rngs::StdRng::seed_from_u64(mixed);
+        for x in self.eps.iter_mut().chain(self.eps_next.iter_mut()) {
+            *x = StandardNormal.sample(&mut rng);
+        }
+    }
+}
+
+/// π_θ, β_ψ, the critic ensemble and its target, their optimisers, and the schedule.
+pub struct Learner {
+    pub cfg: TrainConfig,
+    pub algo: Algo,
+    pub obs_dim: usize,
+    pub act_dim: usize,
+    /// The autodiff device the parameters live on.
+    pub device: Device,
+    /// The same device without autodiff, for the TD target and the target critics.
+    pub plain: Device,
+    pub actor: GaussianPolicy,
+    pub behavior: GaussianPolicy,
+    pub critic: CriticEnsemble,
+    pub target: CriticEnsemble,
+    pub actor_opt: ModuleOptimizer,
+    pub behavior_opt: ModuleOptimizer,
+    pub critic_opt: ModuleOptimizer,
+    pub schedule: TauSchedule,
+}
+
+impl Learner {
+    /// `device` is a plain device (the backend chosen at the edge); autodiff is added here.
+    pub fn new(
+        cfg: &TrainConfig,
+        algo: Algo,
+        obs_dim: usize,
+        act_dim: usize,
+        seed: u64,
+        device: &Device,
+    ) -> Self {
+        let plain = device.clone();
+        let ad = device.clone().autodiff();
+        let actor = GaussianPolicy::init(cfg, obs_dim, act_dim, seed.wrapping_add(1), &ad);
+        let behavior = GaussianPolicy::init(cfg, obs_dim, act_dim, seed.wrapping_add(2), &ad);
+        let critic = CriticEnsemble::init(cfg, obs_dim, act_dim, seed.wrapping_add(3), &ad);
+        let target = critic.valid();
+        let adam = || AdamConfig::new().with_epsilon(cfg.adam_eps as f32).init();
+        let schedule = match algo {
+            // Constant: "fix the decay to be 1" with a fixed KL weight (C.2.6).
+            Algo::Constant => TauSchedule {
+                bc_updates: cfg.bc_updates,
+                tau0: cfg.constant_tau,
+                decay: 1.0,
+                every: cfg.tau_every,
+            },
+            Algo::Continuation | Algo::Bc => TauSchedule {
+                bc_updates: cfg.bc_updates,
+                tau0: cfg.tau0,
+                decay: cfg.tau_decay,
+                every: cfg.tau_every,
+            },
+        };
+        Learner {
+            cfg: cfg.clone(),
+            algo,
+            obs_dim,
+            act_dim,
+            device: ad,
+            plain,
+            actor,
+            behavior,
+            critic,
+            target,
+            actor_opt: adam(),
+            behavior_opt: adam(),
+            critic_opt: adam(),
+            schedule,
+        }
+    }
+
+    fn tensor2(&self, v: &[f32], rows: usize, cols: usize, device: &Device) -> Tensor<2> {
+        Tensor::from_data(TensorData::new(v.to_vec(), [rows, cols]), device)
+    }
+
+    fn tensor1(&self, v: &[f32], device: &Device) -> Tensor<1> {
+        Tensor::from_data(TensorData::new(v.to_vec(), [v.len()]), device)
+    }
+
+    /// One update `j` of Algorithm 1 (or of a baseline) on `batch`.
+    pub fn update(&mut self, j: u64, batch: &Batch, noise: &Noise) -> UpdateStats {
+        let (b, od, ad) = (batch.size, self.obs_dim, self.act_dim);
+        let phase = self.schedule.phase(j);
+        let dev = self.device.clone();
+        let s = self.tensor2(&batch.obs, b, od, &dev);
+        let a = self.tensor2(&batch.actions, b, ad, &dev);
+
+        // ── Line 6: learn the behavior policy, maximise (1/B) Σ log β_ψ(a_i | s_i). ──
+        let beta_mean = self.behavior.mean(s.clone());
+        let beta_log_std = self.behavior.log_std();
+        let bc_loss = gaussian::log_prob(beta_mean.clone(), beta_log_std.clone(), a.clone())
+            .mean()
+            .neg();
+
+        // π_θ(·|s) and its reparameterised sample a = μ + σ ε.
+        let mu = self.actor.mean(s.clone());
+        let log_std = self.actor.log_std();
+        let eps = self.tensor2(&noise.eps, b, ad, &dev);
+        let a_pi = mu.clone() + log_std.clone().exp().unsqueeze::<2>() * eps;
+        // KL(π(·|s) ‖ β(·|s)) in closed form; β is a fixed reference for the actor (detached).
+        let kl = gaussian::kl(
+            mu.clone(),
+            log_std.clone(),
+            beta_mean.detach(),
+            beta_log_std.detach(),
+        );
+
+        let (critic_loss, actor_loss, q_pi) = if self.algo == Algo::Bc {
+            // ── BC baseline: no critic; π by maximum likelihood on the dataset. ──
+            let actor_loss = gaussian::log_prob(mu, log_std, a).mean().neg();
+            (None, actor_loss, None)
+        } else {
+            // ── Lines 8–9: critics on r + γ (1 − terminal) V(s'), no graph. ──
+            let y = self.td_target(batch, noise, phase);
+            let q = self.critic.forward(s.clone(), a); // [K, B]
+            let critic_loss = (q - y.unsqueeze::<2>()).square().mean_dim(1).sum();
+
+            // ── Line 11: actor, maximise mean_k E_{a~π} Q_k(s,a) − τ KL(π ‖ β). ──
+            // Through a no-grad view of the critics: only ∂Q/∂a reaches θ.
+            let q_pi = self.critic.clone().no_grad().forward(s, a_pi); // [K, B]
+            let actor_loss = match phase {
+                // τ → ∞: the KL term alone (behavior cloning of π toward β_ψ, C.2.8).
+                Phase::BehaviorCloning => kl.clone().mean(),
+                Phase::Regularised { tau, .. } => {
+                    (q_pi.clone().mean_dim(0).squeeze_dim::<1>(0).neg()
+                        + kl.clone().mul_scalar(tau))
+                    .mean()
+                }
+            };
+            (Some(critic_loss), actor_loss, Some(q_pi.detach()))
+        };
+
+        // The figures of this update, read back in one transfer.
+        let zero = || Tensor::<1>::zeros([1], &dev);
+        let (q_mean, var_q) = match &q_pi {
+            Some(q) => (q.clone().mean(), q.clone().var_bias(0).mean()),
+            None => (zero(), zero()),
+        };
+        let figures = Tensor::cat(
+            vec![
+                bc_loss.clone().detach(),
+                critic_loss.clone().map(|c| c.detach()).unwrap_or_else(zero),
+                actor_loss.clone().detach(),
+                q_mean,
+                kl.detach().mean(),
+                var_q,
+            ],
+            0,
+        );
+
+        // One backward pass over the sum: each loss reaches only its own parameters.
+        let total = match critic_loss {
+            Some(c) => bc_loss + c + actor_loss,
+            None => bc_loss + actor_loss,
+        };
+        let mut grads = total.backward();
+        let g_beta = GradientsParams::from_module(&mut grads, &self.behavior);
+        let g_actor = GradientsParams::from_module(&mut grads, &self.actor);
+        self.behavior = self
+            .behavior_opt
+            .step(self.cfg.behavior_lr, self.behavior.clone(), g_beta);
+        self.actor = self
+            .actor_opt
+            .step(self.cfg.actor_lr, self.actor.clone(), g_actor);
+        if self.algo != Algo::Bc {
+            let g_critic = GradientsParams::from_module(&mut grads, &self.critic);
+            self.critic = self
+                .critic_opt
+                .step(self.cfg.critic_lr, self.critic.clone(), g_critic);
+            // Target critics: Polyak averaging.
+            let target = std::mem::replace(&mut self.target, self.critic.valid());
+            self.target = target.polyak_toward(&self.critic, self.cfg.polyak);
+        }
+
+        let f: Vec<f32> = figures
+            .into_data()
+            .try_into_vec::<f32>()
+            .expect("f32 figures");
+        UpdateStats {
+            bc_loss: f[0] as f64,
+            critic_loss: f[1] as f64,
+            actor_loss: f[2] as f64,
+            q_mean: f[3] as f64,
+            kl: f[4] as f64,
+            var_q: f[5] as f64,
+        }
+    }
+
+    /// `y = r + γ (1 − terminal) V(s')` with
+    /// `V(s') = mean_k Q̄_k(s', a') − τ KL(π(·|s') ‖ β(·|s'))`, `a' = μ(s') + σ ε'`, on plain
+    /// tensors (no autodiff graph). Termination stops the bootstrap; truncation does not
+    /// (`Batch::terminal` is 1 only on termination).
+    fn td_target(&self, batch: &Batch, noise: &Noise, phase: Phase) -> Tensor<1> {
+        let (b, od, ad) = (batch.size, self.obs_dim, self.act_dim);
+        let p = self.plain.clone();
+        let (actor, behavior) = (self.actor.valid(), self.behavior.valid());
+        let s2 = self.tensor2(&batch.next_obs, b, od, &p);
+        let mu2 = actor.mean(s2.clone());
+        let ls2 = actor.log_std();
+        let eps2 = self.tensor2(&noise.eps_next, b, ad, &p);
+        let a2 = mu2.clone() + ls2.clone().exp().unsqueeze::<2>() * eps2;
+        let q2 = self
+            .target
+            .forward(s2.clone(), a2)
+            .mean_dim(0)
+            .squeeze_dim::<1>(0); // [B]
+        let tau_v = match phase {
+            Phase::BehaviorCloning => 0.0,
+            Phase::Regularised { tau, .. } => tau,
+        };
+        let v = if tau_v > 0.0 {
+            let kl2 = gaussian::kl(mu2, ls2, behavior.mean(s2), behavior.log_std());
+            q2 - kl2.mul_scalar(tau_v)
+        } else {
+            q2
+        };
+        let r = self.tensor1(&batch.rewards, &p);
+        let not_done = self.tensor1(&batch.terminal, &p).neg().add_scalar(1.0);
+        let y = r + not_done * v.mul_scalar(self.cfg.gamma);
+        Tensor::from_inner(y).detach()
+    }
+
+    /// The current policy's mean map and log-std as plain numbers (for a linear policy: the
+    /// `W s + b` of `anneal_datasets::policy::LinearPolicy`).
+    pub fn policy_export(&self, which: Which) -> PolicyExport {
+        let p = match which {
+            Which::Actor => &self.actor,
+            Which::Behavior => &self.behavior,
+        };
+        export(p)
+    }
+}
+
+/// Which of the two Gaussian policies.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Which {
+    Actor,
+    Behavior,
+}
+
+/// A policy as plain numbers: its layers (`w` row-major `[in, out]`, `b`) and its log-std.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct PolicyExport {
+    pub layers: Vec<(usize, usize, Vec<f32>, Vec<f32>)>,
+    pub log_std: Vec<f32>,
+}
+
+impl PolicyExport {
+    /// The linear policy `W s + b` (`W` `[act, obs]`), if the policy has one layer.
+    pub fn linear(&self) -> Option<anneal_datasets::policy::LinearPolicy> {
+        if self.layers.len() != 1 {
+            return None;
+        }
+        let (inp, out, w, b) = &self.layers[0];
+        let mut wt = vec![0.0f64; inp * out];
+        for i in 0..*inp {
+            for o in 0..*out {
+                wt[o * inp + i] = w[i * out + o] as f64;
+            }
+        }
+        Some(anneal_datasets::policy::LinearPolicy {
+            obs_dim: *inp,
+            act_dim: *out,
+            w: wt,
+            b: b.iter().map(|&x| x as f64).collect(),
+        })
+    }
+
+    /// The mean action for one observation.
+    pub fn mean(&self, obs: &[f32]) -> Vec<f32> {
+        let mut x = obs.to_vec();
+        let n = self.layers.len();
+        for (k, (inp, out, w, b)) in self.layers.iter().enumerate() {
+            let mut y = b.clone();
+            for i in 0..*inp {
+                for o in 0..*out {
+                    y[o] += x[i] * w[i * out + o];
+                }
+            }
+            if k + 1 < n {
+                y.iter_mut().for_each(|v| *v = v.max(0.0));
+            }
+            x = y;
+        }
+        x
+    }
+}
+
+fn export(p: &GaussianPolicy) -> PolicyExport {
+    let vec = |t: Tensor<2>| t.into_data().try_into_vec::<f32>().expect("f32");
+    PolicyExport {
+        layers: p
+            .layers
+            .iter()
+            .map(|l| {
+                let [i, o] = l.w.val().dims();
+                (
+                    i,
+                    o,
+                    vec(l.w.val().inner()),
+                    l.b.val()
+                        .inner()
+                        .into_data()
+                        .try_into_vec::<f32>()
+                        .expect("f32"),
+                )
+            })
+            .collect(),
+        log_std: p
+            .log_std()
+            .inner()
+            .into_data()
+            .try_into_vec::<f32>()
+            .expect("f32"),
+    }
+}

@@ -1,0 +1,249 @@
+//! Checkpoints: burn records (burnpack files) of π, β, the critics, the target critics and the
+//! three optimisers, the loop's own state (`state.json`) and a small manifest
+//! (`manifest.json`: update, τ, var ratio, config hash).
+//!
+//! Written atomically: everything goes to a hidden temporary directory that is renamed into
+//! place once complete, so `checkpoints/` never holds a partial checkpoint. Older checkpoints
+//! keep their policy (π and β) and manifest; their training state is pruned once a newer full
+//! checkpoint exists, so a million-update run holds one resumable checkpoint plus the policies
+//! of every τ.
+
+use crate::algo::Learner;
+use crate::monitor::VarianceMonitor;
+use crate::LearnerError;
+use burn::module::Module;
+use serde::{Deserialize, Serialize};
+use std::path::{Path, PathBuf};
+
+/// Why a checkpoint was written.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Kind {
+    /// Before the first update of a new τ (the end of behavior cloning included).
+    TauChange,
+    /// Periodic, for `--resume`.
+    Periodic,
+    /// After the last update.
+    Final,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Manifest {
+    /// Updates done when it was written (the next update to run).
+    pub update: u64,
+    pub kind: Kind,
+    pub algo: String,
+    /// The τ the policy was trained with up to here; `None` during behavior cloning (τ = ∞)
+    /// and for BC.
+    pub tau_trained: Option<f64>,
+    /// The τ of the next update (`None` = ∞ / BC).
+    pub tau_next: Option<f64>,
+    /// y / x at this update, once x is known.
+    pub var_ratio: Option<f64>,
+    pub config_hash: String,
+    pub seed: u64,
+    /// Whether the training state (critics, optimisers, loop state) is still here.
+    pub resumable: bool,
+}
+
+/// The loop's state besides the weights.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct LoopState {
+    pub update: u64,
+    pub monitor: VarianceMonitor,
+}
+
+const POLICY_FILES: [&str; 2] = ["actor.bpk", "behavior.bpk"];
+const STATE_FILES: [&str; 7] = [
+    "critic.bpk",
+    "target.bpk",
+    "actor-opt.bpk",
+    "behavior-opt.bpk",
+    "critic-opt.bpk",
+    "state.json",
+    "manifest.json",
+];
+
+pub fn dir_name(update: u64) -> String {
+    format!("u{update:010}")
+}
+
+fn write_json<T: Serialize>(path: &Path, v: &T) -> Result<(), LearnerError> {
+    let text = serde_json::to_string_pretty(v).expect("serialises");
+    anneal_datasets::atomic_write(path, text.as_bytes()).map_err(|e| LearnerError::ckpt(path, e))
+}
+
+/// Writes a full checkpoint into `root/u<update>/`, atomically; replaces one already there.
+pub fn save(
+    root: &Path,
+    learner: &Learner,
+    manifest: &Manifest,
+    state: &LoopState,
+) -> Result<PathBuf, LearnerError> {
+    std::fs::create_dir_all(root).map_err(|e| LearnerError::io(root, e))?;
+    let name = dir_name(manifest.update);
+    let tmp = root.join(format!(".{name}.tmp-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&tmp);
+    std::fs::create_dir_all(&tmp).map_err(|e| LearnerError::io(&tmp, e))?;
+    let err = |e: burn::store::RecordError| LearnerError::ckpt(&tmp, e);
+    learner
+        .actor
+        .clone()
+        .save_file(tmp.join("actor.bpk"))
+        .map_err(err)?;
+    learner
+        .behavior
+        .clone()
+        .save_file(tmp.join("behavior.bpk"))
+        .map_err(err)?;
+    learner
+        .critic
+        .clone()
+        .save_file(tmp.join("critic.bpk"))
+        .map_err(err)?;
+    learner
+        .target
+        .clone()
+        .save_file(tmp.join("target.bpk"))
+        .map_err(err)?;
+    learner
+        .actor_opt
+        .save(tmp.join("actor-opt.bpk"))
+        .map_err(err)?;
+    learner
+        .behavior_opt
+        .save(tmp.join("behavior-opt.bpk"))
+        .map_err(err)?;
+    learner
+        .critic_opt
+        .save(tmp.join("critic-opt.bpk"))
+        .map_err(err)?;
+    write_json(&tmp.join("state.json"), state)?;
+    write_json(&tmp.join("manifest.json"), manifest)?;
+    let dst = root.join(&name);
+    if dst.exists() {
+        std::fs::remove_dir_all(&dst).map_err(|e| LearnerError::io(&dst, e))?;
+    }
+    std::fs::rename(&tmp, &dst).map_err(|e| LearnerError::io(&dst, e))?;
+    // fsync the directory so the rename survives a crash.
+    if let Ok(d) = std::fs::File::open(root) {
+        let _ = d.sync_all();
+    }
+    Ok(dst)
+}
+
+/// All complete checkpoints under `root`, oldest first.
+pub fn list(root: &Path) -> Result<Vec<(PathBuf, Manifest)>, LearnerError> {
+    let mut out = Vec::new();
+    let rd = match std::fs::read_dir(root) {
+        Ok(rd) => rd,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(out),
+        Err(e) => return Err(LearnerError::io(root, e)),
+    };
+    for e in rd {
+        let p = e.map_err(|e| LearnerError::io(root, e))?.path();
+        let name = p
+            .file_name()
+            .map(|n| n.to_string_lossy().into_owned())
+            .unwrap_or_default();
+        if !name.starts_with('u') || !p.is_dir() {
+            continue; // temporary or foreign
+        }
+        let mp = p.join("manifest.json");
+        let text = std::fs::read_to_string(&mp).map_err(|e| LearnerError::io(&mp, e))?;
+        let m: Manifest = serde_json::from_str(&text).map_err(|e| LearnerError::ckpt(&mp, e))?;
+        out.push((p, m));
+    }
+    out.sort_by_key(|(_, m)| m.update);
+    Ok(out)
+}
+
+/// Drops the training state of every checkpoint but the newest resumable one; removes
+/// periodic ones entirely once superseded (their policy is not a τ boundary).
+pub fn prune(root: &Path) -> Result<(), LearnerError> {
+    let all = list(root)?;
+    let Some(newest) = all.iter().rposition(|(_, m)| m.resumable) else {
+        return Ok(());
+    };
+    for (i, (p, m)) in all.iter().enumerate() {
+        if i == newest || !m.resumable {
+            continue;
+        }
+        if m.kind == Kind::Periodic {
+            std::fs::remove_dir_all(p).map_err(|e| LearnerError::io(p, e))?;
+            continue;
+        }
+        let mut m2 = m.clone();
+        m2.resumable = false;
+        write_json(&p.join("manifest.json"), &m2)?;
+        for f in STATE_FILES.iter().filter(|f| **f != "manifest.json") {
+            let _ = std::fs::remove_file(p.join(f));
+        }
+    }
+    Ok(())
+}
+
+/// Loads the weights, optimiser states and loop state of a full checkpoint into `learner`.
+pub fn load(dir: &Path, learner: &mut Learner) -> Result<LoopState, LearnerError> {
+    let err = |e: burn::store::RecordError| LearnerError::ckpt(dir, e);
+    for f in POLICY_FILES.iter().chain(&STATE_FILES) {
+        if !dir.join(f).exists() {
+            return Err(LearnerError::ckpt(
+                dir,
+                format!("{f} is missing: not a resumable checkpoint"),
+            ));
+        }
+    }
+    learner.actor = learner
+        .actor
+        .clone()
+        .try_load_file(dir.join("actor.bpk"))
+        .map_err(err)?;
+    learner.behavior = learner
+        .behavior
+        .clone()
+        .try_load_file(dir.join("behavior.bpk"))
+        .map_err(err)?;
+    learner.critic = learner
+        .critic
+        .clone()
+        .try_load_file(dir.join("critic.bpk"))
+        .map_err(err)?;
+    learner.target = learner
+        .target
+        .clone()
+        .try_load_file(dir.join("target.bpk"))
+        .map_err(err)?;
+    learner.actor_opt = std::mem::replace(
+        &mut learner.actor_opt,
+        burn::optim::AdamConfig::new().init(),
+    )
+    .load(dir.join("actor-opt.bpk"))
+    .map_err(err)?;
+    learner.behavior_opt = std::mem::replace(
+        &mut learner.behavior_opt,
+        burn::optim::AdamConfig::new().init(),
+    )
+    .load(dir.join("behavior-opt.bpk"))
+    .map_err(err)?;
+    learner.critic_opt = std::mem::replace(
+        &mut learner.critic_opt,
+        burn::optim::AdamConfig::new().init(),
+    )
+    .load(dir.join("critic-opt.bpk"))
+    .map_err(err)?;
+    let sp = dir.join("state.json");
+    let text = std::fs::read_to_string(&sp).map_err(|e| LearnerError::io(&sp, e))?;
+    serde_json::from_str(&text).map_err(|e| LearnerError::ckpt(&sp, e))
+}
+
+/// Loads only π from a checkpoint (any checkpoint keeps it).
+pub fn load_actor(dir: &Path, learner: &mut Learner) -> Result<(), LearnerError> {
+    learner.actor = learner
+        .actor
+        .clone()
+        .try_load_file(dir.join("actor.bpk"))
+        .map_err(|e| LearnerError::ckpt(dir, e))?;
+    Ok(())
+}

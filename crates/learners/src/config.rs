@@ -1,0 +1,238 @@
+//! The one configuration struct. Every default is the paper's MuJoCo setting (appendix C.2),
+//! with the section it comes from; where the paper is silent the comment says so and names the
+//! source of the value. Configs are TOML files (`configs/*.toml`); unknown keys are refused.
+
+use crate::LearnerError;
+use serde::{Deserialize, Serialize};
+use std::path::Path;
+
+/// Which algorithm a run trains. All three share one update (`algo::Learner::update`); the
+/// differences are named there.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Algo {
+    /// Algorithm 1: behavior cloning for J updates, then τ0, decayed by λ every I updates,
+    /// with the variance stopping rule (section 3.3, C.2.8).
+    Continuation,
+    /// "Constant" (C.2.6): the same method with a fixed τ (= BRAC with a fixed weight, C.2.7).
+    Constant,
+    /// Behavior cloning: π by maximum likelihood on the dataset's actions; no critics.
+    Bc,
+}
+
+impl std::str::FromStr for Algo {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "continuation" => Ok(Algo::Continuation),
+            "constant" => Ok(Algo::Constant),
+            "bc" => Ok(Algo::Bc),
+            o => Err(format!(
+                "unknown algorithm {o:?}: expected continuation, constant or bc"
+            )),
+        }
+    }
+}
+
+impl std::fmt::Display for Algo {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            Algo::Continuation => "continuation",
+            Algo::Constant => "constant",
+            Algo::Bc => "bc",
+        })
+    }
+}
+
+/// The mean of the Gaussian policy (and of the behavior model β_ψ, same family).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum PolicyKind {
+    /// `θᵀ s + b`: the paper's policy network "is a simple linear network" (C.2).
+    Linear,
+    /// ReLU MLP with `policy_hidden` layers (an option, not the paper's).
+    Mlp,
+}
+
+/// Every hyper-parameter of a run.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct TrainConfig {
+    /// Algorithm when `--algo` is not given.
+    pub algo: Algo,
+    /// The env the config is for (checked against the dataset's metadata when set).
+    pub env: Option<String>,
+    /// Observation and action sizes the config expects (checked against the dataset when set).
+    pub obs_dim: Option<usize>,
+    pub act_dim: Option<usize>,
+    /// Total number of updates (J of behavior cloning included). The paper does not state it;
+    /// its Figure 3 runs to about 1M updates, i.e. J + 50 I.
+    pub total_updates: u64,
+    /// J: updates of the behavior-cloning phase (C.2.8: J = 500K).
+    pub bc_updates: u64,
+    /// τ0, the first KL weight after behavior cloning (C.2.8: searched over {10000, 1000, 100}).
+    pub tau0: f64,
+    /// λ, the decay of τ (C.2.8: 0.9).
+    pub tau_decay: f64,
+    /// I, updates per value of τ (C.2.8 and Algorithm 1: I = 10000).
+    pub tau_every: u64,
+    /// The fixed τ of the "Constant" baseline (C.2.6: 10, 1 or 0.1).
+    pub constant_tau: f64,
+    /// K, critics in the ensemble (C.2: "4 independent Q-networks").
+    pub num_critics: usize,
+    /// Critic hidden layers on concat(s, a), ReLU (C.2: 400 and 300).
+    pub critic_hidden: Vec<usize>,
+    /// Policy mean: linear (C.2) or MLP.
+    pub policy: PolicyKind,
+    /// Hidden layers of the MLP policy option (not in the paper).
+    pub policy_hidden: Vec<usize>,
+    /// Initial state-independent log standard deviation of π and β (not in the paper; 0 = σ 1).
+    pub init_log_std: f64,
+    /// Clamp of the learned log-std, low and high (not in the paper; SAC's -5 / 2 style bound).
+    pub log_std_min: f64,
+    pub log_std_max: f64,
+    /// Mini-batch size (C.2.5: "batch size ... 100 to keep it consistent with the other methods").
+    pub batch_size: usize,
+    /// Actor learning rate, Adam (C.2: "2 separate Adam optimizers ... 0.001").
+    pub actor_lr: f64,
+    /// Critic learning rate, Adam (C.2: 0.001).
+    pub critic_lr: f64,
+    /// Behavior model learning rate, Adam (C.2.3 uses 0.001 for the prior network; the paper
+    /// does not list β_ψ's separately).
+    pub behavior_lr: f64,
+    /// Adam ε (not in the paper; PyTorch's default 1e-8, which the paper's code base used).
+    pub adam_eps: f64,
+    /// Discount γ (not stated in the paper; 0.99 as in BCQ, whose code C.2.1 follows).
+    pub gamma: f64,
+    /// Polyak rate of the target critics (not stated; 0.005 as in BCQ's official code).
+    pub polyak: f64,
+    /// Window of the var(Q^π) moving average (C.2.8: 1000 iterations).
+    pub var_window: usize,
+    /// Stopping threshold on y / x (C.2.8: 1.5).
+    pub var_threshold: f64,
+    /// Stop training when the stopping rule fires (the answer is fixed then). `false` keeps
+    /// training to `total_updates` to draw the curves past that point, as Figure 3 does.
+    pub stop_at_trigger: bool,
+    /// Write a `metrics.csv` row every this many updates.
+    pub log_every: u64,
+    /// Write a resumable checkpoint every this many updates (besides those at τ changes).
+    pub checkpoint_every: u64,
+    /// A loss whose magnitude passes this is divergence (the run stops with an error).
+    pub max_abs_loss: f64,
+}
+
+impl Default for TrainConfig {
+    fn default() -> Self {
+        TrainConfig {
+            algo: Algo::Continuation,
+            env: None,
+            obs_dim: None,
+            act_dim: None,
+            total_updates: 1_000_000,
+            bc_updates: 500_000,
+            tau0: 1000.0,
+            tau_decay: 0.9,
+            tau_every: 10_000,
+            constant_tau: 1.0,
+            num_critics: 4,
+            critic_hidden: vec![400, 300],
+            policy: PolicyKind::Linear,
+            policy_hidden: vec![256, 256],
+            init_log_std: 0.0,
+            log_std_min: -5.0,
+            log_std_max: 2.0,
+            batch_size: 100,
+            actor_lr: 1e-3,
+            critic_lr: 1e-3,
+            behavior_lr: 1e-3,
+            adam_eps: 1e-8,
+            gamma: 0.99,
+            polyak: 0.005,
+            var_window: 1000,
+            var_threshold: 1.5,
+            stop_at_trigger: true,
+            log_every: 1000,
+            checkpoint_every: 10_000,
+            max_abs_loss: 1e10,
+        }
+    }
+}
+
+impl TrainConfig {
+    /// Parses TOML; unknown keys are refused, naming the key.
+    pub fn from_toml(text: &str) -> Result<Self, LearnerError> {
+        let cfg: TrainConfig =
+            toml::from_str(text).map_err(|e| LearnerError::Config(e.message().to_string()))?;
+        cfg.validate()?;
+        Ok(cfg)
+    }
+
+    pub fn load(path: &Path) -> Result<Self, LearnerError> {
+        let text = std::fs::read_to_string(path).map_err(|e| LearnerError::io(path, e))?;
+        Self::from_toml(&text).map_err(|e| match e {
+            LearnerError::Config(m) => LearnerError::Config(format!("{}: {m}", path.display())),
+            o => o,
+        })
+    }
+
+    pub fn to_toml(&self) -> String {
+        toml::to_string(self).expect("the config serialises")
+    }
+
+    /// SHA-256 of the canonical TOML, hex (first 16 digits). Recorded in every manifest.
+    pub fn hash(&self) -> String {
+        use sha2::{Digest, Sha256};
+        let d = Sha256::digest(self.to_toml().as_bytes());
+        d.iter().take(8).map(|b| format!("{b:02x}")).collect()
+    }
+
+    pub fn validate(&self) -> Result<(), LearnerError> {
+        let bad = |m: String| Err(LearnerError::Config(m));
+        if self.batch_size == 0 {
+            return bad("batch_size must be positive".into());
+        }
+        if self.num_critics == 0 {
+            return bad("num_critics must be at least 1".into());
+        }
+        if self.critic_hidden.is_empty() || self.critic_hidden.contains(&0) {
+            return bad("critic_hidden must list positive layer sizes".into());
+        }
+        if self.policy == PolicyKind::Mlp
+            && (self.policy_hidden.is_empty() || self.policy_hidden.contains(&0))
+        {
+            return bad("policy_hidden must list positive layer sizes for policy = \"mlp\"".into());
+        }
+        if self.tau_every == 0 || self.log_every == 0 || self.checkpoint_every == 0 {
+            return bad("tau_every, log_every and checkpoint_every must be positive".into());
+        }
+        if !(self.tau_decay > 0.0 && self.tau_decay <= 1.0) {
+            return bad(format!(
+                "tau_decay must be in (0, 1], got {}",
+                self.tau_decay
+            ));
+        }
+        if !(self.tau0 >= 0.0 && self.constant_tau >= 0.0) {
+            return bad("tau0 and constant_tau must be non-negative".into());
+        }
+        if !(0.0..=1.0).contains(&self.gamma) || !(0.0..=1.0).contains(&self.polyak) {
+            return bad("gamma and polyak must be in [0, 1]".into());
+        }
+        if self.var_window == 0 || self.var_threshold <= 0.0 {
+            return bad("var_window and var_threshold must be positive".into());
+        }
+        if self.bc_updates < self.var_window as u64 {
+            return bad(format!(
+                "bc_updates ({}) must be at least var_window ({}): the reference x is the mean \
+                 of the last var_window updates of behavior cloning (C.2.8)",
+                self.bc_updates, self.var_window
+            ));
+        }
+        if self.total_updates < self.bc_updates {
+            return bad("total_updates must be at least bc_updates".into());
+        }
+        if self.log_std_min >= self.log_std_max {
+            return bad("log_std_min must be below log_std_max".into());
+        }
+        Ok(())
+    }
+}

@@ -1,0 +1,180 @@
+//! The networks (appendix C.2): a Gaussian policy with a linear mean (the paper's) or an MLP
+//! mean and a state-independent learned log-std, used for both π_θ and the behavior model
+//! β_ψ; and the ensemble of K critics on concat(s, a).
+//!
+//! The ensemble is one module whose weights are stacked `[K, in, out]`: one batched matmul per
+//! layer evaluates all K critics, instead of K small ones (the ensemble's layout is the hot
+//! path's main lever). Initialisation is PyTorch's `nn.Linear` default,
+//! `U(-1/√in, 1/√in)` for weights and biases, drawn from our own seeded RNG so that a run is a
+//! function of its seed.
+
+use crate::config::{PolicyKind, TrainConfig};
+use burn::module::{Module, Param};
+use burn::prelude::*;
+use rand::{Rng, SeedableRng};
+
+fn uniform(rng: &mut rand::rngs::StdRng, n: usize, bound: f32) -> Vec<f32> {
+    (0..n).map(|_| rng.random_range(-bound..bound)).collect()
+}
+
+/// An affine layer `x W + b`, `W: [in, out]`.
+#[derive(Module, Debug)]
+pub struct Dense {
+    pub w: Param<Tensor<2>>,
+    pub b: Param<Tensor<1>>,
+}
+
+impl Dense {
+    fn init(rng: &mut rand::rngs::StdRng, inp: usize, out: usize, device: &Device) -> Self {
+        let bound = 1.0 / (inp as f32).sqrt();
+        let w = Tensor::from_data(
+            TensorData::new(uniform(rng, inp * out, bound), [inp, out]),
+            device,
+        );
+        let b = Tensor::from_data(TensorData::new(uniform(rng, out, bound), [out]), device);
+        Dense {
+            w: Param::from_tensor(w),
+            b: Param::from_tensor(b),
+        }
+    }
+    pub fn forward(&self, x: Tensor<2>) -> Tensor<2> {
+        x.matmul(self.w.val()) + self.b.val().unsqueeze::<2>()
+    }
+}
+
+/// `N(μ(s), diag exp(log_std)²)` with μ linear (one layer) or an MLP; log_std is a learned
+/// vector, independent of the state.
+#[derive(Module, Debug)]
+pub struct GaussianPolicy {
+    pub layers: Vec<Dense>,
+    pub log_std: Param<Tensor<1>>,
+    #[module(skip)]
+    log_std_min: f64,
+    #[module(skip)]
+    log_std_max: f64,
+}
+
+impl GaussianPolicy {
+    pub fn init(
+        cfg: &TrainConfig,
+        obs_dim: usize,
+        act_dim: usize,
+        seed: u64,
+        device: &Device,
+    ) -> Self {
+        let mut rng = rand::rngs::StdRng::seed_from_u64(seed);
+        let mut sizes = vec![obs_dim];
+        if cfg.policy == PolicyKind::Mlp {
+            sizes.extend(&cfg.policy_hidden);
+        }
+        sizes.push(act_dim);
+        let layers = sizes
+            .windows(2)
+            .map(|w| Dense::init(&mut rng, w[0], w[1], device))
+            .collect();
+        let log_std = Tensor::from_data(
+            TensorData::new(vec![cfg.init_log_std as f32; act_dim], [act_dim]),
+            device,
+        );
+        GaussianPolicy {
+            layers,
+            log_std: Param::from_tensor(log_std),
+            log_std_min: cfg.log_std_min,
+            log_std_max: cfg.log_std_max,
+        }
+    }
+
+    /// The mean `[B, A]` for observations `[B, S]`.
+    pub fn mean(&self, obs: Tensor<2>) -> Tensor<2> {
+        let n = self.layers.len();
+        let mut x = obs;
+        for (i, l) in self.layers.iter().enumerate() {
+            x = l.forward(x);
+            if i + 1 < n {
+                x = burn::tensor::activation::relu(x);
+            }
+        }
+        x
+    }
+
+    /// The log-std `[A]`, clamped to the configured range.
+    pub fn log_std(&self) -> Tensor<1> {
+        self.log_std.val().clamp(self.log_std_min, self.log_std_max)
+    }
+}
+
+/// K critics `Q_k(s, a)`, MLPs on concat(s, a) with ReLU, weights stacked `[K, in, out]`.
+#[derive(Module, Debug)]
+pub struct CriticEnsemble {
+    pub w: Vec<Param<Tensor<3>>>,
+    pub b: Vec<Param<Tensor<3>>>,
+}
+
+impl CriticEnsemble {
+    pub fn init(
+        cfg: &TrainConfig,
+        obs_dim: usize,
+        act_dim: usize,
+        seed: u64,
+        device: &Device,
+    ) -> Self {
+        let k = cfg.num_critics;
+        let mut rng = rand::rngs::StdRng::seed_from_u64(seed);
+        let mut sizes = vec![obs_dim + act_dim];
+        sizes.extend(&cfg.critic_hidden);
+        sizes.push(1);
+        let (mut w, mut b) = (Vec::new(), Vec::new());
+        for s in sizes.windows(2) {
+            let (i, o) = (s[0], s[1]);
+            let bound = 1.0 / (i as f32).sqrt();
+            let wt = Tensor::from_data(
+                TensorData::new(uniform(&mut rng, k * i * o, bound), [k, i, o]),
+                device,
+            );
+            let bt = Tensor::from_data(
+                TensorData::new(uniform(&mut rng, k * o, bound), [k, 1, o]),
+                device,
+            );
+            w.push(Param::from_tensor(wt));
+            b.push(Param::from_tensor(bt));
+        }
+        CriticEnsemble { w, b }
+    }
+
+    pub fn num_critics(&self) -> usize {
+        self.w[0].val().dims()[0]
+    }
+
+    /// All K values for each row: `[K, B]`.
+    pub fn forward(&self, obs: Tensor<2>, act: Tensor<2>) -> Tensor<2> {
+        let x = Tensor::cat(vec![obs, act], 1);
+        let [bsz, inp] = x.dims();
+        let k = self.num_critics();
+        let mut h: Tensor<3> = x.unsqueeze::<3>().expand([k, bsz, inp]);
+        let n = self.w.len();
+        for i in 0..n {
+            h = h.matmul(self.w[i].val()) + self.b[i].val();
+            if i + 1 < n {
+                h = burn::tensor::activation::relu(h);
+            }
+        }
+        h.reshape([k, bsz])
+    }
+
+    /// Polyak averaging `target ← (1 − ρ) target + ρ online`, on plain (non-autodiff) tensors.
+    pub fn polyak_toward(self, online: &CriticEnsemble, rho: f64) -> Self {
+        let mix = |t: Vec<Param<Tensor<3>>>, o: &[Param<Tensor<3>>]| -> Vec<Param<Tensor<3>>> {
+            t.into_iter()
+                .zip(o)
+                .map(|(t, o)| {
+                    let src = o.val().inner();
+                    t.map(|x| x.mul_scalar(1.0 - rho) + src.mul_scalar(rho))
+                })
+                .collect()
+        };
+        CriticEnsemble {
+            w: mix(self.w, &online.w),
+            b: mix(self.b, &online.b),
+        }
+    }
+}

@@ -1,0 +1,461 @@
+//! The training loop of a run directory: checks, checkpoints at every τ change and
+//! periodically, `metrics.csv`, the stopping rule's record, `--resume`.
+//!
+//! A run directory holds `config.toml` (the config used), `run.json` (algorithm, seed,
+//! dataset), `metrics.csv`, `checkpoints/u<update>/`, `selection.json` (which checkpoint is
+//! the answer and why) and `policy.json` (that checkpoint's π as plain numbers).
+//!
+//! Resume is exact: the sampler is re-created with the run's seed and fast-forwarded by the
+//! number of updates done, the per-update noise is a function of (seed, update), and the
+//! weights, Adam moments and monitor window come from the checkpoint; so a resumed run ends
+//! with the same weights as an uninterrupted one.
+
+use crate::algo::{Learner, Noise, PolicyExport, UpdateStats, Which};
+use crate::checkpoint::{self, Kind, LoopState, Manifest};
+use crate::config::{Algo, TrainConfig};
+use crate::monitor::{Phase, StopDecision, VarianceMonitor};
+use crate::LearnerError;
+use anneal_datasets::sample::{Batch, Sampler};
+use anneal_datasets::Dataset;
+use burn::prelude::Device;
+use serde::{Deserialize, Serialize};
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+pub struct RunOptions {
+    pub algo: Algo,
+    pub seed: u64,
+    pub out: PathBuf,
+    pub resume: bool,
+    /// The plain device of the backend chosen at the edge.
+    pub device: Device,
+    /// Where the dataset came from (recorded in `run.json`).
+    pub dataset_path: Option<PathBuf>,
+}
+
+/// Reported to the caller's progress callback.
+#[derive(Debug, Clone)]
+pub struct Progress {
+    pub update: u64,
+    pub total: u64,
+    pub tau: Option<f64>,
+    pub kl: f64,
+    pub var_ratio: Option<f64>,
+    pub updates_per_s: f64,
+}
+
+/// What `selection.json` says.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Selection {
+    pub selected_update: u64,
+    pub checkpoint: String,
+    pub reason: String,
+    pub stop: Option<StopDecision>,
+    pub final_update: u64,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
+struct RunInfo {
+    algo: Algo,
+    seed: u64,
+    dataset: Option<String>,
+    env_id: String,
+    obs_dim: usize,
+    act_dim: usize,
+    config_hash: String,
+}
+
+/// The `policy.json` of a run: π (and β) as plain numbers.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct PolicyFile {
+    pub update: u64,
+    pub actor: PolicyExport,
+    pub behavior: PolicyExport,
+    /// For a linear policy, π's mean as `anneal_datasets::policy::LinearPolicy`.
+    pub linear: Option<anneal_datasets::policy::LinearPolicy>,
+}
+
+pub const METRICS_HEADER: &str =
+    "update,phase,tau,bc_loss,critic_loss,actor_loss,q_mean,kl,var_q,var_avg,var_ratio,updates_per_s";
+
+/// Checks that the dataset fits the config and is usable.
+pub fn check_dataset(cfg: &TrainConfig, ds: &Dataset) -> Result<(), LearnerError> {
+    if let Some(o) = cfg.obs_dim {
+        if o != ds.obs_dim {
+            return Err(LearnerError::Mismatch(format!(
+                "the config expects {o} observation dimensions, the dataset ({}) has {}",
+                ds.meta.env_id, ds.obs_dim
+            )));
+        }
+    }
+    if let Some(a) = cfg.act_dim {
+        if a != ds.act_dim {
+            return Err(LearnerError::Mismatch(format!(
+                "the config expects {a} action dimensions, the dataset ({}) has {}",
+                ds.meta.env_id, ds.act_dim
+            )));
+        }
+    }
+    if let Some(env) = &cfg.env {
+        if env != &ds.meta.env_id {
+            return Err(LearnerError::Mismatch(format!(
+                "the config is for {env}, the dataset is from {}",
+                ds.meta.env_id
+            )));
+        }
+    }
+    if ds.is_empty() {
+        return Err(LearnerError::Data("the dataset has no transitions".into()));
+    }
+    ds.check_finite()
+        .map_err(|e| LearnerError::Data(e.to_string()))?;
+    Ok(())
+}
+
+fn tau_opt(phase: Phase) -> Option<f64> {
+    match phase {
+        Phase::BehaviorCloning => None,
+        Phase::Regularised { tau, .. } => Some(tau),
+    }
+}
+
+/// Trains `cfg` on `ds` into `opts.out`. Returns the selection.
+pub fn train(
+    cfg: &TrainConfig,
+    ds: &Dataset,
+    opts: &RunOptions,
+    on_progress: &mut dyn FnMut(&Progress),
+) -> Result<Selection, LearnerError> {
+    cfg.validate()?;
+    check_dataset(cfg, ds)?;
+    let out = &opts.out;
+    let ckpt_root = out.join("checkpoints");
+    let cfg_path = out.join("config.toml");
+    let run_dir_err = |msg: String| LearnerError::RunDir {
+        path: out.clone(),
+        msg,
+    };
+    let info = RunInfo {
+        algo: opts.algo,
+        seed: opts.seed,
+        dataset: opts.dataset_path.as_ref().map(|p| p.display().to_string()),
+        env_id: ds.meta.env_id.clone(),
+        obs_dim: ds.obs_dim,
+        act_dim: ds.act_dim,
+        config_hash: cfg.hash(),
+    };
+    if opts.resume {
+        let saved = TrainConfig::load(&cfg_path)
+            .map_err(|e| run_dir_err(format!("cannot resume, no usable config.toml: {e}")))?;
+        if saved != *cfg {
+            return Err(run_dir_err(
+                "cannot resume with a different config than the run's config.toml".into(),
+            ));
+        }
+        let text = std::fs::read_to_string(out.join("run.json"))
+            .map_err(|e| LearnerError::io(&out.join("run.json"), e))?;
+        let old: RunInfo =
+            serde_json::from_str(&text).map_err(|e| run_dir_err(format!("run.json: {e}")))?;
+        if old.algo != opts.algo
+            || old.seed != opts.seed
+            || old.obs_dim != ds.obs_dim
+            || old.act_dim != ds.act_dim
+        {
+            return Err(run_dir_err(format!(
+                "cannot resume: the run was {} with seed {} on {}×{} data",
+                old.algo, old.seed, old.obs_dim, old.act_dim
+            )));
+        }
+    } else {
+        if out.join("run.json").exists() || ckpt_root.exists() {
+            return Err(run_dir_err(
+                "already holds a run: pass --resume to continue it, or choose another --out".into(),
+            ));
+        }
+        std::fs::create_dir_all(out).map_err(|e| LearnerError::io(out, e))?;
+        anneal_datasets::atomic_write(&cfg_path, cfg.to_toml().as_bytes())
+            .map_err(|e| run_dir_err(e.to_string()))?;
+        let text = serde_json::to_string_pretty(&info).expect("serialises");
+        anneal_datasets::atomic_write(&out.join("run.json"), text.as_bytes())
+            .map_err(|e| run_dir_err(e.to_string()))?;
+    }
+
+    let mut learner = Learner::new(
+        cfg,
+        opts.algo,
+        ds.obs_dim,
+        ds.act_dim,
+        opts.seed,
+        &opts.device,
+    );
+    let mut sampler = Sampler::new(ds, opts.seed);
+    let mut batch = Batch::new(cfg.batch_size, ds.obs_dim, ds.act_dim);
+    let mut noise = Noise::new(cfg.batch_size, ds.act_dim);
+    let mut monitor = VarianceMonitor::new(cfg.var_window, cfg.var_threshold);
+    let mut start = 0u64;
+
+    let metrics_path = out.join("metrics.csv");
+    if opts.resume {
+        let all = checkpoint::list(&ckpt_root)?;
+        if let Some((dir, _)) = all.iter().rev().find(|(_, m)| m.resumable) {
+            let st = checkpoint::load(dir, &mut learner)?;
+            start = st.update;
+            monitor = st.monitor;
+            // Same batches as the uninterrupted run: replay the sampler's draws.
+            for _ in 0..start {
+                sampler.sample_into(ds, &mut batch);
+            }
+            tracing::info!(update = start, dir = %dir.display(), "resuming");
+        }
+        truncate_metrics(&metrics_path, start)?;
+    }
+    if !metrics_path.exists() || start == 0 {
+        anneal_datasets::atomic_write(&metrics_path, format!("{METRICS_HEADER}\n").as_bytes())
+            .map_err(|e| run_dir_err(e.to_string()))?;
+    }
+    let mut metrics = std::fs::OpenOptions::new()
+        .append(true)
+        .open(&metrics_path)
+        .map_err(|e| LearnerError::io(&metrics_path, e))?;
+
+    let schedule = learner.schedule;
+    let is_cont = opts.algo == Algo::Continuation;
+    let mut last_good = String::from("(none yet)");
+    let manifest = |update: u64, kind: Kind, monitor: &VarianceMonitor| Manifest {
+        update,
+        kind,
+        algo: opts.algo.to_string(),
+        tau_trained: if update == 0 || opts.algo == Algo::Bc {
+            None
+        } else {
+            tau_opt(schedule.phase(update - 1))
+        },
+        tau_next: if opts.algo == Algo::Bc {
+            None
+        } else {
+            tau_opt(schedule.phase(update))
+        },
+        var_ratio: monitor.ratio(),
+        config_hash: cfg.hash(),
+        seed: opts.seed,
+        resumable: true,
+    };
+    let save = |learner: &Learner,
+                update: u64,
+                kind: Kind,
+                monitor: &VarianceMonitor,
+                last_good: &mut String|
+     -> Result<(), LearnerError> {
+        let st = LoopState {
+            update,
+            monitor: monitor.clone(),
+        };
+        let dir = checkpoint::save(&ckpt_root, learner, &manifest(update, kind, monitor), &st)?;
+        checkpoint::prune(&ckpt_root)?;
+        *last_good = dir.display().to_string();
+        Ok(())
+    };
+
+    let t0 = Instant::now();
+    let mut window_t = Instant::now();
+    let mut window_n = 0u64;
+    let mut rate = 0.0;
+    let mut end = cfg.total_updates;
+    let mut last = UpdateStats::default();
+    // A resumed run whose stopping rule already fired (and stopped it) has nothing left to do.
+    let stop_now = is_cont && cfg.stop_at_trigger && monitor.decision.is_some();
+    if stop_now {
+        end = start;
+    }
+    for j in start..end {
+        // A checkpoint at every τ change (and the end of behavior cloning), and periodically.
+        if j > start || j == 0 {
+            if opts.algo != Algo::Bc && schedule.is_stage_start(j) {
+                save(&learner, j, Kind::TauChange, &monitor, &mut last_good)?;
+            } else if j > 0 && j % cfg.checkpoint_every == 0 {
+                save(&learner, j, Kind::Periodic, &monitor, &mut last_good)?;
+            }
+        }
+        sampler.sample_into(ds, &mut batch);
+        noise.fill(opts.seed, j);
+        let phase = schedule.phase(j);
+        let stats = learner.update(j, &batch, &noise);
+        check_finite(&stats, j, cfg.max_abs_loss, &last_good)?;
+        last = stats;
+        let fired = if opts.algo == Algo::Bc {
+            None
+        } else {
+            monitor.record(j, phase, &schedule, stats.var_q)
+        };
+        window_n += 1;
+        let el = window_t.elapsed().as_secs_f64();
+        if el >= 0.5 {
+            rate = window_n as f64 / el;
+            window_t = Instant::now();
+            window_n = 0;
+        }
+        if (j + 1) % cfg.log_every == 0 || j + 1 == cfg.total_updates {
+            let tau = match phase {
+                Phase::BehaviorCloning => "inf".to_string(),
+                Phase::Regularised { tau, .. } => format!("{tau}"),
+            };
+            let ph = match (opts.algo, phase) {
+                (Algo::Bc, _) => "bc",
+                (_, Phase::BehaviorCloning) => "behavior-cloning",
+                _ => "regularised",
+            };
+            let ratio = monitor.ratio().map(|r| format!("{r}")).unwrap_or_default();
+            writeln!(
+                metrics,
+                "{},{ph},{tau},{},{},{},{},{},{},{},{ratio},{:.1}",
+                j + 1,
+                stats.bc_loss,
+                stats.critic_loss,
+                stats.actor_loss,
+                stats.q_mean,
+                stats.kl,
+                stats.var_q,
+                monitor.average(),
+                rate
+            )
+            .map_err(|e| LearnerError::io(&metrics_path, e))?;
+            metrics
+                .flush()
+                .map_err(|e| LearnerError::io(&metrics_path, e))?;
+        }
+        if (j + 1) % 50 == 0 || j + 1 == cfg.total_updates {
+            on_progress(&Progress {
+                update: j + 1,
+                total: cfg.total_updates,
+                tau: if opts.algo == Algo::Bc {
+                    None
+                } else {
+                    tau_opt(phase)
+                },
+                kl: stats.kl,
+                var_ratio: monitor.ratio(),
+                updates_per_s: rate,
+            });
+        }
+        if let Some(d) = fired {
+            tracing::info!(
+                update = j,
+                ratio = d.ratio,
+                tau = d.tau,
+                "stopping rule fired"
+            );
+            if is_cont && cfg.stop_at_trigger {
+                end = j + 1;
+                break;
+            }
+        }
+    }
+    let _ = last;
+    if end > start {
+        save(&learner, end, Kind::Final, &monitor, &mut last_good)?;
+    }
+    tracing::info!(seconds = t0.elapsed().as_secs_f64(), "training done");
+
+    // The answer: the checkpoint before the current τ if the rule fired (continuation), else
+    // the final policy.
+    let (selected_update, reason) = match (&monitor.decision, opts.algo) {
+        (Some(d), Algo::Continuation) => (
+            d.selected_update,
+            format!(
+                "y/x = {:.3} > {} at update {} (τ = {}); the checkpoint from before this τ is the answer",
+                d.ratio, cfg.var_threshold, d.triggered_at, d.tau
+            ),
+        ),
+        (_, Algo::Continuation) => (end, format!("y/x stayed ≤ {} to the end: the final policy is the answer", cfg.var_threshold)),
+        (_, Algo::Constant) => (end, "constant τ: the final policy is the answer (the stopping rule is the continuation method's)".into()),
+        (_, Algo::Bc) => (end, "behavior cloning: the final policy".into()),
+    };
+    let sel_dir = ckpt_root.join(checkpoint::dir_name(selected_update));
+    let mut pol = Learner::new(
+        cfg,
+        opts.algo,
+        ds.obs_dim,
+        ds.act_dim,
+        opts.seed,
+        &opts.device,
+    );
+    checkpoint::load_actor(&sel_dir, &mut pol)?;
+    pol.behavior = learner.behavior.clone();
+    let actor = pol.policy_export(Which::Actor);
+    let pf = PolicyFile {
+        update: selected_update,
+        linear: actor.linear(),
+        actor,
+        behavior: learner.policy_export(Which::Behavior),
+    };
+    write(&out.join("policy.json"), &pf)?;
+    let sel = Selection {
+        selected_update,
+        checkpoint: sel_dir.display().to_string(),
+        reason,
+        stop: monitor.decision.clone(),
+        final_update: end,
+    };
+    write(&out.join("selection.json"), &sel)?;
+    Ok(sel)
+}
+
+fn write<T: Serialize>(path: &Path, v: &T) -> Result<(), LearnerError> {
+    let text = serde_json::to_string_pretty(v).expect("serialises");
+    anneal_datasets::atomic_write(path, text.as_bytes()).map_err(|e| LearnerError::RunDir {
+        path: path.to_path_buf(),
+        msg: e.to_string(),
+    })
+}
+
+fn check_finite(
+    s: &UpdateStats,
+    j: u64,
+    max_abs: f64,
+    last_good: &str,
+) -> Result<(), LearnerError> {
+    for (name, v) in [
+        ("behavior loss", s.bc_loss),
+        ("critic loss", s.critic_loss),
+        ("actor loss", s.actor_loss),
+        ("Q", s.q_mean),
+        ("KL", s.kl),
+    ] {
+        if !v.is_finite() || v.abs() > max_abs {
+            return Err(LearnerError::Diverged {
+                update: j,
+                what: format!("{name} = {v} (limit ±{max_abs:e})"),
+                last_good: last_good.to_string(),
+            });
+        }
+    }
+    Ok(())
+}
+
+/// Keeps the header and the rows of updates ≤ `upto` (a killed run may have logged past its
+/// last checkpoint, or died mid-line).
+fn truncate_metrics(path: &Path, upto: u64) -> Result<(), LearnerError> {
+    let Ok(text) = std::fs::read_to_string(path) else {
+        return Ok(());
+    };
+    let mut out = String::new();
+    for (i, line) in text.lines().enumerate() {
+        if i == 0 {
+            out.push_str(line);
+            out.push('\n');
+            continue;
+        }
+        let Some(u) = line.split(',').next().and_then(|u| u.parse::<u64>().ok()) else {
+            continue;
+        };
+        if u <= upto && line.split(',').count() == METRICS_HEADER.split(',').count() {
+            out.push_str(line);
+            out.push('\n');
+        }
+    }
+    anneal_datasets::atomic_write(path, out.as_bytes()).map_err(|e| LearnerError::RunDir {
+        path: path.to_path_buf(),
+        msg: e.to_string(),
+    })
+}

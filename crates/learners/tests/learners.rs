@@ -1,0 +1,359 @@
+//! The learners' properties: Gaussian math, critic regression to a known soft Q, the τ schedule
+//! and stopping rule, behavior cloning, bad input. Fast: small networks, the quick profile.
+
+use anneal_datasets::sample::Batch;
+use anneal_learners::algo::{Learner, Noise, Which};
+use anneal_learners::gaussian;
+use anneal_learners::monitor::{Phase, TauSchedule, VarianceMonitor};
+use anneal_learners::{Algo, TrainConfig};
+use burn::module::Param;
+use burn::prelude::*;
+use rand::{Rng, SeedableRng};
+use rand_distr::{Distribution, StandardNormal};
+
+fn dev() -> Device {
+    Device::flex()
+}
+
+fn t2(v: Vec<f32>, r: usize, c: usize) -> Tensor<2> {
+    Tensor::from_data(TensorData::new(v, [r, c]), &dev())
+}
+fn t1(v: Vec<f32>) -> Tensor<1> {
+    let n = v.len();
+    Tensor::from_data(TensorData::new(v, [n]), &dev())
+}
+fn vec1(t: Tensor<1>) -> Vec<f32> {
+    t.into_data().try_into_vec::<f32>().unwrap()
+}
+
+#[test]
+fn log_prob_matches_a_hand_computation() {
+    // N(a; μ, σ²) in two dimensions, μ = (0.5, -1), σ = (e^0.2, e^-0.3), a = (1, 0).
+    let (m, ls, a) = ([0.5f64, -1.0], [0.2f64, -0.3], [1.0f64, 0.0]);
+    let mut hand = 0.0;
+    for i in 0..2 {
+        let s = ls[i].exp();
+        hand += -((a[i] - m[i]).powi(2)) / (2.0 * s * s)
+            - s.ln()
+            - 0.5 * (2.0 * std::f64::consts::PI).ln();
+    }
+    let got = vec1(gaussian::log_prob(
+        t2(vec![0.5, -1.0], 1, 2),
+        t1(vec![0.2, -0.3]),
+        t2(vec![1.0, 0.0], 1, 2),
+    ))[0] as f64;
+    assert!((got - hand).abs() < 1e-5, "{got} vs {hand}");
+    assert!((gaussian::log_prob_f64(&m, &ls, &a) - hand).abs() < 1e-12);
+}
+
+#[test]
+fn closed_form_kl_matches_monte_carlo() {
+    let (m1, ls1) = ([0.3f64, -0.7, 1.2], [0.1f64, -0.5, 0.4]);
+    let (m2, ls2) = ([-0.2f64, 0.4, 1.0], [0.3f64, 0.0, -0.2]);
+    let closed = vec1(gaussian::kl(
+        t2(m1.iter().map(|&x| x as f32).collect(), 1, 3),
+        t1(ls1.iter().map(|&x| x as f32).collect()),
+        t2(m2.iter().map(|&x| x as f32).collect(), 1, 3),
+        t1(ls2.iter().map(|&x| x as f32).collect()),
+    ))[0] as f64;
+    assert!((closed - gaussian::kl_f64(&m1, &ls1, &m2, &ls2)).abs() < 1e-5);
+    // E_{a~π}[log π(a) − log β(a)] by Monte Carlo.
+    let mut rng = rand::rngs::StdRng::seed_from_u64(7);
+    let n = 200_000;
+    let mut sum = 0.0;
+    let mut sq = 0.0;
+    for _ in 0..n {
+        let a: Vec<f64> = (0..3)
+            .map(|i| {
+                let e: f64 = StandardNormal.sample(&mut rng);
+                m1[i] + ls1[i].exp() * e
+            })
+            .collect();
+        let d = gaussian::log_prob_f64(&m1, &ls1, &a) - gaussian::log_prob_f64(&m2, &ls2, &a);
+        sum += d;
+        sq += d * d;
+    }
+    let mc = sum / n as f64;
+    let se = ((sq / n as f64 - mc * mc) / n as f64).sqrt();
+    assert!(
+        (closed - mc).abs() < 4.0 * se,
+        "closed {closed} vs MC {mc} ± {se}"
+    );
+    assert!(
+        closed > 0.1,
+        "a KL of distinct Gaussians is positive: {closed}"
+    );
+    // KL of a distribution with itself is zero.
+    let z = vec1(gaussian::kl(
+        t2(vec![0.3; 3], 1, 3),
+        t1(vec![0.1; 3]),
+        t2(vec![0.3; 3], 1, 3),
+        t1(vec![0.1; 3]),
+    ))[0];
+    assert!(z.abs() < 1e-6);
+}
+
+#[test]
+fn tau_schedule_is_exact() {
+    let s = TauSchedule {
+        bc_updates: 500,
+        tau0: 1000.0,
+        decay: 0.9,
+        every: 100,
+    };
+    assert_eq!(s.phase(0), Phase::BehaviorCloning);
+    assert_eq!(s.phase(499), Phase::BehaviorCloning);
+    assert_eq!(
+        s.phase(500),
+        Phase::Regularised {
+            tau: 1000.0,
+            stage: 0
+        }
+    );
+    assert_eq!(
+        s.phase(599),
+        Phase::Regularised {
+            tau: 1000.0,
+            stage: 0
+        }
+    );
+    assert_eq!(
+        s.phase(600),
+        Phase::Regularised {
+            tau: 900.0,
+            stage: 1
+        }
+    );
+    match s.phase(500 + 100 * 7 + 42) {
+        Phase::Regularised { tau, stage } => {
+            assert_eq!(stage, 7);
+            assert!((tau - 1000.0 * 0.9f64.powi(7)).abs() < 1e-9);
+        }
+        p => panic!("{p:?}"),
+    }
+    assert!(
+        s.is_stage_start(500)
+            && s.is_stage_start(600)
+            && !s.is_stage_start(601)
+            && !s.is_stage_start(400)
+    );
+    assert_eq!(s.stage_start(3), 800);
+}
+
+#[test]
+fn stopping_rule_selects_the_checkpoint_before_the_current_tau() {
+    // J = 100, I = 50, window 10. var = 1 during BC (x = 1), 1.2 in stages 0 and 1, then 3.0
+    // from update 230 (stage 2, which starts at 200). The window average passes 1.5 once
+    // more than (1.5-1.2)/(3-1.2) of the window is 3.0: at update 230 + 1 = 231.
+    let s = TauSchedule {
+        bc_updates: 100,
+        tau0: 10.0,
+        decay: 0.5,
+        every: 50,
+    };
+    let mut m = VarianceMonitor::new(10, 1.5);
+    let mut fired = None;
+    for j in 0..400u64 {
+        let v = if j < 100 {
+            1.0
+        } else if j < 230 {
+            1.2
+        } else {
+            3.0
+        };
+        if let Some(d) = m.record(j, s.phase(j), &s, v) {
+            assert!(fired.is_none(), "fires once");
+            fired = Some(d);
+        }
+        if j == 99 {
+            assert_eq!(m.reference, Some(1.0));
+        }
+    }
+    let d = fired.expect("the rule fires");
+    // Window at 231: 8 × 1.2 + 2 × 3.0 = 15.6 → 1.56 > 1.5; at 230: 9 × 1.2 + 3 = 13.8 → 1.38.
+    assert_eq!(d.triggered_at, 231);
+    assert_eq!(d.stage, 2);
+    assert!((d.tau - 2.5).abs() < 1e-12);
+    assert_eq!(
+        d.selected_update, 200,
+        "the checkpoint written when τ changed to 2.5"
+    );
+    assert!((d.ratio - 1.56).abs() < 1e-9);
+
+    // Firing in stage 0 selects the behavior-cloned policy (the checkpoint at J).
+    let mut m = VarianceMonitor::new(10, 1.5);
+    let mut got = None;
+    for j in 0..200u64 {
+        let v = if j < 100 { 2.0 } else { 10.0 };
+        got = got.or(m.record(j, s.phase(j), &s, v));
+    }
+    assert_eq!(got.unwrap().selected_update, 100);
+
+    // A sequence that never passes the threshold never fires.
+    let mut m = VarianceMonitor::new(10, 1.5);
+    for j in 0..400u64 {
+        assert!(m
+            .record(j, s.phase(j), &s, 1.0 + 0.4 * ((j % 7) as f64 / 7.0))
+            .is_none());
+    }
+}
+
+fn set_policy(l: &mut Learner, which: Which, mean: f32, log_std: f32) {
+    let d = l.device.clone();
+    let p = match which {
+        Which::Actor => &mut l.actor,
+        Which::Behavior => &mut l.behavior,
+    };
+    p.layers[0].w =
+        Param::from_tensor(Tensor::from_data(TensorData::new(vec![0.0f32], [1, 1]), &d));
+    p.layers[0].b = Param::from_tensor(Tensor::from_data(TensorData::new(vec![mean], [1]), &d));
+    p.log_std = Param::from_tensor(Tensor::from_data(TensorData::new(vec![log_std], [1]), &d));
+}
+
+#[test]
+fn critics_regress_to_the_soft_q_of_a_fixed_policy() {
+    // One state (s = 1), actions in R, r = −a², no termination, γ = 0.5, τ = 1. With π = N(μ, σ²)
+    // and β = N(0, 1) fixed: V = (E_π r − τ KL(π‖β)) / (1 − γ), Q(a) = −a² + γ V.
+    let (mu, sigma, gamma, tau) = (0.5f64, 0.5f64, 0.5f64, 1.0f64);
+    let cfg = TrainConfig {
+        bc_updates: 10,
+        var_window: 10,
+        total_updates: 10_000,
+        tau0: tau,
+        tau_decay: 1.0,
+        critic_hidden: vec![64, 64],
+        actor_lr: 0.0,
+        behavior_lr: 0.0,
+        critic_lr: 3e-3,
+        gamma,
+        polyak: 0.05,
+        ..TrainConfig::default()
+    };
+    let mut l = Learner::new(&cfg, Algo::Continuation, 1, 1, 3, &dev());
+    set_policy(&mut l, Which::Actor, mu as f32, sigma.ln() as f32);
+    set_policy(&mut l, Which::Behavior, 0.0, 0.0);
+    let mut rng = rand::rngs::StdRng::seed_from_u64(5);
+    let b = 100;
+    let mut batch = Batch::new(b, 1, 1);
+    let mut noise = Noise::new(b, 1);
+    for j in 10..2010u64 {
+        for k in 0..b {
+            let a: f32 = rng.random_range(-2.0..2.0);
+            batch.obs[k] = 1.0;
+            batch.next_obs[k] = 1.0;
+            batch.actions[k] = a;
+            batch.rewards[k] = -a * a;
+            batch.terminal[k] = 0.0;
+        }
+        noise.fill(11, j);
+        l.update(j, &batch, &noise);
+    }
+    let kl = gaussian::kl_f64(&[mu], &[sigma.ln()], &[0.0], &[0.0]);
+    let v = (-(mu * mu + sigma * sigma) - tau * kl) / (1.0 - gamma);
+    let acts = [-1.5f32, -0.5, 0.0, 0.5, 1.0, 1.5];
+    let q = l.critic.forward(
+        Tensor::from_data(
+            TensorData::new(vec![1.0f32; acts.len()], [acts.len(), 1]),
+            &l.device,
+        ),
+        Tensor::from_data(TensorData::new(acts.to_vec(), [acts.len(), 1]), &l.device),
+    );
+    let q: Vec<f32> = q.inner().into_data().try_into_vec().unwrap();
+    let k = cfg.num_critics;
+    for (i, &a) in acts.iter().enumerate() {
+        let truth = -(a as f64).powi(2) + gamma * v;
+        for c in 0..k {
+            let got = q[c * acts.len() + i] as f64;
+            assert!(
+                (got - truth).abs() < 0.15,
+                "critic {c} at a = {a}: {got} vs soft Q {truth}"
+            );
+        }
+    }
+}
+
+#[test]
+fn behavior_cloning_recovers_a_linear_gaussian_behavior() {
+    // a = W s + b + 0.5 ε: maximum likelihood recovers W, b and log σ = ln 0.5.
+    let (od, ad) = (3usize, 2usize);
+    let w = [0.8f32, -0.4, 0.2, -0.3, 0.5, 0.9]; // [act, obs]
+    let bias = [0.1f32, -0.2];
+    let cfg = TrainConfig {
+        bc_updates: 1000,
+        var_window: 10,
+        total_updates: 1000,
+        actor_lr: 1e-2,
+        behavior_lr: 1e-2,
+        ..TrainConfig::default()
+    };
+    let mut l = Learner::new(&cfg, Algo::Bc, od, ad, 1, &dev());
+    let mut rng = rand::rngs::StdRng::seed_from_u64(9);
+    let mut batch = Batch::new(100, od, ad);
+    let noise = Noise::new(100, ad);
+    for j in 0..1500u64 {
+        for k in 0..100 {
+            for i in 0..od {
+                batch.obs[k * od + i] = StandardNormal.sample(&mut rng);
+            }
+            for o in 0..ad {
+                let mut m = bias[o];
+                for i in 0..od {
+                    m += w[o * od + i] * batch.obs[k * od + i];
+                }
+                let e: f32 = StandardNormal.sample(&mut rng);
+                batch.actions[k * ad + o] = m + 0.5 * e;
+            }
+        }
+        l.update(j, &batch, &noise);
+    }
+    for which in [Which::Actor, Which::Behavior] {
+        let p = l.policy_export(which).linear().unwrap();
+        for (g, t) in p.w.iter().zip(&w) {
+            assert!(
+                (*g - *t as f64).abs() < 0.05,
+                "{which:?}: W {:?} vs {w:?}",
+                p.w
+            );
+        }
+        for (g, t) in p.b.iter().zip(&bias) {
+            assert!((*g - *t as f64).abs() < 0.05, "{which:?}: b {:?}", p.b);
+        }
+        for ls in l.policy_export(which).log_std {
+            assert!(
+                (ls as f64 - 0.5f64.ln()).abs() < 0.05,
+                "{which:?}: log σ {ls}"
+            );
+        }
+    }
+}
+
+#[test]
+fn unknown_config_keys_are_refused_by_name() {
+    let e = TrainConfig::from_toml("tau0 = 10.0\ntau_decy = 0.9\n")
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("tau_decy"), "{e}");
+    let e = TrainConfig::from_toml("bc_updates = 10\nvar_window = 1000\n")
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("var_window"), "{e}");
+    let shipped = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../configs");
+    for f in [
+        "quick.toml",
+        "paper-hopper.toml",
+        "paper-walker2d.toml",
+        "paper-halfcheetah.toml",
+    ] {
+        TrainConfig::load(&shipped.join(f)).unwrap_or_else(|e| panic!("{f}: {e}"));
+    }
+    let paper = TrainConfig::load(&shipped.join("paper-hopper.toml")).unwrap();
+    assert_eq!(
+        (
+            paper.bc_updates,
+            paper.tau_every,
+            paper.num_critics,
+            paper.batch_size
+        ),
+        (500_000, 10_000, 4, 100)
+    );
+}

@@ -1,0 +1,130 @@
+#!/usr/bin/env python3
+"""PyTorch CPU peer of `anneal bench train`: the same full update as anneal-learners'
+`Learner::update` (Algorithm 1 after behavior cloning), same shapes, optimiser and threads.
+
+One update: behavior MLE step (linear Gaussian β), TD target on no-grad snapshots
+(V(s') = mean_k Q̄_k(s', a') − τ KL(π‖β)), K critics stacked [K, in, out] (one bmm per
+layer), actor step through the critics with ∂Q/∂a only, Polyak step of the target critics.
+Three Adam optimisers (lr 1e-3, eps 1e-8). Prints one JSON line.
+"""
+import argparse
+import json
+import math
+import time
+
+import torch
+
+
+def main():
+    p = argparse.ArgumentParser()
+    p.add_argument("--obs", type=int, required=True)
+    p.add_argument("--act", type=int, required=True)
+    p.add_argument("--batch", type=int, default=100)
+    p.add_argument("--critics", type=int, default=4)
+    p.add_argument("--hidden", type=str, default="400,300")
+    p.add_argument("--updates", type=int, default=300)
+    p.add_argument("--warmup", type=int, default=20)
+    p.add_argument("--threads", type=int, default=2)
+    a = p.parse_args()
+    torch.set_num_threads(a.threads)
+    torch.manual_seed(0)
+    K, B, S, A = a.critics, a.batch, a.obs, a.act
+    sizes = [S + A] + [int(h) for h in a.hidden.split(",")] + [1]
+
+    def lin_init(i, o, k=None):
+        bound = 1.0 / math.sqrt(i)
+        shape_w = (i, o) if k is None else (k, i, o)
+        shape_b = (o,) if k is None else (k, 1, o)
+        w = torch.empty(shape_w).uniform_(-bound, bound).requires_grad_()
+        b = torch.empty(shape_b).uniform_(-bound, bound).requires_grad_()
+        return w, b
+
+    critic = [lin_init(i, o, K) for i, o in zip(sizes[:-1], sizes[1:])]
+    target = [(w.detach().clone(), b.detach().clone()) for w, b in critic]
+    actor_w, actor_b = lin_init(S, A)
+    actor_ls = torch.zeros(A, requires_grad=True)
+    beh_w, beh_b = lin_init(S, A)
+    beh_ls = torch.zeros(A, requires_grad=True)
+    critic_params = [t for wb in critic for t in wb]
+    opt_c = torch.optim.Adam(critic_params, lr=1e-3, eps=1e-8)
+    opt_a = torch.optim.Adam([actor_w, actor_b, actor_ls], lr=1e-3, eps=1e-8)
+    opt_b = torch.optim.Adam([beh_w, beh_b, beh_ls], lr=1e-3, eps=1e-8)
+    gamma, tau, rho = 0.99, 1.0, 0.005
+    LOG2PI = math.log(2 * math.pi)
+
+    def q_all(params, s, act):
+        h = torch.cat([s, act], 1).unsqueeze(0).expand(K, -1, -1)
+        for i, (w, b) in enumerate(params):
+            h = torch.baddbmm(b, h, w)
+            if i + 1 < len(params):
+                h = torch.relu(h)
+        return h.squeeze(-1)  # [K, B]
+
+    def kl(m1, ls1, m2, ls2):
+        return (ls2 - ls1 + (torch.exp(2 * (ls1 - ls2)) + ((m1 - m2) * torch.exp(-ls2)) ** 2) * 0.5 - 0.5).sum(1)
+
+    s = torch.randn(B, S)
+    act = torch.randn(B, A)
+    r = torch.randn(B)
+    s2 = torch.randn(B, S)
+    done = torch.zeros(B)
+
+    def update():
+        eps = torch.randn(B, A)
+        eps2 = torch.randn(B, A)
+        # behavior MLE
+        bm = s @ beh_w + beh_b
+        bls = beh_ls.clamp(-5, 2)
+        z = (act - bm) * torch.exp(-bls)
+        bc_loss = -(-0.5 * z * z - bls - 0.5 * LOG2PI).sum(1).mean()
+        # TD target, no graph
+        with torch.no_grad():
+            m2 = s2 @ actor_w + actor_b
+            ls2 = actor_ls.clamp(-5, 2)
+            a2 = m2 + torch.exp(ls2) * eps2
+            qn = q_all(target, s2, a2).mean(0)
+            v = qn - tau * kl(m2, ls2, s2 @ beh_w + beh_b, bls)
+            y = r + gamma * (1 - done) * v
+        q = q_all(critic, s, act)
+        critic_loss = ((q - y) ** 2).mean(1).sum()
+        # actor through frozen critics
+        mu = s @ actor_w + actor_b
+        ls = actor_ls.clamp(-5, 2)
+        api = mu + torch.exp(ls) * eps
+        frozen = [(w.detach(), b.detach()) for w, b in critic]
+        qpi = q_all(frozen, s, api)
+        k = kl(mu, ls, bm.detach(), bls.detach())
+        actor_loss = (-qpi.mean(0) + tau * k).mean()
+        with torch.no_grad():
+            _var = qpi.var(0, unbiased=False).mean()
+        opt_b.zero_grad(set_to_none=True)
+        opt_c.zero_grad(set_to_none=True)
+        opt_a.zero_grad(set_to_none=True)
+        (bc_loss + critic_loss + actor_loss).backward()
+        opt_b.step()
+        opt_c.step()
+        opt_a.step()
+        with torch.no_grad():
+            for (tw, tb), (w, b) in zip(target, critic):
+                tw.mul_(1 - rho).add_(w, alpha=rho)
+                tb.mul_(1 - rho).add_(b, alpha=rho)
+        return critic_loss.detach().item()  # one read-back per update, like the Rust side
+
+    for _ in range(a.warmup):
+        update()
+    t0 = time.perf_counter()
+    for _ in range(a.updates):
+        update()
+    dt = time.perf_counter() - t0
+    print(json.dumps({
+        "peer": "pytorch-eager",
+        "torch": torch.__version__,
+        "threads": torch.get_num_threads(),
+        "updates": a.updates,
+        "seconds": dt,
+        "updates_per_s": a.updates / dt,
+    }))
+
+
+if __name__ == "__main__":
+    main()

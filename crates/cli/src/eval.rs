@@ -1,4 +1,5 @@
-//! `anneal eval --policy FILE`: evaluate a shipped expert or a behavior mixture through a pool.
+//! `anneal eval --policy FILE`: evaluate a shipped expert or a behavior mixture through a pool;
+//! `anneal eval --run runs/NAME`: evaluate a run's checkpoints (see `eval_run`).
 
 use anneal_datasets::policy::ExpertFile;
 use anneal_evaluators::{evaluate, EvalConfig, LinearGaussian};
@@ -9,11 +10,19 @@ use std::path::PathBuf;
 use std::time::Instant;
 
 #[derive(Args)]
+#[command(group(clap::ArgGroup::new("what").required(true).args(["policy", "run"])))]
 pub struct EvalArgs {
     /// An expert file (assets/experts/ENV.json); evaluates θ_opt, or the behavior mixture
     /// (1−α)θ_opt + αθ_0 with --alpha.
     #[arg(long)]
-    pub policy: PathBuf,
+    pub policy: Option<PathBuf>,
+    /// A run directory of `anneal train`: evaluates its checkpoints and writes eval.csv,
+    /// eval.json and eval.png into it.
+    #[arg(long)]
+    pub run: Option<PathBuf>,
+    /// With --run: `all`, `selected` (the stopping rule's answer) or a list of updates.
+    #[arg(long, default_value = "all", requires = "run")]
+    pub checkpoints: String,
     /// Mixture weight of θ_0 (section 4.1); 0 evaluates θ_opt itself.
     #[arg(long, default_value_t = 0.0)]
     pub alpha: f64,
@@ -39,10 +48,24 @@ pub struct EvalArgs {
 }
 
 pub fn run(a: EvalArgs) -> Result<()> {
+    if let Some(run) = &a.run {
+        return crate::eval_run::run(crate::eval_run::RunArgs {
+            run,
+            checkpoints: &a.checkpoints,
+            episodes: a.episodes,
+            workers: a.workers,
+            envs_per_worker: a.envs_per_worker,
+            // A learned policy is judged by its mean action unless --stochastic.
+            deterministic: !a.stochastic,
+            seed: a.seed,
+            json: a.json.as_deref(),
+        });
+    }
+    let policy_path = a.policy.clone().expect("clap requires --policy or --run");
     if !(0.0..=1.0).contains(&a.alpha) {
         bail!("--alpha must be in [0, 1], got {}", a.alpha);
     }
-    let expert = ExpertFile::load(&a.policy)?;
+    let expert = ExpertFile::load(&policy_path)?;
     let mut pool = VecEnv::start(
         PoolConfig::new(&expert.env_id)
             .workers(a.workers)

@@ -5,8 +5,10 @@
 mod bench_env;
 mod bench_eval;
 mod bench_train;
+mod compare;
 mod data;
 mod eval;
+mod eval_run;
 mod expert;
 mod gridworld;
 mod sim;
@@ -60,6 +62,8 @@ enum Cmd {
     Train(train::TrainArgs),
     /// Evaluate a policy through a pool of sidecars (mean ± std, D4RL-normalised score).
     Eval(eval::EvalArgs),
+    /// One table of methods × datasets from evaluated runs (like the paper's Table 1).
+    Compare(compare::CompareArgs),
     /// Benchmarks: figures and ratios against peers measured in the same run.
     Bench {
         #[command(subcommand)]
@@ -103,6 +107,7 @@ fn run(cli: Cli) -> Result<()> {
         Cmd::Collect(a) => data::run_collect(a),
         Cmd::Train(a) => train::run(a),
         Cmd::Eval(a) => eval::run(a),
+        Cmd::Compare(a) => compare::run(a),
         Cmd::Dataset { cmd } => data::run_dataset(cmd),
         Cmd::Gridworld { cmd } => gridworld::run(cmd),
         Cmd::Bench { cmd } => match cmd {

@@ -84,8 +84,13 @@ pub fn run(args: TrainArgs) -> Result<()> {
     })?;
     bar.finish_and_clear();
     let png = args.out.join("curves.png");
-    plot_curves(&args.out.join("metrics.csv"), &png, sel.selected_update)
-        .with_context(|| format!("drawing {}", png.display()))?;
+    plot_curves(
+        &args.out.join("metrics.csv"),
+        &png,
+        sel.selected_update,
+        cfg.var_threshold,
+    )
+    .with_context(|| format!("drawing {}", png.display()))?;
     println!(
         "{}: {} updates; selected checkpoint u{:010} ({})\n  {}",
         args.out.display(),
@@ -98,7 +103,7 @@ pub fn run(args: TrainArgs) -> Result<()> {
 }
 
 /// Training curves from metrics.csv: losses and Q on the left, KL and y/x on the right panel.
-pub fn plot_curves(metrics: &Path, png: &Path, selected: u64) -> Result<()> {
+pub fn plot_curves(metrics: &Path, png: &Path, selected: u64, var_threshold: f64) -> Result<()> {
     use anneal_plot::{Axis, Figure, LineChart, Series};
     let text = std::fs::read_to_string(metrics)?;
     let mut lines = text.lines();
@@ -124,10 +129,19 @@ pub fn plot_curves(metrics: &Path, png: &Path, selected: u64) -> Result<()> {
         .y2_label("y / x");
     right.push(Series::line("KL", series("kl")));
     let ratio = series("var_ratio");
+    let threshold = var_threshold;
     if !ratio.is_empty() {
-        right.push(Series::line("y/x", ratio).axis(Axis::Right));
+        right.push(Series::line("y/x", ratio.clone()).axis(Axis::Right));
         let x = selected as f64;
-        right.push(Series::dashed("selected", vec![(x, 0.0), (x, 1.5)]).axis(Axis::Right));
+        let (x0, x1) = (ratio[0].0, ratio[ratio.len() - 1].0);
+        right.push(Series::dashed("selected", vec![(x, 0.0), (x, threshold)]).axis(Axis::Right));
+        right.push(
+            Series::dashed(
+                format!("threshold {threshold}"),
+                vec![(x0, threshold), (x1, threshold)],
+            )
+            .axis(Axis::Right),
+        );
     }
     Figure::new(1, 2)
         .title("anneal train")

@@ -341,4 +341,69 @@ fn on_a_collected_hopper_dataset_bc_recovers_beta_and_kl_grows_as_tau_decays() {
         last > 2.0 * first && last > first + 0.05,
         "KL should grow as τ decays: {by_tau:?}"
     );
+
+    // anneal eval --run: every checkpoint, and the result does not depend on the pool's shape.
+    let eval = |workers: &str, envs: &str| {
+        let o = anneal()
+            .args(["eval", "--run"])
+            .arg(&cont)
+            .args(["--episodes", "3", "--seed", "5", "--workers", workers])
+            .args(["--envs-per-worker", envs])
+            .output()
+            .unwrap();
+        ok(&o);
+        let v: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(cont.join("eval.json")).unwrap())
+                .unwrap();
+        v
+    };
+    let a = eval("1", "3");
+    let b = eval("2", "1");
+    let cks = a["checkpoints"].as_array().unwrap();
+    // J = 400, I = 200, 1400 updates: the end of BC, four τ changes and the final policy.
+    let updates: Vec<u64> = cks.iter().map(|c| c["update"].as_u64().unwrap()).collect();
+    assert_eq!(updates, vec![400, 600, 800, 1000, 1200, 1400]);
+    assert_eq!(cks.iter().filter(|c| c["selected"] == true).count(), 1);
+    for c in cks {
+        assert_eq!(c["returns"].as_array().unwrap().len(), 3);
+        assert!(c["mean"].as_f64().unwrap().is_finite());
+    }
+    assert_eq!(
+        a["checkpoints"], b["checkpoints"],
+        "1×3 and 2×1 envs must agree"
+    );
+    assert!(cont.join("eval.png").exists() && cont.join("eval.csv").exists());
+
+    // anneal compare: BC has not been evaluated yet, which is a clear error; then a table.
+    let o = anneal()
+        .arg("compare")
+        .arg(&cont)
+        .arg(&bc)
+        .output()
+        .unwrap();
+    assert!(!o.status.success());
+    assert!(String::from_utf8_lossy(&o.stderr).contains("anneal eval --run"));
+    let o = anneal()
+        .args(["eval", "--run"])
+        .arg(&bc)
+        .args(["--episodes", "3", "--checkpoints", "selected"])
+        .output()
+        .unwrap();
+    ok(&o);
+    let md = dir.path().join("table.md");
+    let o = anneal()
+        .arg("compare")
+        .arg(&cont)
+        .arg(&bc)
+        .arg("--markdown")
+        .arg(&md)
+        .output()
+        .unwrap();
+    ok(&o);
+    let table = std::fs::read_to_string(&md).unwrap();
+    assert!(
+        table.contains("Ours (continuation)") && table.contains("BC") && table.contains("**"),
+        "{table}"
+    );
+    assert!(table.contains("| h |"), "the dataset's row: {table}");
 }

@@ -358,7 +358,8 @@ impl PolicyExport {
     }
 }
 
-fn export(p: &GaussianPolicy) -> PolicyExport {
+/// A Gaussian policy module as plain numbers.
+pub fn export(p: &GaussianPolicy) -> PolicyExport {
     let vec = |t: Tensor<2>| t.into_data().try_into_vec::<f32>().expect("f32");
     PolicyExport {
         layers: p

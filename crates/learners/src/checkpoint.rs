@@ -247,3 +247,18 @@ pub fn load_actor(dir: &Path, learner: &mut Learner) -> Result<(), LearnerError>
         .map_err(|e| LearnerError::ckpt(dir, e))?;
     Ok(())
 }
+
+/// π of a checkpoint as plain numbers, for evaluation: builds the policy module of `cfg`'s
+/// shape on the CPU and loads `actor.bpk` (every checkpoint keeps it).
+pub fn load_policy(
+    dir: &Path,
+    cfg: &crate::TrainConfig,
+    obs_dim: usize,
+    act_dim: usize,
+) -> Result<crate::algo::PolicyExport, LearnerError> {
+    let device = burn::prelude::Device::flex();
+    let p = crate::models::GaussianPolicy::init(cfg, obs_dim, act_dim, 0, &device)
+        .try_load_file(dir.join("actor.bpk"))
+        .map_err(|e| LearnerError::ckpt(dir, e))?;
+    Ok(crate::algo::export(&p))
+}

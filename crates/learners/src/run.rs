@@ -55,15 +55,46 @@ pub struct Selection {
     pub final_update: u64,
 }
 
+/// What `run.json` says: who trained this run, on what.
 #[derive(Debug, Clone, Serialize, Deserialize)]
-struct RunInfo {
-    algo: Algo,
-    seed: u64,
-    dataset: Option<String>,
-    env_id: String,
-    obs_dim: usize,
-    act_dim: usize,
-    config_hash: String,
+pub struct RunInfo {
+    pub algo: Algo,
+    pub seed: u64,
+    pub dataset: Option<String>,
+    pub env_id: String,
+    pub obs_dim: usize,
+    pub act_dim: usize,
+    pub config_hash: String,
+}
+
+impl RunInfo {
+    pub fn load(run: &Path) -> Result<Self, LearnerError> {
+        let p = run.join("run.json");
+        let text = std::fs::read_to_string(&p).map_err(|e| LearnerError::RunDir {
+            path: run.to_path_buf(),
+            msg: format!("not a run directory (no readable run.json: {e})"),
+        })?;
+        serde_json::from_str(&text).map_err(|e| LearnerError::RunDir {
+            path: p.clone(),
+            msg: e.to_string(),
+        })
+    }
+}
+
+impl Selection {
+    pub fn load(run: &Path) -> Result<Self, LearnerError> {
+        let p = run.join("selection.json");
+        let text = std::fs::read_to_string(&p).map_err(|e| LearnerError::RunDir {
+            path: run.to_path_buf(),
+            msg: format!(
+                "no selection.json ({e}): the run has not finished; resume it with --resume"
+            ),
+        })?;
+        serde_json::from_str(&text).map_err(|e| LearnerError::RunDir {
+            path: p.clone(),
+            msg: e.to_string(),
+        })
+    }
 }
 
 /// The `policy.json` of a run: π (and β) as plain numbers.
@@ -363,7 +394,7 @@ pub fn train(
         (Some(d), Algo::Continuation) => (
             d.selected_update,
             format!(
-                "y/x = {:.3} > {} at update {} (τ = {}); the checkpoint from before this τ is the answer",
+                "y/x = {:.4} > {} at update {} (τ = {}); the checkpoint from before this τ is the answer",
                 d.ratio, cfg.var_threshold, d.triggered_at, d.tau
             ),
         ),

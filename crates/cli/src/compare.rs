@@ -1,0 +1,156 @@
+//! `anneal compare runs/...`: one table of methods × datasets like the paper's Table 1. Each
+//! cell is the mean ± std over seeds of the return of the checkpoint each run's rule selected
+//! (from its `eval.json`); the behavior column is the average return of the dataset's
+//! complete episodes, the paper's "Behavior". The best method per row is bold in markdown
+//! (marked `*` in the terminal).
+
+use crate::eval_run::RunEval;
+use crate::table::Table;
+use anneal_learners::run::RunInfo;
+use anneal_learners::{Algo, TrainConfig};
+use anyhow::{bail, Context, Result};
+use clap::Args;
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+#[derive(Args)]
+pub struct CompareArgs {
+    /// Run directories (each evaluated with `anneal eval --run`).
+    #[arg(required = true)]
+    pub runs: Vec<PathBuf>,
+    /// Also write the table as markdown.
+    #[arg(long)]
+    pub markdown: Option<PathBuf>,
+}
+
+/// The method's column name: the algorithm, with τ for the constant baseline.
+fn method(info: &RunInfo, cfg: &TrainConfig) -> String {
+    match info.algo {
+        Algo::Continuation => "Ours (continuation)".into(),
+        Algo::Constant => format!("Constant τ={}", cfg.constant_tau),
+        Algo::Bc => "BC".into(),
+    }
+}
+
+fn dataset_label(info: &RunInfo) -> String {
+    info.dataset
+        .as_deref()
+        .and_then(|d| {
+            Path::new(d)
+                .file_stem()
+                .map(|s| s.to_string_lossy().into_owned())
+        })
+        .unwrap_or_else(|| info.env_id.clone())
+}
+
+fn mean_std(v: &[f64]) -> (f64, f64) {
+    let n = v.len() as f64;
+    let m = v.iter().sum::<f64>() / n;
+    let var = if v.len() > 1 {
+        v.iter().map(|x| (x - m).powi(2)).sum::<f64>() / (n - 1.0)
+    } else {
+        0.0
+    };
+    (m, var.sqrt())
+}
+
+pub fn run(a: CompareArgs) -> Result<()> {
+    // dataset → method → returns over seeds
+    let mut cells: BTreeMap<String, BTreeMap<String, Vec<f64>>> = BTreeMap::new();
+    let mut behavior: BTreeMap<String, Option<f64>> = BTreeMap::new();
+    let mut methods: Vec<String> = Vec::new();
+    for run in &a.runs {
+        let info = RunInfo::load(run)?;
+        let cfg = TrainConfig::load(&run.join("config.toml"))?;
+        let ev = RunEval::load(run)?;
+        let Some(sel) = ev.selected() else {
+            bail!(
+                "{}: eval.json has no evaluation of the selected checkpoint u{}; run `anneal eval --run {} --checkpoints all` (or selected)",
+                run.display(),
+                ev.selected_update,
+                run.display()
+            );
+        };
+        let ds = dataset_label(&info);
+        let m = method(&info, &cfg);
+        if !methods.contains(&m) {
+            methods.push(m.clone());
+        }
+        cells
+            .entry(ds.clone())
+            .or_default()
+            .entry(m)
+            .or_default()
+            .push(sel.mean);
+        if !behavior.contains_key(&ds) {
+            let b = info.dataset.as_ref().and_then(|p| {
+                let d = anneal_datasets::Dataset::load(Path::new(p)).ok()?;
+                let r: Vec<f64> = d
+                    .episodes
+                    .iter()
+                    .filter(|e| e.complete)
+                    .map(|e| e.ret)
+                    .collect();
+                (!r.is_empty()).then(|| r.iter().sum::<f64>() / r.len() as f64)
+            });
+            behavior.insert(ds, b);
+        }
+    }
+    let order = |m: &String| match m.as_str() {
+        s if s.starts_with("Ours") => 0,
+        s if s.starts_with("Constant") => 1,
+        _ => 2,
+    };
+    methods.sort_by_key(|m| (order(m), m.clone()));
+    let mut header = vec!["dataset".to_string(), "Behavior".to_string()];
+    header.extend(methods.iter().cloned());
+    let mut term = Table::new(&header.iter().map(|s| s.as_str()).collect::<Vec<_>>());
+    let mut md = format!(
+        "| {} |\n|{}|\n",
+        header.join(" | "),
+        vec!["---"; header.len()].join("|")
+    );
+    for (ds, row) in &cells {
+        let best = methods
+            .iter()
+            .filter_map(|m| row.get(m).map(|v| mean_std(v).0))
+            .fold(f64::NEG_INFINITY, f64::max);
+        let b = behavior
+            .get(ds)
+            .copied()
+            .flatten()
+            .map(|x| format!("{x:.1}"))
+            .unwrap_or_else(|| "-".into());
+        let mut t = vec![ds.clone(), b.clone()];
+        let mut m_cells = vec![ds.clone(), b];
+        for m in &methods {
+            match row.get(m) {
+                Some(v) => {
+                    let (mu, sd) = mean_std(v);
+                    let s = format!("{mu:.1} ± {sd:.1} (n={})", v.len());
+                    if mu == best {
+                        t.push(format!("*{s}"));
+                        m_cells.push(format!("**{s}**"));
+                    } else {
+                        t.push(s.clone());
+                        m_cells.push(s);
+                    }
+                }
+                None => {
+                    t.push("-".into());
+                    m_cells.push("-".into());
+                }
+            }
+        }
+        term.row(t);
+        md.push_str(&format!("| {} |\n", m_cells.join(" | ")));
+    }
+    println!("{}", term.render());
+    println!("return of the selected checkpoint, mean ± std over seeds (n = seeds); * best per row; Behavior = mean return of the dataset's complete episodes");
+    if let Some(p) = &a.markdown {
+        md.push_str("\nReturn of the checkpoint each run's rule selected, mean ± std over seeds (n = seeds); bold: best per row. Behavior: mean return of the dataset's complete episodes.\n");
+        std::fs::write(p, md).with_context(|| format!("writing {}", p.display()))?;
+        println!("wrote {}", p.display());
+    }
+    Ok(())
+}

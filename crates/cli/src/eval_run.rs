@@ -1,0 +1,309 @@
+//! `anneal eval --run runs/NAME`: batch-evaluates a run's checkpoints through one pool of
+//! sidecars. Every checkpoint plays the same episodes (same reset seeds, same noise streams),
+//! so their differences are the policies', not the luck of the draw. Writes `eval.csv`,
+//! `eval.json` and `eval.png` into the run.
+
+use anneal_evaluators::{evaluate, EvalConfig, EvalReport, GaussianPolicy};
+use anneal_learners::algo::PolicyExport;
+use anneal_learners::checkpoint::{self, Kind};
+use anneal_learners::run::{RunInfo, Selection};
+use anneal_learners::TrainConfig;
+use anyhow::{bail, Context, Result};
+use serde::{Deserialize, Serialize};
+use sim_bridge::{PoolConfig, VecEnv};
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+/// A policy of a checkpoint, run batched in Rust (the bridge is the only Python).
+pub struct Exported(pub PolicyExport);
+
+impl GaussianPolicy for Exported {
+    fn mean_log_std(&mut self, obs: &[f32], rows: usize, mean: &mut [f32], log_std: &mut [f32]) {
+        let ad = self.0.log_std.len();
+        let od = obs.len() / rows.max(1);
+        for r in 0..rows {
+            let m = self.0.mean(&obs[r * od..(r + 1) * od]);
+            mean[r * ad..(r + 1) * ad].copy_from_slice(&m);
+            log_std[r * ad..(r + 1) * ad].copy_from_slice(&self.0.log_std);
+        }
+    }
+}
+
+/// One evaluated checkpoint.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct CheckpointEval {
+    pub update: u64,
+    pub kind: String,
+    /// The τ the policy was trained with (None: behavior cloning, τ = ∞, or BC).
+    pub tau_trained: Option<f64>,
+    pub selected: bool,
+    pub mean: f64,
+    pub std: f64,
+    pub min: f64,
+    pub max: f64,
+    pub mean_length: f64,
+    pub normalized: Option<(f64, f64)>,
+    pub returns: Vec<f64>,
+}
+
+/// `eval.json`.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct RunEval {
+    pub run: String,
+    pub env_id: String,
+    pub algo: String,
+    pub seed: u64,
+    pub episodes: usize,
+    pub eval_seed: u64,
+    pub deterministic: bool,
+    pub selected_update: u64,
+    pub checkpoints: Vec<CheckpointEval>,
+}
+
+impl RunEval {
+    pub fn load(run: &Path) -> Result<Self> {
+        let p = run.join("eval.json");
+        let text = std::fs::read_to_string(&p).with_context(|| {
+            format!(
+                "{}: evaluate the run first with `anneal eval --run`",
+                p.display()
+            )
+        })?;
+        serde_json::from_str(&text).with_context(|| format!("reading {}", p.display()))
+    }
+
+    /// The evaluation of the checkpoint the run's rule selected.
+    pub fn selected(&self) -> Option<&CheckpointEval> {
+        self.checkpoints.iter().find(|c| c.selected)
+    }
+}
+
+pub struct RunArgs<'a> {
+    pub run: &'a Path,
+    pub checkpoints: &'a str,
+    pub episodes: usize,
+    pub workers: usize,
+    pub envs_per_worker: usize,
+    pub deterministic: bool,
+    pub seed: u64,
+    pub json: Option<&'a Path>,
+}
+
+fn kind_name(k: Kind) -> &'static str {
+    match k {
+        Kind::TauChange => "tau-change",
+        Kind::Periodic => "periodic",
+        Kind::Final => "final",
+    }
+}
+
+pub fn run(a: RunArgs) -> Result<()> {
+    let info = RunInfo::load(a.run)?;
+    let sel = Selection::load(a.run)?;
+    let cfg = TrainConfig::load(&a.run.join("config.toml"))?;
+    let all = checkpoint::list(&a.run.join("checkpoints"))?;
+    let chosen: Vec<(PathBuf, checkpoint::Manifest)> = match a.checkpoints {
+        "all" => all,
+        "selected" => all
+            .into_iter()
+            .filter(|(_, m)| m.update == sel.selected_update)
+            .collect(),
+        list => {
+            let want: Vec<u64> = list
+                .split(',')
+                .map(|s| {
+                    s.trim().trim_start_matches('u').parse::<u64>().with_context(|| {
+                        format!("--checkpoints: {s:?} is not an update number (all, selected or e.g. 400,600)")
+                    })
+                })
+                .collect::<Result<_>>()?;
+            let have: Vec<u64> = all.iter().map(|(_, m)| m.update).collect();
+            for w in &want {
+                if !have.contains(w) {
+                    bail!(
+                        "{} has no checkpoint at update {w}; it has {:?}",
+                        a.run.display(),
+                        have
+                    );
+                }
+            }
+            all.into_iter()
+                .filter(|(_, m)| want.contains(&m.update))
+                .collect()
+        }
+    };
+    if chosen.is_empty() {
+        bail!("{}: no checkpoint to evaluate", a.run.display());
+    }
+    let mut pool = VecEnv::start(
+        PoolConfig::new(&info.env_id)
+            .workers(a.workers)
+            .envs_per_worker(a.envs_per_worker),
+    )
+    .with_context(|| format!("starting sidecars for {}", info.env_id))?;
+    let spec = pool.spec();
+    if spec.obs.len() != info.obs_dim || spec.action.len() != info.act_dim {
+        bail!(
+            "{} has {}×{} observations × actions, the run was trained on {}×{}",
+            info.env_id,
+            spec.obs.len(),
+            spec.action.len(),
+            info.obs_dim,
+            info.act_dim
+        );
+    }
+    let ecfg = EvalConfig {
+        episodes: a.episodes,
+        seed: a.seed,
+        deterministic: a.deterministic,
+    };
+    println!(
+        "{}: {} {} checkpoints × {} episodes ({}), {} × {} envs",
+        a.run.display(),
+        info.algo,
+        chosen.len(),
+        a.episodes,
+        if a.deterministic {
+            "mean action"
+        } else {
+            "sampled actions"
+        },
+        a.workers,
+        a.envs_per_worker
+    );
+    let t0 = Instant::now();
+    let mut rows = Vec::new();
+    for (dir, m) in &chosen {
+        let pol = checkpoint::load_policy(dir, &cfg, info.obs_dim, info.act_dim)?;
+        let r: EvalReport = evaluate(&mut pool, &mut Exported(pol), &ecfg)
+            .with_context(|| format!("evaluating {}", dir.display()))?;
+        let selected = m.update == sel.selected_update;
+        let tau = m
+            .tau_trained
+            .map(|t| format!("{t:.4}"))
+            .unwrap_or_else(|| "∞".into());
+        println!(
+            "  u{:>8}  τ {tau:>9}  return {:>8.1} ± {:>6.1}  (min {:>7.1}, max {:>7.1})  length {:>6.1}{}{}",
+            m.update,
+            r.mean,
+            r.std,
+            r.min,
+            r.max,
+            r.mean_length,
+            r.normalized
+                .map(|(n, _)| format!("  D4RL {n:.1}"))
+                .unwrap_or_default(),
+            if selected { "  ← selected" } else { "" }
+        );
+        rows.push(CheckpointEval {
+            update: m.update,
+            kind: kind_name(m.kind).into(),
+            tau_trained: m.tau_trained,
+            selected,
+            mean: r.mean,
+            std: r.std,
+            min: r.min,
+            max: r.max,
+            mean_length: r.mean_length,
+            normalized: r.normalized,
+            returns: r.returns,
+        });
+    }
+    pool.close()?;
+    println!("  {:.1} s", t0.elapsed().as_secs_f64());
+    let doc = RunEval {
+        run: a.run.display().to_string(),
+        env_id: info.env_id.clone(),
+        algo: info.algo.to_string(),
+        seed: info.seed,
+        episodes: a.episodes,
+        eval_seed: a.seed,
+        deterministic: a.deterministic,
+        selected_update: sel.selected_update,
+        checkpoints: rows,
+    };
+    let text = serde_json::to_string_pretty(&doc)? + "\n";
+    anneal_datasets::atomic_write(&a.run.join("eval.json"), text.as_bytes())?;
+    if let Some(p) = a.json {
+        std::fs::write(p, &text).with_context(|| format!("writing {}", p.display()))?;
+    }
+    let mut csv = String::from(
+        "update,kind,tau_trained,selected,episodes,mean,std,min,max,mean_length,normalized_mean,normalized_std\n",
+    );
+    for c in &doc.checkpoints {
+        csv.push_str(&format!(
+            "{},{},{},{},{},{},{},{},{},{},{},{}\n",
+            c.update,
+            c.kind,
+            c.tau_trained
+                .map(|t| t.to_string())
+                .unwrap_or_else(|| "inf".into()),
+            c.selected,
+            a.episodes,
+            c.mean,
+            c.std,
+            c.min,
+            c.max,
+            c.mean_length,
+            c.normalized.map(|n| n.0.to_string()).unwrap_or_default(),
+            c.normalized.map(|n| n.1.to_string()).unwrap_or_default(),
+        ));
+    }
+    anneal_datasets::atomic_write(&a.run.join("eval.csv"), csv.as_bytes())?;
+    let png = a.run.join("eval.png");
+    plot(&doc, &png).with_context(|| format!("drawing {}", png.display()))?;
+    println!(
+        "wrote {}, {} and {}",
+        a.run.join("eval.csv").display(),
+        a.run.join("eval.json").display(),
+        png.display()
+    );
+    Ok(())
+}
+
+/// Return against update, τ on the second axis, the selected checkpoint marked.
+fn plot(e: &RunEval, png: &Path) -> Result<()> {
+    use anneal_plot::{Axis, Figure, LineChart, Series};
+    let pts: Vec<(f64, f64)> = e
+        .checkpoints
+        .iter()
+        .map(|c| (c.update as f64, c.mean))
+        .collect();
+    let lo: Vec<(f64, f64)> = e
+        .checkpoints
+        .iter()
+        .map(|c| (c.update as f64, c.mean - c.std))
+        .collect();
+    let hi: Vec<(f64, f64)> = e
+        .checkpoints
+        .iter()
+        .map(|c| (c.update as f64, c.mean + c.std))
+        .collect();
+    let mut ch = LineChart::new(format!("{} {} (seed {})", e.env_id, e.algo, e.seed))
+        .x_label("update")
+        .y_label(format!("return ({} episodes)", e.episodes))
+        .y2_label("τ");
+    ch.push(Series::line("mean return", pts.clone()));
+    ch.push(Series::points("checkpoints", pts));
+    ch.push(Series::dashed("mean − std", lo));
+    ch.push(Series::dashed("mean + std", hi));
+    let taus: Vec<(f64, f64)> = e
+        .checkpoints
+        .iter()
+        .filter_map(|c| Some((c.update as f64, c.tau_trained?)))
+        .collect();
+    if !taus.is_empty() {
+        ch.push(Series::line("τ trained with", taus).axis(Axis::Right));
+    }
+    if let Some(s) = e.selected() {
+        ch.push(
+            Series::points(
+                format!("selected (u{})", s.update),
+                vec![(s.update as f64, s.mean)],
+            )
+            .width(8),
+        );
+    }
+    Figure::new(1, 1).panel(ch).save_png(png, (1000, 600))?;
+    Ok(())
+}

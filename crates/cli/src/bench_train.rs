@@ -22,8 +22,11 @@ pub struct BenchTrainArgs {
     pub updates: u64,
     #[arg(long, default_value_t = 20)]
     pub warmup: u64,
+    /// Interleaved rounds (peer, then each backend); the median of each is reported.
+    #[arg(long, default_value_t = 3)]
+    pub rounds: usize,
     /// Backends to measure (comma-separated).
-    #[arg(long, default_value = "flex,ndarray")]
+    #[arg(long, default_value = "fused,flex,ndarray")]
     pub backends: String,
     /// Python with torch for the peer (default: $ANNEAL_PEER_PYTHON, then .venv-peers/bin/python
     /// from scripts/peers/install-torch, then .venv/bin/python).
@@ -59,6 +62,9 @@ fn measure(
 ) -> Result<f64> {
     let device = backend.device()?;
     let mut l = Learner::new(cfg, Algo::Continuation, obs, act, 0, &device);
+    if backend.fused() {
+        l.use_fused();
+    }
     let mut rng = rand::rngs::StdRng::seed_from_u64(1);
     let mut batch = Batch::new(cfg.batch_size, obs, act);
     for v in batch
@@ -172,22 +178,41 @@ pub fn run(args: BenchTrainArgs) -> Result<()> {
         "env", "learner", "updates/s", "GFLOP/s", "vs PyTorch"
     );
     let mut rows = Vec::new();
+    let median = |mut v: Vec<f64>| {
+        v.sort_by(|a, b| a.total_cmp(b));
+        v[v.len() / 2]
+    };
     for (env, obs, act) in [("Hopper", 11usize, 3usize), ("Walker2d", 17, 6)] {
         let flops = flops_per_update(obs, act, &cfg);
-        let torch = peer(&python, obs, act, &args, threads);
-        let torch_rate = torch.as_ref().ok().copied();
-        match &torch {
-            Ok(r) => println!(
+        // Interleaved rounds, median of each: a change in machine load hits all alike.
+        let mut torch_rates = Vec::new();
+        let mut torch_err = None;
+        let mut rates: Vec<Vec<f64>> = vec![Vec::new(); backends.len()];
+        for _ in 0..args.rounds.max(1) {
+            match peer(&python, obs, act, &args, threads) {
+                Ok(r) => torch_rates.push(r),
+                Err(e) => torch_err = Some(e),
+            }
+            for (i, b) in backends.iter().enumerate() {
+                rates[i].push(
+                    measure(*b, obs, act, &cfg, args.warmup, args.updates)
+                        .with_context(|| format!("measuring {b:?} on {env} sizes"))?,
+                );
+            }
+        }
+        let torch_rate = (!torch_rates.is_empty()).then(|| median(torch_rates.clone()));
+        match (torch_rate, &torch_err) {
+            (Some(r), _) => println!(
                 "{env:<10} {:<10} {r:>10.1} {:>10.1} {:>14}",
                 "pytorch",
                 r * flops / 1e9,
                 "1.00×"
             ),
-            Err(e) => println!("{env:<10} {:<10} {e}", "pytorch"),
+            (None, Some(e)) => println!("{env:<10} {:<10} {e}", "pytorch"),
+            (None, None) => {}
         }
-        for b in &backends {
-            let rate = measure(*b, obs, act, &cfg, args.warmup, args.updates)
-                .with_context(|| format!("measuring {b:?} on {env} sizes"))?;
+        for (i, b) in backends.iter().enumerate() {
+            let rate = median(rates[i].clone());
             let ratio = torch_rate.map(|t| rate / t);
             println!(
                 "{env:<10} {:<10} {rate:>10.1} {:>10.1} {:>14}",
@@ -199,13 +224,13 @@ pub fn run(args: BenchTrainArgs) -> Result<()> {
             );
             rows.push(serde_json::json!({
                 "env": env, "obs_dim": obs, "act_dim": act, "backend": format!("{b:?}").to_lowercase(),
-                "updates_per_s": rate, "gflops": rate * flops / 1e9, "flops_per_update": flops,
-                "pytorch_updates_per_s": torch_rate, "ratio_vs_pytorch": ratio,
-                "peer_error": torch.as_ref().err(),
+                "updates_per_s": rate, "rounds": rates[i], "gflops": rate * flops / 1e9,
+                "flops_per_update": flops, "pytorch_updates_per_s": torch_rate,
+                "pytorch_rounds": torch_rates, "ratio_vs_pytorch": ratio, "peer_error": torch_err,
             }));
         }
     }
-    println!("target: ≥ 1.5× PyTorch; compare GFLOP/s with the machine's small-sgemm peak (about 170 here)");
+    println!("medians of {} interleaved rounds; target: ≥ 1.5× PyTorch; GFLOP/s counts the critics' matmuls only", args.rounds.max(1));
     if let Some(p) = &args.json {
         let doc = serde_json::json!({ "threads": threads, "updates": args.updates, "rows": rows });
         std::fs::write(p, serde_json::to_string_pretty(&doc)?)

@@ -27,9 +27,10 @@ pub struct TrainArgs {
     /// Continue a killed run from its newest resumable checkpoint.
     #[arg(long)]
     pub resume: bool,
-    /// Compute backend: flex (default, CPU), ndarray (CPU), wgpu or cuda (builds with the
-    /// `wgpu` / `cuda` feature of anneal-learners).
-    #[arg(long, default_value = "flex")]
+    /// Compute backend: fused (default, CPU: the critics on the fused engine, the rest on
+    /// burn-flex), flex or ndarray (CPU, all through burn's autodiff), wgpu or cuda (builds
+    /// with the `wgpu` / `cuda` feature of anneal-learners).
+    #[arg(long, default_value = "fused")]
     pub backend: Backend,
     /// No progress bar (logs and files only).
     #[arg(long)]
@@ -48,6 +49,7 @@ pub fn run(args: TrainArgs) -> Result<()> {
         out: args.out.clone(),
         resume: args.resume,
         device,
+        fused: args.backend.fused(),
         dataset_path: Some(args.dataset.clone()),
     };
     let bar = if args.quiet {

@@ -21,6 +21,7 @@
 //! optimisers (each loss depends on its own parameters only).
 
 use crate::config::{Algo, TrainConfig};
+use crate::fused::{Adam, FusedCritics};
 use crate::gaussian;
 use crate::models::{CriticEnsemble, GaussianPolicy};
 use crate::monitor::{Phase, TauSchedule};
@@ -89,6 +90,10 @@ pub struct Learner {
     pub behavior_opt: ModuleOptimizer,
     pub critic_opt: ModuleOptimizer,
     pub schedule: TauSchedule,
+    /// The fused CPU engine of the critics (`crate::fused`), when enabled: it then owns the
+    /// critic weights, their targets and their Adam state, and `critic` / `target` are
+    /// refreshed from it only by [`Learner::sync_critics`] (checkpoints do it).
+    pub fused: Option<FusedCritics>,
 }
 
 impl Learner {
@@ -138,6 +143,28 @@ impl Learner {
             behavior_opt: adam(),
             critic_opt: adam(),
             schedule,
+            fused: None,
+        }
+    }
+
+    /// Moves the critics to the fused CPU engine (same math, fewer and larger kernels; see
+    /// `crate::fused`). Not used by BC, which has no critic.
+    pub fn use_fused(&mut self) {
+        if self.algo != Algo::Bc {
+            self.fused = Some(FusedCritics::from_modules(
+                &self.critic,
+                &self.target,
+                self.cfg.batch_size,
+            ));
+        }
+    }
+
+    /// Copies the fused engine's critic weights into the burn modules `critic` and `target`.
+    pub fn sync_critics(&mut self) {
+        if let Some(f) = &self.fused {
+            let (online, target) = f.to_modules(&self.device);
+            self.critic = online;
+            self.target = target.valid();
         }
     }
 
@@ -151,6 +178,9 @@ impl Learner {
 
     /// One update `j` of Algorithm 1 (or of a baseline) on `batch`.
     pub fn update(&mut self, j: u64, batch: &Batch, noise: &Noise) -> UpdateStats {
+        if self.fused.is_some() {
+            return self.update_fused(j, batch, noise);
+        }
         let (b, od, ad) = (batch.size, self.obs_dim, self.act_dim);
         let phase = self.schedule.phase(j);
         let dev = self.device.clone();
@@ -258,6 +288,145 @@ impl Learner {
         }
     }
 
+    /// [`Learner::update`] with the critics on the fused engine: the same lines of Algorithm 1
+    /// in the same order (the actor and the TD target see the critics before this update's
+    /// step). The actor's objective goes through `∂ mean_k Q_k / ∂a` computed by the engine at
+    /// `a = μ + σ ε`: `−(a · ∂Q/∂a)` has the gradient of `−mean_k Q_k(s, a)` with respect to θ.
+    fn update_fused(&mut self, j: u64, batch: &Batch, noise: &Noise) -> UpdateStats {
+        let (b, od, ad) = (batch.size, self.obs_dim, self.act_dim);
+        let phase = self.schedule.phase(j);
+        let dev = self.device.clone();
+        let s = self.tensor2(&batch.obs, b, od, &dev);
+        let a = self.tensor2(&batch.actions, b, ad, &dev);
+
+        // ── Line 6: the behavior policy by maximum likelihood. ──
+        let beta_mean = self.behavior.mean(s.clone());
+        let beta_log_std = self.behavior.log_std();
+        let bc_loss = gaussian::log_prob(beta_mean.clone(), beta_log_std.clone(), a)
+            .mean()
+            .neg();
+        let mu = self.actor.mean(s);
+        let log_std = self.actor.log_std();
+        let eps = self.tensor2(&noise.eps, b, ad, &dev);
+        let a_pi = mu.clone() + log_std.clone().exp().unsqueeze::<2>() * eps;
+        let kl = gaussian::kl(mu, log_std, beta_mean.detach(), beta_log_std.detach());
+
+        // ── Lines 8–9: y = r + γ (1 − terminal) (mean_k Q̄_k(s', a') − τ KL(π ‖ β)(s')). ──
+        let (a2, kl2) = self.next_action(batch, noise, phase);
+        let x2 = concat_rows(&batch.next_obs, od, &a2, ad, b);
+        let a_pi_v: Vec<f32> = a_pi
+            .clone()
+            .inner()
+            .into_data()
+            .try_to_vec::<f32>()
+            .expect("f32");
+        let x_pi = concat_rows(&batch.obs, od, &a_pi_v, ad, b);
+        let x = concat_rows(&batch.obs, od, &batch.actions, ad, b);
+        let adam = Adam {
+            lr: self.cfg.critic_lr as f32,
+            beta1: 0.9,
+            beta2: 0.999,
+            eps: self.cfg.adam_eps as f32,
+        };
+        let (gamma, tau_v) = (
+            self.cfg.gamma as f32,
+            match phase {
+                Phase::BehaviorCloning => 0.0f32,
+                Phase::Regularised { tau, .. } => tau as f32,
+            },
+        );
+        let fused = self.fused.as_mut().expect("fused engine");
+        let q2 = fused.target_mean(&x2);
+        let y: Vec<f32> = (0..b)
+            .map(|i| {
+                let v = q2[i] - kl2.as_ref().map_or(0.0, |k| tau_v * k[i]);
+                batch.rewards[i] + gamma * (1.0 - batch.terminal[i]) * v
+            })
+            .collect();
+        // The actor's view of the critics, before their step.
+        let (q_pi, g) = fused.q_and_input_grad(&x_pi, od);
+        let critic_loss = fused.train_step(&x, &y, &adam);
+        // Target critics: Polyak averaging.
+        fused.polyak(self.cfg.polyak as f32);
+        let k = fused.num_critics();
+
+        // ── Line 11: the actor. ──
+        let g_t = self.tensor2(&g, b, ad, &dev);
+        let actor_loss = match phase {
+            Phase::BehaviorCloning => kl.clone().mean(),
+            Phase::Regularised { tau, .. } => (a_pi.mul(g_t).sum_dim(1).squeeze_dim::<1>(1).neg()
+                + kl.clone().mul_scalar(tau))
+            .mean(),
+        };
+        let figures = Tensor::cat(
+            vec![bc_loss.clone().detach(), kl.clone().detach().mean()],
+            0,
+        );
+        let mut grads = (bc_loss + actor_loss).backward();
+        let g_beta = GradientsParams::from_module(&mut grads, &self.behavior);
+        let g_actor = GradientsParams::from_module(&mut grads, &self.actor);
+        self.behavior = self
+            .behavior_opt
+            .step(self.cfg.behavior_lr, self.behavior.clone(), g_beta);
+        self.actor = self
+            .actor_opt
+            .step(self.cfg.actor_lr, self.actor.clone(), g_actor);
+
+        let f: Vec<f32> = figures
+            .into_data()
+            .try_to_vec::<f32>()
+            .expect("f32 figures");
+        // q_pi is [K × B], k-major.
+        let (mut q_sum, mut var_sum) = (0.0f64, 0.0f64);
+        for r in 0..b {
+            let m = (0..k).map(|c| q_pi[c * b + r] as f64).sum::<f64>() / k as f64;
+            q_sum += m;
+            var_sum += (0..k)
+                .map(|c| (q_pi[c * b + r] as f64 - m).powi(2))
+                .sum::<f64>()
+                / k as f64;
+        }
+        let q_mean = q_sum / b as f64;
+        let kl_mean = f[1] as f64;
+        let actor_loss = match phase {
+            Phase::BehaviorCloning => kl_mean,
+            Phase::Regularised { tau, .. } => -q_mean + tau * kl_mean,
+        };
+        UpdateStats {
+            bc_loss: f[0] as f64,
+            critic_loss,
+            actor_loss,
+            q_mean,
+            kl: kl_mean,
+            var_q: var_sum / b as f64,
+        }
+    }
+
+    /// `a' = μ(s') + σ ε'` and, when τ is finite, `KL(π(·|s') ‖ β(·|s'))`, on plain tensors.
+    fn next_action(
+        &self,
+        batch: &Batch,
+        noise: &Noise,
+        phase: Phase,
+    ) -> (Vec<f32>, Option<Vec<f32>>) {
+        let (b, od, ad) = (batch.size, self.obs_dim, self.act_dim);
+        let p = self.plain.clone();
+        let (actor, behavior) = (self.actor.valid(), self.behavior.valid());
+        let s2 = self.tensor2(&batch.next_obs, b, od, &p);
+        let mu2 = actor.mean(s2.clone());
+        let ls2 = actor.log_std();
+        let eps2 = self.tensor2(&noise.eps_next, b, ad, &p);
+        let a2 = mu2.clone() + ls2.clone().exp().unsqueeze::<2>() * eps2;
+        let kl2 = match phase {
+            Phase::Regularised { tau, .. } if tau > 0.0 => {
+                let k = gaussian::kl(mu2, ls2, behavior.mean(s2), behavior.log_std());
+                Some(k.into_data().try_to_vec::<f32>().expect("f32"))
+            }
+            _ => None,
+        };
+        (a2.into_data().try_to_vec::<f32>().expect("f32"), kl2)
+    }
+
     /// `y = r + γ (1 − terminal) V(s')` with
     /// `V(s') = mean_k Q̄_k(s', a') − τ KL(π(·|s') ‖ β(·|s'))`, `a' = μ(s') + σ ε'`, on plain
     /// tensors (no autodiff graph). Termination stops the bootstrap; truncation does not
@@ -301,6 +470,16 @@ impl Learner {
         };
         export(p)
     }
+}
+
+/// Rows of `[a | b]`: `a` is `[rows × ac]`, `b` is `[rows × bc]`.
+fn concat_rows(a: &[f32], ac: usize, b: &[f32], bc: usize, rows: usize) -> Vec<f32> {
+    let mut out = Vec::with_capacity(rows * (ac + bc));
+    for r in 0..rows {
+        out.extend_from_slice(&a[r * ac..(r + 1) * ac]);
+        out.extend_from_slice(&b[r * bc..(r + 1) * bc]);
+    }
+    out
 }
 
 /// Which of the two Gaussian policies.

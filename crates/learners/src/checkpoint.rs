@@ -65,6 +65,9 @@ const STATE_FILES: [&str; 7] = [
     "manifest.json",
 ];
 
+/// The fused engine's Adam state (`crate::fused`), present when the run used it.
+const FUSED_STATE: &str = "critic-fused.bin";
+
 pub fn dir_name(update: u64) -> String {
     format!("u{update:010}")
 }
@@ -97,16 +100,18 @@ pub fn save(
         .clone()
         .save_file(tmp.join("behavior.bpk"))
         .map_err(err)?;
-    learner
-        .critic
-        .clone()
-        .save_file(tmp.join("critic.bpk"))
-        .map_err(err)?;
-    learner
-        .target
-        .clone()
-        .save_file(tmp.join("target.bpk"))
-        .map_err(err)?;
+    let (critic, target) = match &learner.fused {
+        // The fused engine owns the critics: the records are written from its weights, and
+        // its Adam state goes beside them (the burn critic optimiser is then unused).
+        Some(f) => {
+            let p = tmp.join(FUSED_STATE);
+            std::fs::write(&p, f.save_state()).map_err(|e| LearnerError::io(&p, e))?;
+            f.to_modules(&learner.device)
+        }
+        None => (learner.critic.clone(), learner.target.clone()),
+    };
+    critic.save_file(tmp.join("critic.bpk")).map_err(err)?;
+    target.save_file(tmp.join("target.bpk")).map_err(err)?;
     learner
         .actor_opt
         .save(tmp.join("actor-opt.bpk"))
@@ -180,6 +185,7 @@ pub fn prune(root: &Path) -> Result<(), LearnerError> {
         for f in STATE_FILES.iter().filter(|f| **f != "manifest.json") {
             let _ = std::fs::remove_file(p.join(f));
         }
+        let _ = std::fs::remove_file(p.join(FUSED_STATE));
     }
     Ok(())
 }
@@ -233,6 +239,23 @@ pub fn load(dir: &Path, learner: &mut Learner) -> Result<LoopState, LearnerError
     )
     .load(dir.join("critic-opt.bpk"))
     .map_err(err)?;
+    if learner.fused.is_some() {
+        let p = dir.join(FUSED_STATE);
+        let bytes = std::fs::read(&p).map_err(|e| {
+            LearnerError::ckpt(
+                dir,
+                format!("{FUSED_STATE}: {e} (was the run trained with another --backend?)"),
+            )
+        })?;
+        let mut f = crate::fused::FusedCritics::from_modules(
+            &learner.critic,
+            &learner.target,
+            learner.cfg.batch_size,
+        );
+        f.load_state(&bytes)
+            .map_err(|e| LearnerError::ckpt(&p, e))?;
+        learner.fused = Some(f);
+    }
     let sp = dir.join("state.json");
     let text = std::fs::read_to_string(&sp).map_err(|e| LearnerError::io(&sp, e))?;
     serde_json::from_str(&text).map_err(|e| LearnerError::ckpt(&sp, e))

@@ -20,6 +20,7 @@
 pub mod algo;
 pub mod checkpoint;
 pub mod config;
+pub mod fused;
 pub mod gaussian;
 pub mod models;
 pub mod monitor;
@@ -32,7 +33,11 @@ use std::path::{Path, PathBuf};
 /// The compute backends a caller can pick. Resolved to a device once, at the edge.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Backend {
-    /// burn-flex, pure-Rust CPU (the default: faster than NdArray here, see `anneal bench train`).
+    /// The CPU default: burn-flex for the policies, the critics on the fused engine
+    /// (`fused`: the same math as burn's autodiff, hand-written sgemm passes); see
+    /// `anneal bench train`.
+    Fused,
+    /// burn-flex, pure-Rust CPU, everything through burn's autodiff (faster than NdArray here).
     Flex,
     /// burn-ndarray, pure-Rust CPU (deprecated upstream; kept to measure against Flex).
     NdArray,
@@ -46,23 +51,29 @@ impl std::str::FromStr for Backend {
     type Err = String;
     fn from_str(s: &str) -> Result<Self, String> {
         match s {
+            "fused" => Ok(Backend::Fused),
             "flex" => Ok(Backend::Flex),
             "ndarray" => Ok(Backend::NdArray),
             "wgpu" => Ok(Backend::Wgpu),
             "cuda" => Ok(Backend::Cuda),
             o => Err(format!(
-                "unknown backend {o:?}: expected flex, ndarray, wgpu or cuda"
+                "unknown backend {o:?}: expected fused, flex, ndarray, wgpu or cuda"
             )),
         }
     }
 }
 
 impl Backend {
+    /// Whether the critics run on the fused CPU engine.
+    pub fn fused(self) -> bool {
+        self == Backend::Fused
+    }
+
     /// The plain (non-autodiff) device of this backend.
     pub fn device(self) -> Result<burn::prelude::Device, LearnerError> {
         use burn::prelude::Device;
         match self {
-            Backend::Flex => Ok(Device::flex()),
+            Backend::Fused | Backend::Flex => Ok(Device::flex()),
             #[allow(deprecated)]
             Backend::NdArray => Ok(Device::ndarray()),
             #[cfg(feature = "wgpu")]

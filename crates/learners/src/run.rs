@@ -30,6 +30,8 @@ pub struct RunOptions {
     pub resume: bool,
     /// The plain device of the backend chosen at the edge.
     pub device: Device,
+    /// Critics on the fused CPU engine (`crate::fused`).
+    pub fused: bool,
     /// Where the dataset came from (recorded in `run.json`).
     pub dataset_path: Option<PathBuf>,
 }
@@ -220,6 +222,9 @@ pub fn train(
         opts.seed,
         &opts.device,
     );
+    if opts.fused {
+        learner.use_fused();
+    }
     let mut sampler = Sampler::new(ds, opts.seed);
     let mut batch = Batch::new(cfg.batch_size, ds.obs_dim, ds.act_dim);
     let mut noise = Noise::new(cfg.batch_size, ds.act_dim);

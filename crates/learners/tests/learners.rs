@@ -357,3 +357,101 @@ fn unknown_config_keys_are_refused_by_name() {
         (500_000, 10_000, 4, 100)
     );
 }
+
+fn params(l: &mut Learner) -> Vec<f32> {
+    l.sync_critics();
+    let mut out = Vec::new();
+    for p in l
+        .critic
+        .w
+        .iter()
+        .chain(&l.critic.b)
+        .chain(&l.target.w)
+        .chain(&l.target.b)
+    {
+        out.extend(p.val().inner().into_data().try_into_vec::<f32>().unwrap());
+    }
+    for pol in [&l.actor, &l.behavior] {
+        for d in &pol.layers {
+            out.extend(d.w.val().inner().into_data().try_into_vec::<f32>().unwrap());
+            out.extend(d.b.val().inner().into_data().try_into_vec::<f32>().unwrap());
+        }
+        out.extend(
+            pol.log_std
+                .val()
+                .inner()
+                .into_data()
+                .try_into_vec::<f32>()
+                .unwrap(),
+        );
+    }
+    out
+}
+
+#[test]
+fn fused_engine_equals_burn_autodiff() {
+    // The same learner twice, one with its critics on the fused engine, on the same batches
+    // across the end of behavior cloning (τ = ∞ for the actor, then τ finite in the value).
+    let (od, ad, b) = (5usize, 2usize, 16usize);
+    let cfg = TrainConfig {
+        bc_updates: 10,
+        var_window: 5,
+        tau_every: 5,
+        tau0: 2.0,
+        tau_decay: 0.5,
+        critic_hidden: vec![24, 12],
+        batch_size: b,
+        ..TrainConfig::default()
+    };
+    let mut burn_l = Learner::new(&cfg, Algo::Continuation, od, ad, 7, &dev());
+    let mut fused_l = Learner::new(&cfg, Algo::Continuation, od, ad, 7, &dev());
+    fused_l.use_fused();
+    assert_eq!(params(&mut burn_l), params(&mut fused_l), "same start");
+    let mut rng = rand::rngs::StdRng::seed_from_u64(3);
+    let mut batch = Batch::new(b, od, ad);
+    let mut noise = Noise::new(b, ad);
+    for j in 0..25u64 {
+        for v in batch
+            .obs
+            .iter_mut()
+            .chain(batch.next_obs.iter_mut())
+            .chain(batch.actions.iter_mut())
+        {
+            *v = rng.random_range(-1.0..1.0);
+        }
+        for (r, t) in batch.rewards.iter_mut().zip(batch.terminal.iter_mut()) {
+            *r = rng.random_range(-1.0..1.0);
+            *t = if rng.random_range(0.0..1.0) < 0.2 {
+                1.0
+            } else {
+                0.0
+            };
+        }
+        noise.fill(1, j);
+        let x = burn_l.update(j, &batch, &noise);
+        let y = fused_l.update(j, &batch, &noise);
+        for (name, u, v) in [
+            ("bc_loss", x.bc_loss, y.bc_loss),
+            ("critic_loss", x.critic_loss, y.critic_loss),
+            ("actor_loss", x.actor_loss, y.actor_loss),
+            ("q_mean", x.q_mean, y.q_mean),
+            ("kl", x.kl, y.kl),
+            ("var_q", x.var_q, y.var_q),
+        ] {
+            assert!(
+                (u - v).abs() <= 1e-4 * (1.0 + u.abs()),
+                "update {j}: {name} {u} (burn) vs {v} (fused)"
+            );
+        }
+        let (p, q) = (params(&mut burn_l), params(&mut fused_l));
+        let worst = p
+            .iter()
+            .zip(&q)
+            .map(|(a, b)| (a - b).abs())
+            .fold(0.0f32, f32::max);
+        assert!(
+            worst < 1e-4,
+            "update {j}: parameters differ by up to {worst}"
+        );
+    }
+}

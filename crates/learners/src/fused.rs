@@ -1,0 +1,495 @@
+//! The fused CPU engine of the critic ensemble: the same computation as
+//! [`CriticEnsemble`](crate::models::CriticEnsemble) trained through burn's autodiff and Adam,
+//! written out by hand so that one update makes the fewest and largest kernel calls.
+//!
+//! Why: at the paper's sizes (batch 100, K = 4, 400-300) a burn-flex update spends most of its
+//! time outside arithmetic (broadcast matmuls, a tape, one allocation per elementwise op);
+//! `anneal bench train` measures both. Here every buffer is allocated once, each layer is one
+//! sgemm call (the `gemm` crate, which burn-flex also uses) with bias and ReLU fused into the
+//! passes around it, the backward pass computes only the gradients that are needed (weights
+//! for the critic loss, the action input for the actor), Adam and Polyak averaging are single
+//! loops, and the K critics run in parallel on rayon's pool.
+//!
+//! The math, per critic k with layers `z_l = h_{l−1} W_l + b_l`, `h_l = relu(z_l)` (last layer
+//! linear): the critic loss is `Σ_k mean_b (q_kb − y_b)²`, so `∂L/∂q_kb = 2 (q_kb − y_b) / B`;
+//! `∂W_l = h_{l−1}ᵀ ∂z_l`, `∂b_l = Σ_b ∂z_l`, `∂z_{l−1} = (∂z_l W_lᵀ) ⊙ [h_{l−1} > 0]`. Adam is
+//! burn's (= PyTorch's): `p −= lr · m̂ / (√v̂ + ε)`. The test
+//! `fused_engine_equals_burn_autodiff` checks all of it against the burn path.
+
+use crate::models::CriticEnsemble;
+use burn::module::Param;
+use burn::prelude::*;
+use rayon::prelude::*;
+
+/// Adam's constants (burn's defaults for β; ε from the config).
+#[derive(Debug, Clone, Copy)]
+pub struct Adam {
+    pub lr: f32,
+    pub beta1: f32,
+    pub beta2: f32,
+    pub eps: f32,
+}
+
+/// One critic: weights `[in, out]` row-major per layer, its target copy, Adam moments,
+/// gradients and the activations of the last forward pass.
+#[derive(Clone)]
+struct Critic {
+    w: Vec<Vec<f32>>,
+    b: Vec<Vec<f32>>,
+    tw: Vec<Vec<f32>>,
+    tb: Vec<Vec<f32>>,
+    mw: Vec<Vec<f32>>,
+    vw: Vec<Vec<f32>>,
+    mb: Vec<Vec<f32>>,
+    vb: Vec<Vec<f32>>,
+    gw: Vec<Vec<f32>>,
+    gb: Vec<Vec<f32>>,
+    /// Activations `[B, out_l]` of each layer (after ReLU, except the last).
+    h: Vec<Vec<f32>>,
+    /// Gradient scratch `[B, out_l]`.
+    dz: Vec<Vec<f32>>,
+    /// ∂q/∂x of the actor pass `[B, in_0]`.
+    dx: Vec<f32>,
+}
+
+/// `dst[m×n] (+)= a[m×k] · b[k×n]`, row-major `dst`, strides given for `a` and `b`.
+#[allow(clippy::too_many_arguments)]
+#[inline]
+fn mm(
+    m: usize,
+    n: usize,
+    k: usize,
+    dst: &mut [f32],
+    accumulate: bool,
+    a: &[f32],
+    a_rs: isize,
+    a_cs: isize,
+    b: &[f32],
+    b_rs: isize,
+    b_cs: isize,
+) {
+    debug_assert!(dst.len() >= m * n);
+    // SAFETY: the slices cover the strided ranges (checked by the callers' shapes).
+    unsafe {
+        gemm::gemm(
+            m,
+            n,
+            k,
+            dst.as_mut_ptr(),
+            1,
+            n as isize,
+            accumulate,
+            a.as_ptr(),
+            a_cs,
+            a_rs,
+            b.as_ptr(),
+            b_cs,
+            b_rs,
+            if accumulate { 1.0f32 } else { 0.0 },
+            1.0f32,
+            false,
+            false,
+            false,
+            gemm::Parallelism::None,
+        );
+    }
+}
+
+impl Critic {
+    /// Forward pass of `x [B, in_0]` through (online or target) weights; fills `h`.
+    fn forward(&mut self, x: &[f32], bsz: usize, sizes: &[usize], target: bool) {
+        let layers = sizes.len() - 1;
+        for l in 0..layers {
+            let (inp, out) = (sizes[l], sizes[l + 1]);
+            let (w, b) = if target {
+                (&self.tw[l], &self.tb[l])
+            } else {
+                (&self.w[l], &self.b[l])
+            };
+            let (prev, rest) = self.h.split_at_mut(l);
+            let dst = &mut rest[0];
+            for r in 0..bsz {
+                dst[r * out..(r + 1) * out].copy_from_slice(b);
+            }
+            let a: &[f32] = if l == 0 { x } else { &prev[l - 1] };
+            mm(
+                bsz,
+                out,
+                inp,
+                dst,
+                true,
+                a,
+                inp as isize,
+                1,
+                w,
+                out as isize,
+                1,
+            );
+            if l + 1 < layers {
+                for v in dst.iter_mut() {
+                    *v = v.max(0.0);
+                }
+            }
+        }
+    }
+
+    /// Backward from `∂/∂q = dq [B]` (in `dz[last]`): weight gradients when `weights`, and
+    /// `∂/∂x` into `dx` when `input`.
+    fn backward(&mut self, x: &[f32], bsz: usize, sizes: &[usize], weights: bool, input: bool) {
+        let layers = sizes.len() - 1;
+        for l in (0..layers).rev() {
+            let (inp, out) = (sizes[l], sizes[l + 1]);
+            if weights {
+                let a: &[f32] = if l == 0 { x } else { &self.h[l - 1] };
+                // ∂W = aᵀ ∂z: [inp × out] = [inp × B] · [B × out].
+                mm(
+                    inp,
+                    out,
+                    bsz,
+                    &mut self.gw[l],
+                    false,
+                    a,
+                    1,
+                    inp as isize,
+                    &self.dz[l],
+                    out as isize,
+                    1,
+                );
+                let gb = &mut self.gb[l];
+                gb.fill(0.0);
+                for r in 0..bsz {
+                    for (g, d) in gb.iter_mut().zip(&self.dz[l][r * out..(r + 1) * out]) {
+                        *g += d;
+                    }
+                }
+            }
+            if l > 0 {
+                // ∂h_{l−1} = ∂z_l W_lᵀ, then the ReLU mask of h_{l−1}.
+                let (lo, hi) = self.dz.split_at_mut(l);
+                let dprev = &mut lo[l - 1];
+                mm(
+                    bsz,
+                    inp,
+                    out,
+                    dprev,
+                    false,
+                    &hi[0],
+                    out as isize,
+                    1,
+                    &self.w[l],
+                    1,
+                    out as isize,
+                );
+                for (d, h) in dprev.iter_mut().zip(&self.h[l - 1]) {
+                    if *h <= 0.0 {
+                        *d = 0.0;
+                    }
+                }
+            } else if input {
+                mm(
+                    bsz,
+                    inp,
+                    out,
+                    &mut self.dx,
+                    false,
+                    &self.dz[0],
+                    out as isize,
+                    1,
+                    &self.w[0],
+                    1,
+                    out as isize,
+                );
+            }
+        }
+    }
+
+    fn adam(&mut self, opt: &Adam, step: u64) {
+        let t = step as i32;
+        let bc2 = (1.0 - opt.beta2.powi(t)).sqrt();
+        let factor = bc2 / (1.0 - opt.beta1.powi(t));
+        let eps = opt.eps * bc2;
+        let (b1, b2) = (opt.beta1, opt.beta2);
+        let upd = |p: &mut [f32], g: &[f32], m: &mut [f32], v: &mut [f32]| {
+            for i in 0..p.len() {
+                let gi = g[i];
+                let mi = b1 * m[i] + (1.0 - b1) * gi;
+                let vi = b2 * v[i] + (1.0 - b2) * gi * gi;
+                m[i] = mi;
+                v[i] = vi;
+                p[i] -= opt.lr * (mi * factor) / (vi.sqrt() + eps);
+            }
+        };
+        for l in 0..self.w.len() {
+            upd(
+                &mut self.w[l],
+                &self.gw[l],
+                &mut self.mw[l],
+                &mut self.vw[l],
+            );
+            upd(
+                &mut self.b[l],
+                &self.gb[l],
+                &mut self.mb[l],
+                &mut self.vb[l],
+            );
+        }
+    }
+
+    fn polyak(&mut self, rho: f32) {
+        for l in 0..self.w.len() {
+            for (t, o) in self.tw[l].iter_mut().zip(&self.w[l]) {
+                *t = (1.0 - rho) * *t + rho * o;
+            }
+            for (t, o) in self.tb[l].iter_mut().zip(&self.b[l]) {
+                *t = (1.0 - rho) * *t + rho * o;
+            }
+        }
+    }
+}
+
+/// The K critics, their targets and Adam state, for batches of `batch` rows.
+#[derive(Clone)]
+pub struct FusedCritics {
+    sizes: Vec<usize>,
+    batch: usize,
+    critics: Vec<Critic>,
+    /// Adam steps taken.
+    pub step: u64,
+}
+
+fn tensor_vec<const D: usize>(t: Tensor<D>) -> Vec<f32> {
+    t.into_data()
+        .convert::<f32>()
+        .try_to_vec::<f32>()
+        .expect("f32 tensor")
+}
+
+impl FusedCritics {
+    /// Copies the weights of `online` and `target` (burn modules, `[K, in, out]`).
+    pub fn from_modules(online: &CriticEnsemble, target: &CriticEnsemble, batch: usize) -> Self {
+        let k = online.num_critics();
+        let mut sizes = Vec::new();
+        for (i, w) in online.w.iter().enumerate() {
+            let [_, inp, out] = w.val().dims();
+            if i == 0 {
+                sizes.push(inp);
+            }
+            sizes.push(out);
+        }
+        let split = |ps: &[Param<Tensor<3>>]| -> Vec<Vec<Vec<f32>>> {
+            // [layer][k] → per critic
+            let per_layer: Vec<(Vec<f32>, usize)> = ps
+                .iter()
+                .map(|p| {
+                    let [kk, a, b] = p.val().dims();
+                    debug_assert_eq!(kk, k);
+                    (tensor_vec(p.val()), a * b)
+                })
+                .collect();
+            (0..k)
+                .map(|c| {
+                    per_layer
+                        .iter()
+                        .map(|(v, n)| v[c * n..(c + 1) * n].to_vec())
+                        .collect()
+                })
+                .collect()
+        };
+        let (w, b, tw, tb) = (
+            split(&online.w),
+            split(&online.b),
+            split(&target.w),
+            split(&target.b),
+        );
+        let zeros = |v: &Vec<Vec<f32>>| v.iter().map(|x| vec![0.0; x.len()]).collect::<Vec<_>>();
+        let critics = (0..k)
+            .map(|c| Critic {
+                mw: zeros(&w[c]),
+                vw: zeros(&w[c]),
+                mb: zeros(&b[c]),
+                vb: zeros(&b[c]),
+                gw: zeros(&w[c]),
+                gb: zeros(&b[c]),
+                h: sizes[1..].iter().map(|&o| vec![0.0; batch * o]).collect(),
+                dz: sizes[1..].iter().map(|&o| vec![0.0; batch * o]).collect(),
+                dx: vec![0.0; batch * sizes[0]],
+                w: w[c].clone(),
+                b: b[c].clone(),
+                tw: tw[c].clone(),
+                tb: tb[c].clone(),
+            })
+            .collect();
+        FusedCritics {
+            sizes,
+            batch,
+            critics,
+            step: 0,
+        }
+    }
+
+    pub fn num_critics(&self) -> usize {
+        self.critics.len()
+    }
+
+    /// Writes the weights back into burn modules `(online, target)` on `device` (checkpoints,
+    /// evaluation of Q through burn).
+    pub fn to_modules(&self, device: &Device) -> (CriticEnsemble, CriticEnsemble) {
+        let k = self.critics.len();
+        let layers = self.sizes.len() - 1;
+        let stack = |get: &dyn Fn(&Critic, usize) -> Vec<f32>, l: usize, shape: [usize; 3]| {
+            let mut v = Vec::with_capacity(shape.iter().product());
+            for c in &self.critics {
+                v.extend(get(c, l));
+            }
+            Param::from_tensor(Tensor::<3>::from_data(TensorData::new(v, shape), device))
+        };
+        let build = |target: bool| {
+            let mut w = Vec::new();
+            let mut b = Vec::new();
+            for l in 0..layers {
+                let (i, o) = (self.sizes[l], self.sizes[l + 1]);
+                let gw = |c: &Critic, l: usize| {
+                    if target {
+                        c.tw[l].clone()
+                    } else {
+                        c.w[l].clone()
+                    }
+                };
+                let gb = |c: &Critic, l: usize| {
+                    if target {
+                        c.tb[l].clone()
+                    } else {
+                        c.b[l].clone()
+                    }
+                };
+                w.push(stack(&gw, l, [k, i, o]));
+                b.push(stack(&gb, l, [k, 1, o]));
+            }
+            CriticEnsemble { w, b }
+        };
+        (build(false), build(true))
+    }
+
+    /// `mean_k Q̄_k(x)` through the target critics: `[B]`.
+    pub fn target_mean(&mut self, x: &[f32]) -> Vec<f32> {
+        let (bsz, sizes) = (self.batch, self.sizes.clone());
+        self.critics
+            .par_iter_mut()
+            .for_each(|c| c.forward(x, bsz, &sizes, true));
+        let k = self.critics.len() as f32;
+        let last = sizes.len() - 2;
+        (0..bsz)
+            .map(|r| self.critics.iter().map(|c| c.h[last][r]).sum::<f32>() / k)
+            .collect()
+    }
+
+    /// The actor's view: `Q_k(x)` for every critic (`[K × B]`, k-major) and
+    /// `∂ mean_k Q_k / ∂x` restricted to columns `from..` of x (the action): `[B × (in − from)]`.
+    pub fn q_and_input_grad(&mut self, x: &[f32], from: usize) -> (Vec<f32>, Vec<f32>) {
+        let (bsz, sizes) = (self.batch, self.sizes.clone());
+        let k = self.critics.len() as f32;
+        self.critics.par_iter_mut().for_each(|c| {
+            c.forward(x, bsz, &sizes, false);
+            let last = sizes.len() - 2;
+            c.dz[last].fill(1.0 / k);
+            c.backward(x, bsz, &sizes, false, true);
+        });
+        let last = sizes.len() - 2;
+        let q: Vec<f32> = self
+            .critics
+            .iter()
+            .flat_map(|c| c.h[last].iter().copied())
+            .collect();
+        let inp = sizes[0];
+        let ad = inp - from;
+        let mut g = vec![0.0f32; bsz * ad];
+        for c in &self.critics {
+            for r in 0..bsz {
+                for j in 0..ad {
+                    g[r * ad + j] += c.dx[r * inp + from + j];
+                }
+            }
+        }
+        (q, g)
+    }
+
+    /// One Adam step on `Σ_k mean_b (Q_k(x_b) − y_b)²`; returns that loss (before the step).
+    pub fn train_step(&mut self, x: &[f32], y: &[f32], opt: &Adam) -> f64 {
+        let (bsz, sizes) = (self.batch, self.sizes.clone());
+        self.step += 1;
+        let step = self.step;
+        let losses: Vec<f64> = self
+            .critics
+            .par_iter_mut()
+            .map(|c| {
+                c.forward(x, bsz, &sizes, false);
+                let last = sizes.len() - 2;
+                let mut loss = 0.0f64;
+                for r in 0..bsz {
+                    let d = c.h[last][r] - y[r];
+                    loss += (d as f64) * (d as f64);
+                    c.dz[last][r] = 2.0 * d / bsz as f32;
+                }
+                c.backward(x, bsz, &sizes, true, false);
+                c.adam(opt, step);
+                loss / bsz as f64
+            })
+            .collect();
+        losses.iter().sum()
+    }
+
+    /// `target ← (1 − ρ) target + ρ online`.
+    pub fn polyak(&mut self, rho: f32) {
+        self.critics.par_iter_mut().for_each(|c| c.polyak(rho));
+    }
+
+    /// Adam moments and step as raw little-endian f32 (checkpoints; exact resume).
+    pub fn save_state(&self) -> Vec<u8> {
+        let mut out = Vec::new();
+        out.extend_from_slice(b"ANNFUSE1");
+        out.extend_from_slice(&self.step.to_le_bytes());
+        for c in &self.critics {
+            for v in c.mw.iter().chain(&c.vw).chain(&c.mb).chain(&c.vb) {
+                for x in v {
+                    out.extend_from_slice(&x.to_le_bytes());
+                }
+            }
+        }
+        out
+    }
+
+    pub fn load_state(&mut self, bytes: &[u8]) -> Result<(), String> {
+        let need: usize = 16
+            + self
+                .critics
+                .iter()
+                .map(|c| {
+                    4 * (c.mw.iter().chain(&c.vw).chain(&c.mb).chain(&c.vb))
+                        .map(|v| v.len())
+                        .sum::<usize>()
+                })
+                .sum::<usize>();
+        if bytes.len() != need || &bytes[..8] != b"ANNFUSE1" {
+            return Err(format!(
+                "fused critic optimiser state has {} bytes, expected {need} with the ANNFUSE1 tag",
+                bytes.len()
+            ));
+        }
+        self.step = u64::from_le_bytes(bytes[8..16].try_into().expect("8 bytes"));
+        let mut pos = 16;
+        for c in &mut self.critics {
+            for v in
+                c.mw.iter_mut()
+                    .chain(c.vw.iter_mut())
+                    .chain(c.mb.iter_mut())
+                    .chain(c.vb.iter_mut())
+            {
+                for x in v.iter_mut() {
+                    *x = f32::from_le_bytes(bytes[pos..pos + 4].try_into().expect("4 bytes"));
+                    pos += 4;
+                }
+            }
+        }
+        Ok(())
+    }
+}

@@ -307,3 +307,86 @@ fn plot(e: &RunEval, png: &Path) -> Result<()> {
     Figure::new(1, 1).panel(ch).save_png(png, (1000, 600))?;
     Ok(())
 }
+
+/// Evaluation in a background thread while training goes on (`anneal train --eval-every`):
+/// the trainer hands over π snapshots; the thread owns a pool and appends one row per
+/// snapshot to a CSV. A failed evaluation stops the thread and is reported by `finish`.
+pub struct Background {
+    tx: Option<std::sync::mpsc::Sender<(u64, PolicyExport)>>,
+    handle: Option<std::thread::JoinHandle<Result<usize>>>,
+}
+
+impl Background {
+    pub fn start(env_id: &str, episodes: usize, envs: usize, csv: &Path) -> Result<Self> {
+        let pool = VecEnv::start(
+            PoolConfig::new(env_id)
+                .workers(1)
+                .envs_per_worker(envs.max(1)),
+        )
+        .with_context(|| format!("starting a sidecar for {env_id}"))?;
+        let (tx, rx) = std::sync::mpsc::channel::<(u64, PolicyExport)>();
+        let csv = csv.to_path_buf();
+        let resumed = csv.exists();
+        let handle = std::thread::spawn(move || -> Result<usize> {
+            let mut pool = pool;
+            use std::io::Write;
+            let mut f = std::fs::OpenOptions::new()
+                .create(true)
+                .append(true)
+                .open(&csv)
+                .with_context(|| format!("opening {}", csv.display()))?;
+            if !resumed {
+                writeln!(
+                    f,
+                    "update,episodes,mean,std,min,max,mean_length,normalized_mean,seconds"
+                )?;
+            }
+            let cfg = EvalConfig {
+                episodes,
+                seed: 0,
+                deterministic: true,
+            };
+            let mut n = 0;
+            for (update, pol) in rx {
+                let t = Instant::now();
+                let r = evaluate(&mut pool, &mut Exported(pol), &cfg)?;
+                writeln!(
+                    f,
+                    "{update},{episodes},{},{},{},{},{},{},{:.3}",
+                    r.mean,
+                    r.std,
+                    r.min,
+                    r.max,
+                    r.mean_length,
+                    r.normalized.map(|n| n.0.to_string()).unwrap_or_default(),
+                    t.elapsed().as_secs_f64()
+                )?;
+                f.flush()?;
+                n += 1;
+            }
+            pool.close()?;
+            Ok(n)
+        });
+        Ok(Background {
+            tx: Some(tx),
+            handle: Some(handle),
+        })
+    }
+
+    /// Queues π after `update` updates (never blocks the trainer).
+    pub fn submit(&self, update: u64, policy: PolicyExport) {
+        if let Some(tx) = &self.tx {
+            // A closed channel means the thread stopped on an error; `finish` reports it.
+            let _ = tx.send((update, policy));
+        }
+    }
+
+    /// Waits for the queued evaluations; returns how many were written.
+    pub fn finish(mut self) -> Result<usize> {
+        drop(self.tx.take());
+        match self.handle.take().expect("joined once").join() {
+            Ok(r) => r,
+            Err(_) => bail!("the background evaluator panicked"),
+        }
+    }
+}

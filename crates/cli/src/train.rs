@@ -32,6 +32,16 @@ pub struct TrainArgs {
     /// with the `wgpu` / `cuda` feature of anneal-learners).
     #[arg(long, default_value = "fused")]
     pub backend: Backend,
+    /// Evaluate π through the sidecars every N updates in a background thread while training
+    /// goes on; rows go to `eval-during.csv` in the run.
+    #[arg(long)]
+    pub eval_every: Option<u64>,
+    /// Episodes per background evaluation (mean action, seed 0: the same episodes each time).
+    #[arg(long, default_value_t = 10)]
+    pub eval_episodes: usize,
+    /// Sidecar envs of the background evaluator (one worker).
+    #[arg(long, default_value_t = 2)]
+    pub eval_envs: usize,
     /// No progress bar (logs and files only).
     #[arg(long)]
     pub quiet: bool,
@@ -50,6 +60,7 @@ pub fn run(args: TrainArgs) -> Result<()> {
         resume: args.resume,
         device,
         fused: args.backend.fused(),
+        snapshot_every: args.eval_every,
         dataset_path: Some(args.dataset.clone()),
     };
     let bar = if args.quiet {
@@ -61,7 +72,23 @@ pub fn run(args: TrainArgs) -> Result<()> {
         ProgressStyle::with_template("{bar:30} {pos}/{len} updates  {msg}  eta {eta}")
             .expect("template"),
     );
+    let background = match args.eval_every {
+        Some(0) => anyhow::bail!("--eval-every must be positive"),
+        Some(_) => Some(
+            crate::eval_run::Background::start(
+                &ds.meta.env_id,
+                args.eval_episodes,
+                args.eval_envs,
+                &args.out.join("eval-during.csv"),
+            )
+            .context("starting the background evaluator")?,
+        ),
+        None => None,
+    };
     let mut on_progress = |p: &Progress| {
+        if let (Some(b), Some(pol)) = (&background, &p.policy) {
+            b.submit(p.update, pol.clone());
+        }
         bar.set_position(p.update);
         let tau = p
             .tau
@@ -85,6 +112,13 @@ pub fn run(args: TrainArgs) -> Result<()> {
         )
     })?;
     bar.finish_and_clear();
+    if let Some(b) = background {
+        let n = b.finish().context("background evaluation")?;
+        println!(
+            "background evaluation: {n} points in {}",
+            args.out.join("eval-during.csv").display()
+        );
+    }
     let png = args.out.join("curves.png");
     plot_curves(
         &args.out.join("metrics.csv"),

@@ -316,7 +316,20 @@ fn on_a_collected_hopper_dataset_bc_recovers_beta_and_kl_grows_as_tau_decays() {
     );
 
     let cont = dir.path().join("cont");
-    ok(&train(&quick(), &ds_path, &cont, &[]));
+    // With evaluation in the background every 700 updates (it must not change training).
+    ok(&train(
+        &quick(),
+        &ds_path,
+        &cont,
+        &["--eval-every", "700", "--eval-episodes", "2"],
+    ));
+    let during = std::fs::read_to_string(cont.join("eval-during.csv")).unwrap();
+    let updates: Vec<&str> = during
+        .lines()
+        .skip(1)
+        .map(|l| l.split(',').next().unwrap())
+        .collect();
+    assert_eq!(updates, vec!["700", "1400"], "{during}");
     let text = std::fs::read_to_string(cont.join("metrics.csv")).unwrap();
     let mut by_tau: Vec<(f64, Vec<f64>)> = Vec::new();
     for l in text.lines().skip(1) {

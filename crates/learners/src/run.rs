@@ -32,6 +32,8 @@ pub struct RunOptions {
     pub device: Device,
     /// Critics on the fused CPU engine (`crate::fused`).
     pub fused: bool,
+    /// Hand π to the progress callback every this many updates.
+    pub snapshot_every: Option<u64>,
     /// Where the dataset came from (recorded in `run.json`).
     pub dataset_path: Option<PathBuf>,
 }
@@ -45,6 +47,9 @@ pub struct Progress {
     pub kl: f64,
     pub var_ratio: Option<f64>,
     pub updates_per_s: f64,
+    /// π after `update` updates, every `RunOptions::snapshot_every` updates (for evaluation
+    /// in the background while training goes on).
+    pub policy: Option<PolicyExport>,
 }
 
 /// What `selection.json` says.
@@ -360,8 +365,13 @@ pub fn train(
                 .flush()
                 .map_err(|e| LearnerError::io(&metrics_path, e))?;
         }
-        if (j + 1) % 50 == 0 || j + 1 == cfg.total_updates {
+        let snapshot = opts
+            .snapshot_every
+            .filter(|n| *n > 0 && (j + 1) % n == 0)
+            .map(|_| learner.policy_export(Which::Actor));
+        if (j + 1) % 50 == 0 || j + 1 == cfg.total_updates || snapshot.is_some() {
             on_progress(&Progress {
+                policy: snapshot,
                 update: j + 1,
                 total: cfg.total_updates,
                 tau: if opts.algo == Algo::Bc {

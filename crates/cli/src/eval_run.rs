@@ -330,24 +330,30 @@ impl Background {
         let handle = std::thread::spawn(move || -> Result<usize> {
             let mut pool = pool;
             use std::io::Write;
-            let mut f = std::fs::OpenOptions::new()
-                .create(true)
-                .append(true)
-                .open(&csv)
-                .with_context(|| format!("opening {}", csv.display()))?;
-            if !resumed {
-                writeln!(
-                    f,
-                    "update,episodes,mean,std,min,max,mean_length,normalized_mean,seconds"
-                )?;
-            }
             let cfg = EvalConfig {
                 episodes,
                 seed: 0,
                 deterministic: true,
             };
             let mut n = 0;
+            // Opened at the first snapshot: by then the trainer has made the run directory.
+            let mut file: Option<std::fs::File> = None;
             for (update, pol) in rx {
+                if file.is_none() {
+                    let mut f = std::fs::OpenOptions::new()
+                        .create(true)
+                        .append(true)
+                        .open(&csv)
+                        .with_context(|| format!("opening {}", csv.display()))?;
+                    if !resumed {
+                        writeln!(
+                            f,
+                            "update,episodes,mean,std,min,max,mean_length,normalized_mean,seconds"
+                        )?;
+                    }
+                    file = Some(f);
+                }
+                let f = file.as_mut().expect("opened above");
                 let t = Instant::now();
                 let r = evaluate(&mut pool, &mut Exported(pol), &cfg)?;
                 writeln!(

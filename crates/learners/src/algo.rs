@@ -402,13 +402,14 @@ impl Learner {
         }
     }
 
-    /// `a' = μ(s') + σ ε'` and, when τ is finite, `KL(π(·|s') ‖ β(·|s'))`, on plain tensors.
-    fn next_action(
+    /// The s' side of the TD target, shared by both engines, on plain tensors: `s'`,
+    /// `a' = μ(s') + σ ε'` and, when τ is finite and positive, τ with `KL(π(·|s') ‖ β(·|s'))`.
+    fn next_side(
         &self,
         batch: &Batch,
         noise: &Noise,
         phase: Phase,
-    ) -> (Vec<f32>, Option<Vec<f32>>) {
+    ) -> (Tensor<2>, Tensor<2>, Option<(f64, Tensor<1>)>) {
         let (b, od, ad) = (batch.size, self.obs_dim, self.act_dim);
         let p = self.plain.clone();
         let (actor, behavior) = (self.actor.valid(), self.behavior.valid());
@@ -418,12 +419,24 @@ impl Learner {
         let eps2 = self.tensor2(&noise.eps_next, b, ad, &p);
         let a2 = mu2.clone() + ls2.clone().exp().unsqueeze::<2>() * eps2;
         let kl2 = match phase {
-            Phase::Regularised { tau, .. } if tau > 0.0 => {
-                let k = gaussian::kl(mu2, ls2, behavior.mean(s2), behavior.log_std());
-                Some(k.into_data().try_to_vec::<f32>().expect("f32"))
-            }
+            Phase::Regularised { tau, .. } if tau > 0.0 => Some((
+                tau,
+                gaussian::kl(mu2, ls2, behavior.mean(s2.clone()), behavior.log_std()),
+            )),
             _ => None,
         };
+        (s2, a2, kl2)
+    }
+
+    /// [`Learner::next_side`] as plain numbers for the fused engine: a' and KL(π ‖ β)(s').
+    fn next_action(
+        &self,
+        batch: &Batch,
+        noise: &Noise,
+        phase: Phase,
+    ) -> (Vec<f32>, Option<Vec<f32>>) {
+        let (_, a2, kl2) = self.next_side(batch, noise, phase);
+        let kl2 = kl2.map(|(_, k)| k.into_data().try_to_vec::<f32>().expect("f32"));
         (a2.into_data().try_to_vec::<f32>().expect("f32"), kl2)
     }
 
@@ -432,28 +445,12 @@ impl Learner {
     /// tensors (no autodiff graph). Termination stops the bootstrap; truncation does not
     /// (`Batch::terminal` is 1 only on termination).
     fn td_target(&self, batch: &Batch, noise: &Noise, phase: Phase) -> Tensor<1> {
-        let (b, od, ad) = (batch.size, self.obs_dim, self.act_dim);
         let p = self.plain.clone();
-        let (actor, behavior) = (self.actor.valid(), self.behavior.valid());
-        let s2 = self.tensor2(&batch.next_obs, b, od, &p);
-        let mu2 = actor.mean(s2.clone());
-        let ls2 = actor.log_std();
-        let eps2 = self.tensor2(&noise.eps_next, b, ad, &p);
-        let a2 = mu2.clone() + ls2.clone().exp().unsqueeze::<2>() * eps2;
-        let q2 = self
-            .target
-            .forward(s2.clone(), a2)
-            .mean_dim(0)
-            .squeeze_dim::<1>(0); // [B]
-        let tau_v = match phase {
-            Phase::BehaviorCloning => 0.0,
-            Phase::Regularised { tau, .. } => tau,
-        };
-        let v = if tau_v > 0.0 {
-            let kl2 = gaussian::kl(mu2, ls2, behavior.mean(s2), behavior.log_std());
-            q2 - kl2.mul_scalar(tau_v)
-        } else {
-            q2
+        let (s2, a2, kl2) = self.next_side(batch, noise, phase);
+        let q2 = self.target.forward(s2, a2).mean_dim(0).squeeze_dim::<1>(0); // [B]
+        let v = match kl2 {
+            Some((tau, kl2)) => q2 - kl2.mul_scalar(tau),
+            None => q2,
         };
         let r = self.tensor1(&batch.rewards, &p);
         let not_done = self.tensor1(&batch.terminal, &p).neg().add_scalar(1.0);

@@ -261,16 +261,6 @@ pub fn load(dir: &Path, learner: &mut Learner) -> Result<LoopState, LearnerError
     serde_json::from_str(&text).map_err(|e| LearnerError::ckpt(&sp, e))
 }
 
-/// Loads only π from a checkpoint (any checkpoint keeps it).
-pub fn load_actor(dir: &Path, learner: &mut Learner) -> Result<(), LearnerError> {
-    learner.actor = learner
-        .actor
-        .clone()
-        .try_load_file(dir.join("actor.bpk"))
-        .map_err(|e| LearnerError::ckpt(dir, e))?;
-    Ok(())
-}
-
 /// π of a checkpoint as plain numbers, for evaluation: builds the policy module of `cfg`'s
 /// shape on the CPU and loads `actor.bpk` (every checkpoint keeps it).
 pub fn load_policy(

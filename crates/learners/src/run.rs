@@ -418,17 +418,8 @@ pub fn train(
         (_, Algo::Bc) => (end, "behavior cloning: the final policy".into()),
     };
     let sel_dir = ckpt_root.join(checkpoint::dir_name(selected_update));
-    let mut pol = Learner::new(
-        cfg,
-        opts.algo,
-        ds.obs_dim,
-        ds.act_dim,
-        opts.seed,
-        &opts.device,
-    );
-    checkpoint::load_actor(&sel_dir, &mut pol)?;
-    pol.behavior = learner.behavior.clone();
-    let actor = pol.policy_export(Which::Actor);
+    // π of the selected checkpoint, loaded on its own (no second learner with critics).
+    let actor = checkpoint::load_policy(&sel_dir, cfg, ds.obs_dim, ds.act_dim)?;
     let pf = PolicyFile {
         update: selected_update,
         linear: actor.linear(),

@@ -176,36 +176,57 @@ impl Learner {
         Tensor::from_data(TensorData::new(v.to_vec(), [v.len()]), device)
     }
 
-    /// One update `j` of Algorithm 1 (or of a baseline) on `batch`.
-    pub fn update(&mut self, j: u64, batch: &Batch, noise: &Noise) -> UpdateStats {
-        if self.fused.is_some() {
-            return self.update_fused(j, batch, noise);
-        }
+    /// The policy side of an update, shared by both engines (autodiff tensors): line 6's
+    /// behavior loss `−(1/B) Σ log β_ψ(a_i | s_i)`, π_θ(·|s) with its reparameterised sample
+    /// `a = μ + σ ε`, and `KL(π(·|s) ‖ β(·|s))` in closed form with β detached (a fixed
+    /// reference for the actor).
+    fn policy_terms(&self, batch: &Batch, noise: &Noise) -> PolicyTerms {
         let (b, od, ad) = (batch.size, self.obs_dim, self.act_dim);
-        let phase = self.schedule.phase(j);
         let dev = self.device.clone();
         let s = self.tensor2(&batch.obs, b, od, &dev);
         let a = self.tensor2(&batch.actions, b, ad, &dev);
-
-        // ── Line 6: learn the behavior policy, maximise (1/B) Σ log β_ψ(a_i | s_i). ──
         let beta_mean = self.behavior.mean(s.clone());
         let beta_log_std = self.behavior.log_std();
         let bc_loss = gaussian::log_prob(beta_mean.clone(), beta_log_std.clone(), a.clone())
             .mean()
             .neg();
-
-        // π_θ(·|s) and its reparameterised sample a = μ + σ ε.
         let mu = self.actor.mean(s.clone());
         let log_std = self.actor.log_std();
         let eps = self.tensor2(&noise.eps, b, ad, &dev);
         let a_pi = mu.clone() + log_std.clone().exp().unsqueeze::<2>() * eps;
-        // KL(π(·|s) ‖ β(·|s)) in closed form; β is a fixed reference for the actor (detached).
         let kl = gaussian::kl(
             mu.clone(),
             log_std.clone(),
             beta_mean.detach(),
             beta_log_std.detach(),
         );
+        PolicyTerms {
+            s,
+            a,
+            bc_loss,
+            mu,
+            log_std,
+            a_pi,
+            kl,
+        }
+    }
+
+    /// One update `j` of Algorithm 1 (or of a baseline) on `batch`.
+    pub fn update(&mut self, j: u64, batch: &Batch, noise: &Noise) -> UpdateStats {
+        if self.fused.is_some() {
+            return self.update_fused(j, batch, noise);
+        }
+        let phase = self.schedule.phase(j);
+        let dev = self.device.clone();
+        let PolicyTerms {
+            s,
+            a,
+            bc_loss,
+            mu,
+            log_std,
+            a_pi,
+            kl,
+        } = self.policy_terms(batch, noise);
 
         let (critic_loss, actor_loss, q_pi) = if self.algo == Algo::Bc {
             // ── BC baseline: no critic; π by maximum likelihood on the dataset. ──
@@ -296,20 +317,9 @@ impl Learner {
         let (b, od, ad) = (batch.size, self.obs_dim, self.act_dim);
         let phase = self.schedule.phase(j);
         let dev = self.device.clone();
-        let s = self.tensor2(&batch.obs, b, od, &dev);
-        let a = self.tensor2(&batch.actions, b, ad, &dev);
-
-        // ── Line 6: the behavior policy by maximum likelihood. ──
-        let beta_mean = self.behavior.mean(s.clone());
-        let beta_log_std = self.behavior.log_std();
-        let bc_loss = gaussian::log_prob(beta_mean.clone(), beta_log_std.clone(), a)
-            .mean()
-            .neg();
-        let mu = self.actor.mean(s);
-        let log_std = self.actor.log_std();
-        let eps = self.tensor2(&noise.eps, b, ad, &dev);
-        let a_pi = mu.clone() + log_std.clone().exp().unsqueeze::<2>() * eps;
-        let kl = gaussian::kl(mu, log_std, beta_mean.detach(), beta_log_std.detach());
+        let PolicyTerms {
+            bc_loss, a_pi, kl, ..
+        } = self.policy_terms(batch, noise);
 
         // ── Lines 8–9: y = r + γ (1 − terminal) (mean_k Q̄_k(s', a') − τ KL(π ‖ β)(s')). ──
         let (a2, kl2) = self.next_action(batch, noise, phase);
@@ -467,6 +477,18 @@ impl Learner {
         };
         export(p)
     }
+}
+
+/// What [`Learner::policy_terms`] computes: the batch's s and a, β's loss, π's mean,
+/// log-std and sample, and KL(π ‖ β) per row.
+struct PolicyTerms {
+    s: Tensor<2>,
+    a: Tensor<2>,
+    bc_loss: Tensor<1>,
+    mu: Tensor<2>,
+    log_std: Tensor<1>,
+    a_pi: Tensor<2>,
+    kl: Tensor<1>,
 }
 
 /// Rows of `[a | b]`: `a` is `[rows × ac]`, `b` is `[rows × bc]`.

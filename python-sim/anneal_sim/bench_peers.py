@@ -9,6 +9,10 @@ object on stdout::
         -> {"steps_per_s": ..., "steps": ...}        (env steps per second)
     python -m anneal_sim.bench_peers pipe --bytes 64 --iters 20000
         -> {"p50_us": ..., "p99_us": ..., "mean_us": ...}
+    python -m anneal_sim.bench_peers evalloop --policy assets/experts/Hopper-v5.json
+        -> {"episodes_per_s": ..., "steps_per_s": ..., "mean_return": ...}
+    python -m anneal_sim.bench_peers collectloop --policy ... --alpha 0.6 --samples N --out F.npz
+        -> {"transitions_per_s": ..., "load_seconds": ...}
 """
 
 from __future__ import annotations
@@ -151,6 +155,63 @@ def evalloop(policy_file: str, episodes: int, seed: int) -> dict:
     }
 
 
+def collectloop(policy_file: str, alpha: float, samples: int, seed: int, out: str) -> dict:
+    """A plain gymnasium collection of ``samples`` transitions from the behavior mixture
+    β = N(((1−α)θ_opt + αθ_0)ᵀs, 0.5·I) of an anneal expert, one env, into preallocated numpy
+    arrays saved with ``np.savez`` (observation, action, reward, next observation, terminated,
+    truncated): the peer of the collection figure of ``anneal bench all``."""
+    import numpy as np
+
+    doc = json.load(open(policy_file))
+
+    def affine(th):
+        W = np.asarray(th["w"], dtype=np.float64).reshape(th["act_dim"], th["obs_dim"])
+        return W, np.asarray(th["b"], dtype=np.float64)
+
+    (W1, b1), (W0, b0) = affine(doc["theta_opt"]), affine(doc["theta_0"])
+    W, b = (1 - alpha) * W1 + alpha * W0, (1 - alpha) * b1 + alpha * b0
+    std = np.sqrt(0.5)
+    env = _make(doc["env_id"], {})
+    od, ad = W.shape[1], W.shape[0]
+    obs_a = np.empty((samples, od), np.float32)
+    nxt_a = np.empty((samples, od), np.float32)
+    act_a = np.empty((samples, ad), np.float32)
+    rew_a = np.empty(samples, np.float32)
+    term_a = np.empty(samples, np.bool_)
+    trunc_a = np.empty(samples, np.bool_)
+    rng = np.random.default_rng(seed)
+    t0 = time.perf_counter()
+    obs, _ = env.reset(seed=seed)
+    episodes = 0
+    for i in range(samples):
+        a = (W @ obs + b + std * rng.standard_normal(ad)).astype(np.float32)
+        nxt, r, term, trunc, _ = env.step(a)
+        obs_a[i], act_a[i], rew_a[i], nxt_a[i] = obs, a, r, nxt
+        term_a[i], trunc_a[i] = term, trunc
+        if term or trunc:
+            episodes += 1
+            obs, _ = env.reset(seed=seed + episodes)
+        else:
+            obs = nxt
+    collect_s = time.perf_counter() - t0
+    np.savez(out, observations=obs_a, actions=act_a, rewards=rew_a,
+             next_observations=nxt_a, terminals=term_a, timeouts=trunc_a)
+    secs = time.perf_counter() - t0
+    t1 = time.perf_counter()
+    with np.load(out) as z:
+        for k in z.files:
+            z[k]
+    load_s = time.perf_counter() - t1
+    return {
+        "samples": samples,
+        "episodes": episodes,
+        "seconds": secs,
+        "collect_seconds": collect_s,
+        "transitions_per_s": samples / secs,
+        "load_seconds": load_s,
+    }
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="python -m anneal_sim.bench_peers")
     sub = p.add_subparsers(dest="mode", required=True)
@@ -172,6 +233,12 @@ def main(argv=None) -> int:
     d.add_argument("--policy", required=True)
     d.add_argument("--episodes", type=int, default=100)
     d.add_argument("--seed", type=int, default=0)
+    e = sub.add_parser("collectloop", help="plain gymnasium collection from the behavior mixture")
+    e.add_argument("--policy", required=True)
+    e.add_argument("--alpha", type=float, default=0.6)
+    e.add_argument("--samples", type=int, default=100000)
+    e.add_argument("--seed", type=int, default=0)
+    e.add_argument("--out", required=True, help="the .npz file to write")
     args = p.parse_args(argv)
     kwargs = json.loads(args.env_kwargs) if getattr(args, "env_kwargs", None) else {}
     if args.mode == "inproc":
@@ -180,6 +247,8 @@ def main(argv=None) -> int:
         out = async_vec(args.env, args.num_envs, args.steps, args.seed, kwargs)
     elif args.mode == "evalloop":
         out = evalloop(args.policy, args.episodes, args.seed)
+    elif args.mode == "collectloop":
+        out = collectloop(args.policy, args.alpha, args.samples, args.seed, args.out)
     else:
         out = pipe(args.bytes, args.iters)
     print(json.dumps(out), flush=True)

@@ -21,6 +21,18 @@ pub struct CompareArgs {
     /// Also write the table as markdown.
     #[arg(long)]
     pub markdown: Option<PathBuf>,
+    /// Also draw learning curves like the paper's Figure 3 into this directory, one PNG per
+    /// dataset: each method's return at every evaluated checkpoint, mean ± std over seeds,
+    /// with gray vertical lines where the stopping rule took the continuation method's policy.
+    #[arg(long)]
+    pub curves: Option<PathBuf>,
+}
+
+/// One evaluated run, as the table and the curves need it.
+struct Evaluated {
+    dataset: String,
+    method: String,
+    eval: RunEval,
 }
 
 /// The method's column name: the algorithm, with τ for the constant baseline.
@@ -59,6 +71,7 @@ pub fn run(a: CompareArgs) -> Result<()> {
     let mut cells: BTreeMap<String, BTreeMap<String, Vec<f64>>> = BTreeMap::new();
     let mut behavior: BTreeMap<String, Option<f64>> = BTreeMap::new();
     let mut methods: Vec<String> = Vec::new();
+    let mut evaluated: Vec<Evaluated> = Vec::new();
     for run in &a.runs {
         let info = RunInfo::load(run)?;
         let cfg = TrainConfig::load(&run.join("config.toml"))?;
@@ -79,7 +92,7 @@ pub fn run(a: CompareArgs) -> Result<()> {
         cells
             .entry(ds.clone())
             .or_default()
-            .entry(m)
+            .entry(m.clone())
             .or_default()
             .push(sel.mean);
         if !behavior.contains_key(&ds) {
@@ -93,8 +106,13 @@ pub fn run(a: CompareArgs) -> Result<()> {
                     .collect();
                 (!r.is_empty()).then(|| r.iter().sum::<f64>() / r.len() as f64)
             });
-            behavior.insert(ds, b);
+            behavior.insert(ds.clone(), b);
         }
+        evaluated.push(Evaluated {
+            dataset: ds,
+            method: m,
+            eval: ev,
+        });
     }
     let order = |m: &String| match m.as_str() {
         s if s.starts_with("Ours") => 0,
@@ -152,5 +170,128 @@ pub fn run(a: CompareArgs) -> Result<()> {
         std::fs::write(p, md).with_context(|| format!("writing {}", p.display()))?;
         println!("wrote {}", p.display());
     }
+    if let Some(dir) = &a.curves {
+        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+        for ds in cells.keys() {
+            let png = dir.join(format!("{ds}.png"));
+            let runs: Vec<&Evaluated> = evaluated.iter().filter(|e| &e.dataset == ds).collect();
+            curves(
+                ds,
+                &runs,
+                &methods,
+                behavior.get(ds).copied().flatten(),
+                &png,
+            )?;
+            println!("wrote {}", png.display());
+        }
+    }
+    Ok(())
+}
+
+/// Mean and std over seeds of each method's return at each update evaluated in every seed.
+fn method_curve(runs: &[&Evaluated]) -> Vec<(f64, f64, f64)> {
+    let mut updates: Vec<u64> = runs[0].eval.checkpoints.iter().map(|c| c.update).collect();
+    updates.retain(|u| {
+        runs.iter()
+            .all(|r| r.eval.checkpoints.iter().any(|c| c.update == *u))
+    });
+    updates
+        .iter()
+        .map(|u| {
+            let v: Vec<f64> = runs
+                .iter()
+                .map(|r| {
+                    r.eval
+                        .checkpoints
+                        .iter()
+                        .find(|c| c.update == *u)
+                        .map(|c| c.mean)
+                        .expect("retained updates are in every run")
+                })
+                .collect();
+            let (m, s) = mean_std(&v);
+            (*u as f64, m, s)
+        })
+        .collect()
+}
+
+/// Figure 3 of the paper for one dataset.
+fn curves(
+    ds: &str,
+    runs: &[&Evaluated],
+    methods: &[String],
+    behavior: Option<f64>,
+    png: &Path,
+) -> Result<()> {
+    use anneal_plot::{Figure, Legend, LineChart, Series, PALETTE};
+    let mut bands = Vec::new();
+    let mut lines = Vec::new();
+    let (mut lo, mut hi) = (f64::INFINITY, f64::NEG_INFINITY);
+    let (mut x0, mut x1) = (f64::INFINITY, f64::NEG_INFINITY);
+    for (i, m) in methods.iter().enumerate() {
+        let rs: Vec<&Evaluated> = runs.iter().copied().filter(|r| &r.method == m).collect();
+        if rs.is_empty() {
+            continue;
+        }
+        let c = PALETTE[i % PALETTE.len()];
+        let curve = method_curve(&rs);
+        let mean: Vec<(f64, f64)> = curve.iter().map(|&(u, m, _)| (u, m)).collect();
+        let dn: Vec<(f64, f64)> = curve.iter().map(|&(u, m, s)| (u, m - s)).collect();
+        let up: Vec<(f64, f64)> = curve.iter().map(|&(u, m, s)| (u, m + s)).collect();
+        for &(u, m, s) in &curve {
+            lo = lo.min(m - s);
+            hi = hi.max(m + s);
+            x0 = x0.min(u);
+            x1 = x1.max(u);
+        }
+        if rs.len() > 1 {
+            bands.push(Series::band("", &dn, &up).colour(c));
+        }
+        lines.push(Series::line(format!("{m} (n={})", rs.len()), mean).colour(c));
+    }
+    if !lo.is_finite() {
+        bail!("{ds}: no evaluated checkpoints to draw");
+    }
+    if let Some(b) = behavior {
+        lo = lo.min(b);
+        hi = hi.max(b);
+    }
+    let mut ch = LineChart::new(format!("{ds}: return of π at each checkpoint"))
+        .x_label("update")
+        .y_label(format!(
+            "return (mean over {} episodes; mean ± std over seeds)",
+            runs[0].eval.episodes
+        ))
+        .legend(Legend::UpperLeft);
+    for b in bands {
+        ch.push(b);
+    }
+    // The stopping rule's checkpoint of each continuation run: a gray vertical line.
+    let mut first = true;
+    for r in runs.iter().filter(|r| r.method.starts_with("Ours")) {
+        let u = r.eval.selected_update as f64;
+        let name = if first {
+            "stopping rule's checkpoint"
+        } else {
+            ""
+        };
+        first = false;
+        ch.push(
+            Series::dashed(name, vec![(u, lo), (u, hi)])
+                .colour((128, 128, 128))
+                .width(1),
+        );
+    }
+    for l in lines {
+        ch.push(l);
+    }
+    if let Some(b) = behavior {
+        ch.push(
+            Series::dashed("Behavior (dataset mean)", vec![(x0, b), (x1, b)])
+                .colour((0, 0, 0))
+                .width(1),
+        );
+    }
+    Figure::new(1, 1).panel(ch).save_png(png, (1100, 650))?;
     Ok(())
 }

@@ -2,6 +2,7 @@
 //! this is the edge where errors get their context and where process-wide choices are made
 //! (logging, the Ctrl-C handler).
 
+mod bench_all;
 mod bench_env;
 mod bench_eval;
 mod bench_train;
@@ -73,6 +74,9 @@ enum Cmd {
 
 #[derive(Subcommand)]
 enum BenchCmd {
+    /// Every benchmark below (and collection) in one run, into one markdown report with the
+    /// machine, each figure and each ratio against its peer.
+    All(bench_all::BenchAllArgs),
     /// Env steps/s through the bridge against in-process gymnasium and AsyncVectorEnv,
     /// and round-trip latency against a multiprocessing Pipe.
     Env(bench_env::BenchEnvArgs),
@@ -111,6 +115,7 @@ fn run(cli: Cli) -> Result<()> {
         Cmd::Dataset { cmd } => data::run_dataset(cmd),
         Cmd::Gridworld { cmd } => gridworld::run(cmd),
         Cmd::Bench { cmd } => match cmd {
+            BenchCmd::All(a) => bench_all::run(a),
             BenchCmd::Env(a) => bench_env::run(a),
             BenchCmd::Eval(a) => bench_eval::run(a),
             BenchCmd::Train(a) => bench_train::run(a),

@@ -373,9 +373,10 @@ fn on_a_collected_hopper_dataset_bc_recovers_beta_and_kl_grows_as_tau_decays() {
     let a = eval("1", "3");
     let b = eval("2", "1");
     let cks = a["checkpoints"].as_array().unwrap();
-    // J = 400, I = 200, 1400 updates: the end of BC, four τ changes and the final policy.
+    // J = 400, I = 200, 1400 updates: a periodic checkpoint during BC (its policy is kept as a
+    // point of the curve), the end of BC, four τ changes and the final policy.
     let updates: Vec<u64> = cks.iter().map(|c| c["update"].as_u64().unwrap()).collect();
-    assert_eq!(updates, vec![400, 600, 800, 1000, 1200, 1400]);
+    assert_eq!(updates, vec![200, 400, 600, 800, 1000, 1200, 1400]);
     assert_eq!(cks.iter().filter(|c| c["selected"] == true).count(), 1);
     for c in cks {
         assert_eq!(c["returns"].as_array().unwrap().len(), 3);

@@ -6,7 +6,8 @@
 //! place once complete, so `checkpoints/` never holds a partial checkpoint. Older checkpoints
 //! keep their policy (π and β) and manifest; their training state is pruned once a newer full
 //! checkpoint exists, so a million-update run holds one resumable checkpoint plus the policies
-//! of every τ.
+//! of every τ change and every periodic checkpoint (the learning curves of `anneal eval --run`,
+//! for the baselines as well, whose τ never changes).
 
 use crate::algo::Learner;
 use crate::monitor::VarianceMonitor;
@@ -21,7 +22,7 @@ use std::path::{Path, PathBuf};
 pub enum Kind {
     /// Before the first update of a new τ (the end of behavior cloning included).
     TauChange,
-    /// Periodic, for `--resume`.
+    /// Periodic: for `--resume`, and a point of the learning curve.
     Periodic,
     /// After the last update.
     Final,
@@ -173,10 +174,6 @@ pub fn prune(root: &Path) -> Result<(), LearnerError> {
     };
     for (i, (p, m)) in all.iter().enumerate() {
         if i == newest || !m.resumable {
-            continue;
-        }
-        if m.kind == Kind::Periodic {
-            std::fs::remove_dir_all(p).map_err(|e| LearnerError::io(p, e))?;
             continue;
         }
         let mut m2 = m.clone();

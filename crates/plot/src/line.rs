@@ -22,6 +22,9 @@ pub enum LineStyle {
     Dashed,
     /// Unconnected dots (a scatter).
     Points,
+    /// A filled, translucent polygon (the points go along the upper edge and back along the
+    /// lower one): a ± std band. Push bands before the lines they surround.
+    Band,
 }
 
 /// One named series of (x, y) points.
@@ -52,6 +55,12 @@ impl Series {
     }
     pub fn points(name: impl Into<String>, points: Vec<(f64, f64)>) -> Self {
         Series::line(name, points).style(LineStyle::Points)
+    }
+    /// The region between `lower` and `upper` (same x values), filled translucently.
+    pub fn band(name: impl Into<String>, lower: &[(f64, f64)], upper: &[(f64, f64)]) -> Self {
+        let mut pts = upper.to_vec();
+        pts.extend(lower.iter().rev().copied());
+        Series::line(name, pts).style(LineStyle::Band)
     }
     pub fn colour(mut self, c: Rgb) -> Self {
         self.colour = Some(c);
@@ -341,6 +350,22 @@ impl LineChart {
                                         6,
                                         3,
                                         c.stroke_width(width),
+                                    )
+                                });
+                            }
+                        }
+                        LineStyle::Band => {
+                            let a = chart
+                                .$draw(std::iter::once(Polygon::new(
+                                    pts.clone(),
+                                    c.mix(0.18).filled(),
+                                )))
+                                .map_err(e)?;
+                            if !name.is_empty() {
+                                a.label(name).legend(move |(x, y)| {
+                                    Rectangle::new(
+                                        [(x, y - 5), (x + 20, y + 5)],
+                                        c.mix(0.18).filled(),
                                     )
                                 });
                             }

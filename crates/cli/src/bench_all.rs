@@ -1,0 +1,488 @@
+//! `anneal bench all`: every benchmark in one run (the bridge, collection, training updates/s,
+//! evaluation), each against its peer measured in the same run, and one markdown report with
+//! the machine, every figure, every ratio and the target it answers to.
+//!
+//! The benchmarks are the subcommands' own (`bench env`, `bench eval`, `bench train`), run one
+//! after another so that no two share the machine; their raw JSON is kept beside the report.
+//! Collection is measured here: `anneal collect`'s path (the behavior mixture through the
+//! bridge into a dataset file, saved and loaded back) against a plain gymnasium loop that
+//! fills numpy arrays and saves them with `np.savez`.
+
+use crate::{bench_env, bench_eval, bench_train};
+use anneal_datasets::collect::{collect, CollectConfig};
+use anneal_datasets::policy::ExpertFile;
+use anneal_datasets::Dataset;
+use anyhow::{bail, Context, Result};
+use clap::Args;
+use serde_json::{json, Value};
+use sim_bridge::{PoolConfig, VecEnv};
+use std::fmt::Write as _;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+#[derive(Args)]
+pub struct BenchAllArgs {
+    /// The markdown report; the raw JSON of each benchmark goes beside it.
+    #[arg(long, default_value = "bench-out/report.md")]
+    pub out: PathBuf,
+    /// A short run (one round, small sizes) to check that everything runs; its figures are
+    /// not representative.
+    #[arg(long)]
+    pub quick: bool,
+    /// Interleaved rounds of each throughput figure (medians are reported).
+    #[arg(long, default_value_t = 3)]
+    pub rounds: usize,
+    /// Transitions collected by each side in the collection benchmark.
+    #[arg(long, default_value_t = 100_000)]
+    pub collect_samples: usize,
+    /// Timed learner updates per configuration in the training benchmark.
+    #[arg(long, default_value_t = 300)]
+    pub train_updates: u64,
+    /// The expert whose behavior mixture (α = 0.6) is collected and whose θ_opt is evaluated.
+    #[arg(long, default_value = "assets/experts/Hopper-v5.json")]
+    pub expert: PathBuf,
+}
+
+fn read_json(p: &Path) -> Result<Value> {
+    let text = std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?;
+    serde_json::from_str(&text).with_context(|| format!("parsing {}", p.display()))
+}
+
+fn f(v: &Value, path: &[&str]) -> Option<f64> {
+    let mut v = v;
+    for k in path {
+        v = v.get(*k)?;
+    }
+    v.as_f64()
+}
+
+fn fmt(x: Option<f64>, digits: usize) -> String {
+    match x {
+        Some(x) if x.is_finite() => format!("{x:.digits$}"),
+        _ => "-".into(),
+    }
+}
+
+fn ratio(x: Option<f64>) -> String {
+    match x {
+        Some(x) if x.is_finite() => format!("{x:.2}×"),
+        _ => "-".into(),
+    }
+}
+
+/// "met" / "not met" against a target ratio.
+fn verdict(x: Option<f64>, target: f64) -> &'static str {
+    match x {
+        Some(x) if x >= target => "met",
+        Some(_) => "not met",
+        None => "not measured",
+    }
+}
+
+/// Versions of the Python side (and of torch in the peer's venv, when there).
+fn python_versions(python: &Path, modules: &[&str]) -> String {
+    let code = format!(
+        "import importlib, json, sys\nout = {{'python': sys.version.split()[0]}}\nfor m in {modules:?}:\n    try:\n        out[m] = importlib.import_module(m).__version__\n    except Exception:\n        pass\nprint(json.dumps(out))"
+    );
+    std::process::Command::new(python)
+        .args(["-c", &code])
+        .output()
+        .ok()
+        .filter(|o| o.status.success())
+        .and_then(|o| serde_json::from_slice::<Value>(&o.stdout).ok())
+        .and_then(|v| {
+            v.as_object().map(|m| {
+                m.iter()
+                    .map(|(k, v)| format!("{k} {}", v.as_str().unwrap_or("?")))
+                    .collect::<Vec<_>>()
+                    .join(", ")
+            })
+        })
+        .unwrap_or_else(|| format!("({} could not be asked)", python.display()))
+}
+
+/// Collection through the bridge (as `anneal collect` does it) and the plain-loop peer.
+fn bench_collect(expert_path: &Path, samples: usize, dir: &Path) -> Result<Value> {
+    let expert = ExpertFile::load(expert_path)?;
+    let alpha = 0.6;
+    let (w, n) = (2, 4);
+    let file = dir.join("bench-collect.anneal");
+    let cfg = CollectConfig {
+        alpha,
+        samples,
+        seed: 0,
+        action_variance: 0.5,
+        command: "anneal bench all".into(),
+    };
+    eprintln!(
+        "bench all: collecting {samples} transitions of {} through the bridge ({w}×{n}) ...",
+        expert.env_id
+    );
+    let t0 = Instant::now();
+    let mut pool = VecEnv::start(
+        PoolConfig::new(&expert.env_id)
+            .workers(w)
+            .envs_per_worker(n)
+            .seed(0),
+    )?;
+    let ds = collect(&cfg, &expert, &mut pool, |_| {})?;
+    pool.close()?;
+    let collect_s = t0.elapsed().as_secs_f64();
+    ds.save(&file)?;
+    let secs = t0.elapsed().as_secs_f64();
+    drop(ds);
+    let t1 = Instant::now();
+    let back = Dataset::load(&file)?;
+    let load_s = t1.elapsed().as_secs_f64();
+    let bytes = std::fs::metadata(&file).map(|m| m.len()).unwrap_or(0);
+    let n_loaded = back.len();
+    drop(back);
+    let _ = std::fs::remove_file(&file);
+    eprintln!("bench all: the same collection in a plain gymnasium loop ...");
+    let python = sim_bridge::default_python();
+    let npz = dir.join("bench-collect-peer.npz");
+    let out = std::process::Command::new(&python)
+        .args(["-m", "anneal_sim.bench_peers", "collectloop", "--policy"])
+        .arg(expert_path)
+        .args([
+            "--alpha",
+            &alpha.to_string(),
+            "--samples",
+            &samples.to_string(),
+            "--out",
+        ])
+        .arg(&npz)
+        .output()
+        .with_context(|| format!("running {}", python.display()))?;
+    let _ = std::fs::remove_file(&npz);
+    if !out.status.success() {
+        bail!(
+            "collection peer failed: {}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+    }
+    let peer: Value = serde_json::from_slice(&out.stdout).context("collection peer output")?;
+    let ours = samples as f64 / secs;
+    let p = f(&peer, &["transitions_per_s"]);
+    Ok(json!({
+        "benchmark": "collect", "env": expert.env_id, "alpha": alpha, "samples": samples,
+        "workers": w, "envs_per_worker": n,
+        "anneal": {"seconds": secs, "collect_seconds": collect_s, "transitions_per_s": ours,
+                   "load_seconds": load_s, "file_bytes": bytes, "loaded": n_loaded},
+        "peer": peer,
+        "ratios": {"transitions_per_s": p.map(|p| ours / p)},
+    }))
+}
+
+pub fn run(a: BenchAllArgs) -> Result<()> {
+    let t_all = Instant::now();
+    let dir = a
+        .out
+        .parent()
+        .filter(|p| !p.as_os_str().is_empty())
+        .map(Path::to_path_buf)
+        .unwrap_or_else(|| PathBuf::from("."));
+    std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
+    let stem = a
+        .out
+        .file_stem()
+        .map(|s| s.to_string_lossy().into_owned())
+        .unwrap_or_else(|| "report".into());
+    let json_path = |what: &str| dir.join(format!("{stem}-{what}.json"));
+    let rounds = if a.quick { 1 } else { a.rounds.max(1) };
+
+    eprintln!("bench all: 1/4 the bridge (bench env)");
+    bench_env::run(bench_env::BenchEnvArgs {
+        env: "Hopper-v5".into(),
+        workers: 2,
+        envs_per_worker: 4,
+        steps: 40_000,
+        iters: 20_000,
+        rounds,
+        quick: a.quick,
+        spin_us: None,
+        sidecar_spin_us: None,
+        json: Some(json_path("env")),
+    })
+    .context("bench env")?;
+    let env = read_json(&json_path("env"))?;
+
+    eprintln!("bench all: 2/4 collection");
+    let samples = if a.quick {
+        a.collect_samples.min(10_000)
+    } else {
+        a.collect_samples
+    };
+    let col = bench_collect(&a.expert, samples, &dir).context("the collection benchmark")?;
+    std::fs::write(
+        json_path("collect"),
+        serde_json::to_string_pretty(&col)? + "\n",
+    )?;
+
+    eprintln!("bench all: 3/4 training updates/s (bench train)");
+    bench_train::run(bench_train::BenchTrainArgs {
+        json: Some(json_path("train")),
+        updates: if a.quick { 50 } else { a.train_updates },
+        warmup: if a.quick { 5 } else { 20 },
+        rounds,
+        backends: if a.quick {
+            "fused".into()
+        } else {
+            "fused,flex,ndarray".into()
+        },
+        python: None,
+        threads: None,
+    })
+    .context("bench train")?;
+    let train = read_json(&json_path("train"))?;
+
+    eprintln!("bench all: 4/4 evaluation (bench eval)");
+    bench_eval::run(bench_eval::BenchEvalArgs {
+        policy: a.expert.clone(),
+        episodes: if a.quick { 10 } else { 100 },
+        workers: 2,
+        envs_per_worker: 4,
+        json: Some(json_path("eval")),
+    })
+    .context("bench eval")?;
+    let eval = read_json(&json_path("eval"))?;
+
+    let md = report(
+        &a,
+        rounds,
+        &env,
+        &col,
+        &train,
+        &eval,
+        t_all.elapsed().as_secs_f64(),
+    );
+    std::fs::write(&a.out, &md).with_context(|| format!("writing {}", a.out.display()))?;
+    println!(
+        "\n{md}\nwrote {} (raw figures in {}/{stem}-*.json)",
+        a.out.display(),
+        dir.display()
+    );
+    Ok(())
+}
+
+fn report(
+    a: &BenchAllArgs,
+    rounds: usize,
+    env: &Value,
+    col: &Value,
+    train: &Value,
+    eval: &Value,
+    secs: f64,
+) -> String {
+    let mut s = String::new();
+    let machine = &env["machine"];
+    let git = std::process::Command::new("git")
+        .args(["rev-parse", "--short", "HEAD"])
+        .output()
+        .ok()
+        .filter(|o| o.status.success())
+        .map(|o| String::from_utf8_lossy(&o.stdout).trim().to_string())
+        .unwrap_or_else(|| "unknown".into());
+    let when = std::process::Command::new("date")
+        .args(["-u", "+%Y-%m-%d %H:%M UTC"])
+        .output()
+        .map(|o| String::from_utf8_lossy(&o.stdout).trim().to_string())
+        .unwrap_or_default();
+    let sidecar = python_versions(
+        &sim_bridge::default_python(),
+        &["gymnasium", "mujoco", "numpy"],
+    );
+    let _ = writeln!(s, "# anneal benchmark report\n");
+    let _ = writeln!(
+        s,
+        "Command: `{}`  \nanneal {} (commit {git}), {when}; the whole run took {:.0} s.{}\n",
+        std::env::args().collect::<Vec<_>>().join(" "),
+        env!("CARGO_PKG_VERSION"),
+        secs,
+        if a.quick {
+            "  \n**Quick run: one round at small sizes, to check that everything runs. These figures are not representative.**"
+        } else {
+            ""
+        }
+    );
+    let _ = writeln!(
+        s,
+        "Machine: {}, {} cores, {} GiB memory. Sidecar Python: {sidecar}. Throughput figures are medians of {rounds} interleaved round(s) (ours, then the peer, in turn), so a change in the machine's load hits both sides.\n",
+        machine["cpu"].as_str().unwrap_or("unknown"),
+        machine["cores"],
+        fmt(machine["memory_gib"].as_f64(), 1),
+    );
+
+    // The bridge.
+    let fig = &env["figures"];
+    let r = &env["ratios"];
+    let _ = writeln!(s, "## The bridge (`anneal bench env`)\n");
+    let _ = writeln!(
+        s,
+        "Hopper-v5 with uniformly random actions; {} × {} envs for the vectorised rows.\n",
+        env["workers"], env["envs_per_worker"]
+    );
+    let _ = writeln!(s, "| measurement | anneal | peer | ratio | target |");
+    let _ = writeln!(s, "|---|---|---|---|---|");
+    let rr = r["bridge_1env_vs_inprocess"].as_f64();
+    let _ = writeln!(
+        s,
+        "| 1 env, steps/s | {} | {} (in-process gymnasium loop) | {} | ≥ 0.95×: {} |",
+        fmt(fig["bridge_1env_steps_per_s"].as_f64(), 0),
+        fmt(fig["inprocess_1env_steps_per_s"].as_f64(), 0),
+        ratio(rr),
+        verdict(rr, 0.95)
+    );
+    let rr = r["bridge_vec_vs_async_vector_env"].as_f64();
+    let _ = writeln!(
+        s,
+        "| {}×{} envs, steps/s | {} | {} (AsyncVectorEnv, same env count) | {} | ≥ 2.5×: {} |",
+        env["workers"],
+        env["envs_per_worker"],
+        fmt(fig["bridge_vec_steps_per_s"].as_f64(), 0),
+        fmt(fig["async_vector_env_steps_per_s"].as_f64(), 0),
+        ratio(rr),
+        verdict(rr, 2.5)
+    );
+    let rr = r["bridge_vec_vs_inprocess"].as_f64();
+    let _ = writeln!(
+        s,
+        "| {}×{} envs, steps/s | {} | {} (in-process gymnasium loop) | {} | ≥ 1.5×: {} |",
+        env["workers"],
+        env["envs_per_worker"],
+        fmt(fig["bridge_vec_steps_per_s"].as_f64(), 0),
+        fmt(fig["inprocess_1env_steps_per_s"].as_f64(), 0),
+        ratio(rr),
+        verdict(rr, 1.5)
+    );
+    let rr = r["pipe_p50_over_bridge_p50_small"].as_f64();
+    let _ = writeln!(
+        s,
+        "| no-op round trip, small payload, p50 µs (p99) | {} ({}) | {} ({}) (multiprocessing Pipe) | {} faster | ≥ 10×: {} |",
+        fmt(f(fig, &["bridge_noop_small", "p50_us"]), 1),
+        fmt(f(fig, &["bridge_noop_small", "p99_us"]), 1),
+        fmt(f(fig, &["pipe_small", "p50_us"]), 1),
+        fmt(f(fig, &["pipe_small", "p99_us"]), 1),
+        ratio(rr),
+        verdict(rr, 10.0)
+    );
+    let rr = r["pipe_p50_over_bridge_p50_100kb"].as_f64();
+    let _ = writeln!(
+        s,
+        "| no-op round trip, 100 KB u8 observation, p50 µs (p99) | {} ({}) | {} ({}) (multiprocessing Pipe) | {} faster | - |",
+        fmt(f(fig, &["bridge_noop_100kb_u8", "p50_us"]), 1),
+        fmt(f(fig, &["bridge_noop_100kb_u8", "p99_us"]), 1),
+        fmt(f(fig, &["pipe_100kb", "p50_us"]), 1),
+        fmt(f(fig, &["pipe_100kb", "p99_us"]), 1),
+        ratio(rr),
+    );
+
+    // Collection.
+    let _ = writeln!(s, "\n## Collection (`anneal collect`'s path)\n");
+    let _ = writeln!(
+        s,
+        "{} transitions of {} from β with α = {} (θ_opt mixed with θ_0, σ² = 0.5): anneal through the bridge ({}×{} envs) into a checksummed dataset file, saved; the peer is a plain gymnasium loop with one env filling numpy arrays, saved with `np.savez`. Both times include the save.\n",
+        col["samples"], col["env"].as_str().unwrap_or("?"), col["alpha"], col["workers"], col["envs_per_worker"]
+    );
+    let _ = writeln!(s, "| measurement | anneal | peer | ratio |");
+    let _ = writeln!(s, "|---|---|---|---|");
+    let _ = writeln!(
+        s,
+        "| transitions/s | {} | {} | {} |",
+        fmt(f(col, &["anneal", "transitions_per_s"]), 0),
+        fmt(f(col, &["peer", "transitions_per_s"]), 0),
+        ratio(f(col, &["ratios", "transitions_per_s"])),
+    );
+    let samples = col["samples"].as_f64().unwrap_or(f64::NAN);
+    let per_m = |x: Option<f64>| x.map(|x| x * 1e6 / samples);
+    let _ = writeln!(
+        s,
+        "| load the file back, s (scaled to 1M transitions) | {} ({}) | {} ({}) (`np.load`) | - |",
+        fmt(f(col, &["anneal", "load_seconds"]), 3),
+        fmt(per_m(f(col, &["anneal", "load_seconds"])), 3),
+        fmt(f(col, &["peer", "load_seconds"]), 3),
+        fmt(per_m(f(col, &["peer", "load_seconds"])), 3),
+    );
+
+    // Training.
+    let _ = writeln!(s, "\n## Training updates/s (`anneal bench train`)\n");
+    let _ = writeln!(
+        s,
+        "One full update of the continuation learner (β by MLE, K = 4 critics 400-300 with their targets, the linear actor), batch 100, {} threads on both sides, {} timed updates per configuration; the peer is the same update written in PyTorch eager (`scripts/peers/bench_train_torch.py`). GFLOP/s counts the critics' matmuls only.\n",
+        train["threads"], train["updates"]
+    );
+    let _ = writeln!(
+        s,
+        "| sizes | learner | updates/s | GFLOP/s | PyTorch updates/s | ratio | target |"
+    );
+    let _ = writeln!(s, "|---|---|---|---|---|---|---|");
+    for row in train["rows"].as_array().into_iter().flatten() {
+        let rr = row["ratio_vs_pytorch"].as_f64();
+        let peer = match (
+            row["pytorch_updates_per_s"].as_f64(),
+            row["peer_error"].as_str(),
+        ) {
+            (Some(p), _) => format!("{p:.1}"),
+            (None, Some(e)) => format!("peer missing ({})", e.lines().next().unwrap_or("")),
+            _ => "-".into(),
+        };
+        let backend = row["backend"].as_str().unwrap_or("?");
+        let _ = writeln!(
+            s,
+            "| {} ({}+{}) | {} | {} | {} | {} | {} | {} |",
+            row["env"].as_str().unwrap_or("?"),
+            row["obs_dim"],
+            row["act_dim"],
+            backend,
+            fmt(row["updates_per_s"].as_f64(), 1),
+            fmt(row["gflops"].as_f64(), 1),
+            peer,
+            ratio(rr),
+            if backend == "fused" {
+                format!("≥ 1.5×: {}", verdict(rr, 1.5))
+            } else {
+                "-".into()
+            }
+        );
+    }
+    if train["rows"]
+        .as_array()
+        .is_some_and(|r| r.iter().any(|r| r["pytorch_updates_per_s"].is_null()))
+    {
+        let _ = writeln!(
+            s,
+            "\nThe PyTorch peer needs torch: `scripts/peers/install-torch` puts it in `.venv-peers` (PyPI serves only the CUDA build for Linux, about 5 GB; it runs on the CPU)."
+        );
+    }
+
+    // Evaluation.
+    let _ = writeln!(s, "\n## Evaluation (`anneal bench eval`)\n");
+    let _ = writeln!(
+        s,
+        "{} episodes of {} with θ_opt's mean action: anneal's batched evaluator through the bridge ({}×{} envs) against a plain gymnasium loop with the policy in numpy (one env).\n",
+        eval["episodes"], eval["env"].as_str().unwrap_or("?"), eval["workers"], eval["envs_per_worker"]
+    );
+    let _ = writeln!(s, "| measurement | anneal | peer | ratio |");
+    let _ = writeln!(s, "|---|---|---|---|");
+    let _ = writeln!(
+        s,
+        "| episodes/s | {} | {} | {} |",
+        fmt(f(eval, &["anneal", "episodes_per_s"]), 2),
+        fmt(f(eval, &["peer", "episodes_per_s"]), 2),
+        ratio(f(eval, &["ratios", "episodes_per_s"]))
+    );
+    let _ = writeln!(
+        s,
+        "| env steps/s | {} | {} | {} |",
+        fmt(f(eval, &["anneal", "steps_per_s"]), 0),
+        fmt(f(eval, &["peer", "steps_per_s"]), 0),
+        ratio(f(eval, &["ratios", "steps_per_s"]))
+    );
+    let _ = writeln!(
+        s,
+        "| mean return (same episodes: a check, not a speed) | {} | {} | - |",
+        fmt(f(eval, &["anneal", "mean_return"]), 1),
+        fmt(f(eval, &["peer", "mean_return"]), 1)
+    );
+    s
+}

@@ -445,6 +445,16 @@ fn report(
             }
         );
     }
+    if let (Some(one), Some(peak)) = (
+        train["sgemm_gflops_one_core"].as_f64(),
+        train["sgemm_gflops_peak"].as_f64(),
+    ) {
+        let _ = writeln!(
+            s,
+            "\nThe machine's sgemm rate for the critics' largest product ([100×400]·[400×300], the kernel the fused engine calls): {one:.1} GFLOP/s on one core, about {peak:.0} GFLOP/s on {} threads.",
+            train["threads"]
+        );
+    }
     if train["rows"]
         .as_array()
         .is_some_and(|r| r.iter().any(|r| r["pytorch_updates_per_s"].is_null()))

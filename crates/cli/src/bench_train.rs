@@ -231,8 +231,19 @@ pub fn run(args: BenchTrainArgs) -> Result<()> {
         }
     }
     println!("medians of {} interleaved rounds; target: ≥ 1.5× PyTorch; GFLOP/s counts the critics' matmuls only", args.rounds.max(1));
+    // The machine's sgemm rate for the critics' largest product, for the GFLOP/s above.
+    let peak_1 = anneal_learners::fused::sgemm_gflops(cfg.batch_size, 300, 400, 200, 5);
+    println!(
+        "sgemm [{}×400]·[400×300] through the same kernel: {peak_1:.1} GFLOP/s on one core, \
+         so about {:.0} GFLOP/s on {threads} threads",
+        cfg.batch_size,
+        peak_1 * threads as f64
+    );
     if let Some(p) = &args.json {
-        let doc = serde_json::json!({ "threads": threads, "updates": args.updates, "rows": rows });
+        let doc = serde_json::json!({
+            "threads": threads, "updates": args.updates, "rows": rows,
+            "sgemm_gflops_one_core": peak_1, "sgemm_gflops_peak": peak_1 * threads as f64,
+        });
         std::fs::write(p, serde_json::to_string_pretty(&doc)?)
             .with_context(|| format!("writing {}", p.display()))?;
     }

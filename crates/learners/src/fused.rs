@@ -95,6 +95,32 @@ fn mm(
     }
 }
 
+/// The sgemm rate this engine can reach on one core: GFLOP/s of `[m×k]·[k×n]` products
+/// through the same kernel, best of `reps` timings of `iters` products (warm cache). The
+/// machine's peak for the critics' shapes is this × the cores (`anneal bench train` prints it
+/// beside the achieved rate).
+pub fn sgemm_gflops(m: usize, n: usize, k: usize, iters: usize, reps: usize) -> f64 {
+    let a: Vec<f32> = (0..m * k).map(|i| ((i % 7) as f32 - 3.0) * 0.01).collect();
+    let b: Vec<f32> = (0..k * n).map(|i| ((i % 5) as f32 - 2.0) * 0.01).collect();
+    let mut c = vec![0f32; m * n];
+    let run = |c: &mut [f32]| {
+        mm(m, n, k, c, false, &a, k as isize, 1, &b, n as isize, 1);
+    };
+    for _ in 0..iters.min(20) {
+        run(&mut c);
+    }
+    let mut best = f64::INFINITY;
+    for _ in 0..reps.max(1) {
+        let t = std::time::Instant::now();
+        for _ in 0..iters.max(1) {
+            run(&mut c);
+        }
+        best = best.min(t.elapsed().as_secs_f64() / iters.max(1) as f64);
+    }
+    std::hint::black_box(&c);
+    2.0 * (m * n * k) as f64 / best / 1e9
+}
+
 impl Critic {
     /// Forward pass of `x [B, in_0]` through (online or target) weights; fills `h`.
     fn forward(&mut self, x: &[f32], bsz: usize, sizes: &[usize], target: bool) {

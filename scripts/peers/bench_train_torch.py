@@ -6,6 +6,10 @@ One update: behavior MLE step (linear Gaussian β), TD target on no-grad snapsho
 (V(s') = mean_k Q̄_k(s', a') − τ KL(π‖β)), K critics stacked [K, in, out] (one bmm per
 layer), actor step through the critics with ∂Q/∂a only, Polyak step of the target critics.
 Three Adam optimisers (lr 1e-3, eps 1e-8). Prints one JSON line.
+
+With --algo cql: the CQL(H) update of anneal-learners' `crate::cql` instead (SAC actor on
+min_k Q_k with a learned entropy weight, TD target min_k Q̄_k(s', a'), the log-sum-exp
+regulariser over N uniform actions and N samples of π at s and at s', each evaluated at s).
 """
 import argparse
 import json
@@ -25,6 +29,8 @@ def main():
     p.add_argument("--updates", type=int, default=300)
     p.add_argument("--warmup", type=int, default=20)
     p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--algo", choices=["continuation", "cql"], default="continuation")
+    p.add_argument("--cql-samples", type=int, default=10)
     a = p.parse_args()
     torch.set_num_threads(a.threads)
     torch.manual_seed(0)
@@ -110,6 +116,73 @@ def main():
                 tb.mul_(1 - rho).add_(b, alpha=rho)
         return critic_loss.detach().item()  # one read-back per update, like the Rust side
 
+    N, bound, cql_alpha = a.cql_samples, 1.0, 1.0
+    log_alpha = [0.0, 0.0, 0.0, 0]  # value, m, v, t: Adam on SAC's log α by hand, as in Rust
+
+    def log_prob(m, ls, x):
+        z = (x - m) * torch.exp(-ls)
+        return (-0.5 * z * z - ls - 0.5 * LOG2PI).sum(1)
+
+    def update_cql():
+        eps = torch.randn(B, A)
+        eps2 = torch.randn(B, A)
+        u = (torch.rand(B * N, A) * 2 - 1) * bound
+        e_s = torch.randn(B * N, A)
+        e_s2 = torch.randn(B * N, A)
+        bm = s @ beh_w + beh_b
+        bls = beh_ls.clamp(-5, 2)
+        bc_loss = -log_prob(bm, bls, act).mean()
+        ls = actor_ls.clamp(-5, 2)
+        with torch.no_grad():
+            m2 = s2 @ actor_w + actor_b
+            a2 = m2 + torch.exp(ls) * eps2
+            y = r + gamma * (1 - done) * q_all(target, s2, a2).min(0).values
+            s_rep = s.repeat_interleave(N, 0)
+            s2_rep = s2.repeat_interleave(N, 0)
+            mu_s = s_rep @ actor_w + actor_b
+            a_s = mu_s + torch.exp(ls) * e_s
+            lp_s = log_prob(mu_s, ls, a_s)
+            mu_s2 = s2_rep @ actor_w + actor_b
+            a_s2 = mu_s2 + torch.exp(ls) * e_s2
+            lp_s2 = log_prob(mu_s2, ls, a_s2)
+            lp_u = torch.full((B * N,), -A * math.log(2 * bound))
+            lp = torch.cat([lp_u, lp_s, lp_s2]).view(3, B, N).permute(1, 0, 2).reshape(B, 3 * N)
+        q = q_all(critic, s, act)
+        td = ((q - y) ** 2).mean(1).sum()
+        q_cat = q_all(critic, torch.cat([s_rep, s_rep, s_rep]), torch.cat([u, a_s, a_s2]))
+        q_cat = q_cat.view(K, 3, B, N).permute(0, 2, 1, 3).reshape(K, B, 3 * N)
+        reg = (torch.logsumexp(q_cat - lp, dim=2) - q).mean(1)
+        critic_loss = td + cql_alpha * reg.sum()
+        mu = s @ actor_w + actor_b
+        api = mu + torch.exp(ls) * eps
+        lp_pi = log_prob(mu, ls, api)
+        frozen = [(w.detach(), b.detach()) for w, b in critic]
+        qpi = q_all(frozen, s, api)
+        alpha_h = math.exp(log_alpha[0])
+        actor_loss = (alpha_h * lp_pi - qpi.min(0).values).mean()
+        opt_b.zero_grad(set_to_none=True)
+        opt_c.zero_grad(set_to_none=True)
+        opt_a.zero_grad(set_to_none=True)
+        (bc_loss + critic_loss + actor_loss).backward()
+        opt_b.step()
+        opt_c.step()
+        opt_a.step()
+        with torch.no_grad():
+            for (tw, tb), (w, b) in zip(target, critic):
+                tw.mul_(1 - rho).add_(w, alpha=rho)
+                tb.mul_(1 - rho).add_(b, alpha=rho)
+        g = -(lp_pi.detach().mean().item() - A)  # d/d log α of −log α (log π + H̄), H̄ = −A
+        log_alpha[3] += 1
+        log_alpha[1] = 0.9 * log_alpha[1] + 0.1 * g
+        log_alpha[2] = 0.999 * log_alpha[2] + 0.001 * g * g
+        mh = log_alpha[1] / (1 - 0.9 ** log_alpha[3])
+        vh = log_alpha[2] / (1 - 0.999 ** log_alpha[3])
+        log_alpha[0] -= 1e-3 * mh / (math.sqrt(vh) + 1e-8)
+        return critic_loss.detach().item()
+
+    if a.algo == "cql":
+        update = update_cql  # noqa: F811
+
     for _ in range(a.warmup):
         update()
     t0 = time.perf_counter()
@@ -118,6 +191,7 @@ def main():
     dt = time.perf_counter() - t0
     print(json.dumps({
         "peer": "pytorch-eager",
+        "algo": a.algo,
         "torch": torch.__version__,
         "threads": torch.get_num_threads(),
         "updates": a.updates,

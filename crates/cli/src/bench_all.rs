@@ -232,6 +232,8 @@ pub fn run(a: BenchAllArgs) -> Result<()> {
         },
         python: None,
         threads: None,
+        algos: "continuation,cql".into(),
+        cql_updates: if a.quick { 3 } else { 30 },
     })
     .context("bench train")?;
     let train = read_json(&json_path("train"))?;
@@ -408,8 +410,8 @@ fn report(
     let _ = writeln!(s, "\n## Training updates/s (`anneal bench train`)\n");
     let _ = writeln!(
         s,
-        "One full update of the continuation learner (β by MLE, K = 4 critics 400-300 with their targets, the linear actor), batch 100, {} threads on both sides, {} timed updates per configuration; the peer is the same update written in PyTorch eager (`scripts/peers/bench_train_torch.py`). GFLOP/s counts the critics' matmuls only.\n",
-        train["threads"], train["updates"]
+        "One full update of the continuation learner (β by MLE, K = 4 critics 400-300 with their targets, the linear actor), batch 100, {} threads on both sides, {} timed updates per configuration; the peer is the same update written in PyTorch eager (`scripts/peers/bench_train_torch.py`). The CQL(H) rows time the baseline's update (N = 10 proposals of each kind per state, SAC actor) on burn-flex against the same update in PyTorch, {} timed updates. GFLOP/s counts the critics' matmuls only.\n",
+        train["threads"], train["updates"], train["cql_updates"]
     );
     let _ = writeln!(
         s,
@@ -426,7 +428,12 @@ fn report(
             (None, Some(e)) => format!("peer missing ({})", e.lines().next().unwrap_or("")),
             _ => "-".into(),
         };
-        let backend = row["backend"].as_str().unwrap_or("?");
+        let backend = match (row["algo"].as_str(), row["backend"].as_str()) {
+            (Some("cql"), Some(b)) => format!("CQL(H), {b}"),
+            (_, Some(b)) => b.to_string(),
+            _ => "?".into(),
+        };
+        let backend = backend.as_str();
         let _ = writeln!(
             s,
             "| {} ({}+{}) | {} | {} | {} | {} | {} | {} |",

@@ -4,7 +4,7 @@
 //! the same run with the same thread count. Prints a table; `--json FILE` writes the figures.
 
 use anneal_datasets::sample::Batch;
-use anneal_learners::algo::{Learner, Noise};
+use anneal_learners::algo::Learner;
 use anneal_learners::{Algo, Backend, TrainConfig};
 use anyhow::{Context, Result};
 use clap::Args;
@@ -35,12 +35,20 @@ pub struct BenchTrainArgs {
     /// Threads for the peer (and RAYON_NUM_THREADS for the Rust side when set).
     #[arg(long)]
     pub threads: Option<usize>,
+    /// Algorithms to measure (comma-separated): `continuation` (on every --backends) and
+    /// `cql` (CQL(H), N = 10, on burn-flex: the fused engine does not run it).
+    #[arg(long, default_value = "continuation")]
+    pub algos: String,
+    /// Timed updates of CQL per configuration (each costs ~30× a continuation update).
+    #[arg(long, default_value_t = 30)]
+    pub cql_updates: u64,
 }
 
 /// Matmul FLOPs of one full update: the critics' forward on (s, a) with its backward (≈ 3×
 /// forward), the target critics' forward on (s', a') (1×), the actor's pass through the
 /// critics with the input gradient only (≈ 2×).
-fn flops_per_update(obs: usize, act: usize, cfg: &TrainConfig) -> f64 {
+/// For CQL the trained pass covers the batch and its 3N proposals per state.
+fn flops_per_update(obs: usize, act: usize, cfg: &TrainConfig, algo: Algo) -> f64 {
     let mut sizes = vec![obs + act];
     sizes.extend(&cfg.critic_hidden);
     sizes.push(1);
@@ -49,10 +57,16 @@ fn flops_per_update(obs: usize, act: usize, cfg: &TrainConfig) -> f64 {
         .map(|w| 2 * cfg.batch_size * w[0] * w[1])
         .sum::<usize>()
         * cfg.num_critics;
-    6.0 * fwd as f64
+    let trained_rows = match algo {
+        Algo::Cql => 1 + 3 * cfg.cql_samples,
+        _ => 1,
+    };
+    (3 * trained_rows + 3) as f64 * fwd as f64
 }
 
+#[allow(clippy::too_many_arguments)]
 fn measure(
+    algo: Algo,
     backend: Backend,
     obs: usize,
     act: usize,
@@ -61,7 +75,7 @@ fn measure(
     n: u64,
 ) -> Result<f64> {
     let device = backend.device()?;
-    let mut l = Learner::new(cfg, Algo::Continuation, obs, act, 0, &device);
+    let mut l = Learner::new(cfg, algo, obs, act, 0, &device);
     if backend.fused() {
         l.use_fused();
     }
@@ -78,9 +92,13 @@ fn measure(
     for r in batch.rewards.iter_mut() {
         *r = rng.random_range(-1.0..1.0);
     }
-    let mut noise = Noise::new(cfg.batch_size, act);
-    // Updates past J, so every part of the update runs (τ finite, KL in the value).
-    let j0 = cfg.bc_updates;
+    let mut noise = l.noise();
+    // Updates past J (past CQL's warm-up), so every part of the update runs (τ finite, KL
+    // in the value; CQL's actor on the critics).
+    let j0 = match algo {
+        Algo::Cql => cfg.cql_bc_warmup,
+        _ => cfg.bc_updates,
+    };
     for j in 0..warmup {
         noise.fill(0, j0 + j);
         l.update(j0 + j, &batch, &noise);
@@ -95,11 +113,16 @@ fn measure(
 
 fn peer(
     python: &std::path::Path,
+    algo: Algo,
     obs: usize,
     act: usize,
     args: &BenchTrainArgs,
     threads: usize,
 ) -> Result<f64, String> {
+    let updates = match algo {
+        Algo::Cql => args.cql_updates,
+        _ => args.updates,
+    };
     let script =
         PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../scripts/peers/bench_train_torch.py");
     let out = std::process::Command::new(python)
@@ -107,11 +130,12 @@ fn peer(
         .args(["--obs", &obs.to_string(), "--act", &act.to_string()])
         .args([
             "--updates",
-            &args.updates.to_string(),
+            &updates.to_string(),
             "--warmup",
-            &args.warmup.to_string(),
+            &args.warmup.min(updates).to_string(),
         ])
         .args(["--threads", &threads.to_string()])
+        .args(["--algo", &algo.to_string()])
         .output()
         .map_err(|e| format!("cannot run {}: {e}", python.display()))?;
     if !out.status.success() {
@@ -169,12 +193,23 @@ pub fn run(args: BenchTrainArgs) -> Result<()> {
         .split(',')
         .map(|b| b.trim().parse::<Backend>().map_err(anyhow::Error::msg))
         .collect::<Result<_>>()?;
+    let algos: Vec<Algo> = args
+        .algos
+        .split(',')
+        .map(|a| a.trim().parse::<Algo>().map_err(anyhow::Error::msg))
+        .collect::<Result<_>>()?;
+    if let Some(a) = algos
+        .iter()
+        .find(|a| !matches!(a, Algo::Continuation | Algo::Cql))
+    {
+        anyhow::bail!("bench train measures continuation and cql, not {a}");
+    }
     println!(
-        "full update (behavior + {} critics {:?} + actor + targets), batch {}, {} threads, {} timed updates",
-        cfg.num_critics, cfg.critic_hidden, cfg.batch_size, threads, args.updates
+        "full update (behavior + {} critics {:?} + actor + targets), batch {}, {} threads, {} timed updates ({} for CQL)",
+        cfg.num_critics, cfg.critic_hidden, cfg.batch_size, threads, args.updates, args.cql_updates
     );
     println!(
-        "{:<10} {:<10} {:>10} {:>10} {:>14}",
+        "{:<10} {:<18} {:>10} {:>10} {:>14}",
         "env", "learner", "updates/s", "GFLOP/s", "vs PyTorch"
     );
     let mut rows = Vec::new();
@@ -182,52 +217,65 @@ pub fn run(args: BenchTrainArgs) -> Result<()> {
         v.sort_by(|a, b| a.total_cmp(b));
         v[v.len() / 2]
     };
-    for (env, obs, act) in [("Hopper", 11usize, 3usize), ("Walker2d", 17, 6)] {
-        let flops = flops_per_update(obs, act, &cfg);
-        // Interleaved rounds, median of each: a change in machine load hits all alike.
-        let mut torch_rates = Vec::new();
-        let mut torch_err = None;
-        let mut rates: Vec<Vec<f64>> = vec![Vec::new(); backends.len()];
-        for _ in 0..args.rounds.max(1) {
-            match peer(&python, obs, act, &args, threads) {
-                Ok(r) => torch_rates.push(r),
-                Err(e) => torch_err = Some(e),
+    for &algo in &algos {
+        // CQL runs on burn's autodiff only (its regulariser is not in the fused engine).
+        let (bks, n) = match algo {
+            Algo::Cql => (vec![Backend::Flex], args.cql_updates),
+            _ => (backends.clone(), args.updates),
+        };
+        for (env, obs, act) in [("Hopper", 11usize, 3usize), ("Walker2d", 17, 6)] {
+            let flops = flops_per_update(obs, act, &cfg, algo);
+            // Interleaved rounds, median of each: a change in machine load hits all alike.
+            let mut torch_rates = Vec::new();
+            let mut torch_err = None;
+            let mut rates: Vec<Vec<f64>> = vec![Vec::new(); bks.len()];
+            for _ in 0..args.rounds.max(1) {
+                match peer(&python, algo, obs, act, &args, threads) {
+                    Ok(r) => torch_rates.push(r),
+                    Err(e) => torch_err = Some(e),
+                }
+                for (i, b) in bks.iter().enumerate() {
+                    rates[i].push(
+                        measure(algo, *b, obs, act, &cfg, args.warmup.min(n), n)
+                            .with_context(|| format!("measuring {algo} {b:?} on {env} sizes"))?,
+                    );
+                }
             }
-            for (i, b) in backends.iter().enumerate() {
-                rates[i].push(
-                    measure(*b, obs, act, &cfg, args.warmup, args.updates)
-                        .with_context(|| format!("measuring {b:?} on {env} sizes"))?,
+            let torch_rate = (!torch_rates.is_empty()).then(|| median(torch_rates.clone()));
+            let label = |b: &str| match algo {
+                Algo::Cql => format!("cql/{b}"),
+                _ => b.to_string(),
+            };
+            match (torch_rate, &torch_err) {
+                (Some(r), _) => println!(
+                    "{env:<10} {:<18} {r:>10.1} {:>10.1} {:>14}",
+                    label("pytorch"),
+                    r * flops / 1e9,
+                    "1.00×"
+                ),
+                (None, Some(e)) => println!("{env:<10} {:<18} {e}", label("pytorch")),
+                (None, None) => {}
+            }
+            for (i, b) in bks.iter().enumerate() {
+                let rate = median(rates[i].clone());
+                let ratio = torch_rate.map(|t| rate / t);
+                let name = format!("{b:?}").to_lowercase();
+                println!(
+                    "{env:<10} {:<18} {rate:>10.1} {:>10.1} {:>14}",
+                    label(&name),
+                    rate * flops / 1e9,
+                    ratio
+                        .map(|r| format!("{r:.2}×"))
+                        .unwrap_or_else(|| "peer missing".into())
                 );
+                rows.push(serde_json::json!({
+                    "algo": algo.to_string(),
+                    "env": env, "obs_dim": obs, "act_dim": act, "backend": name,
+                    "updates_per_s": rate, "rounds": rates[i], "gflops": rate * flops / 1e9,
+                    "flops_per_update": flops, "pytorch_updates_per_s": torch_rate,
+                    "pytorch_rounds": torch_rates, "ratio_vs_pytorch": ratio, "peer_error": torch_err,
+                }));
             }
-        }
-        let torch_rate = (!torch_rates.is_empty()).then(|| median(torch_rates.clone()));
-        match (torch_rate, &torch_err) {
-            (Some(r), _) => println!(
-                "{env:<10} {:<10} {r:>10.1} {:>10.1} {:>14}",
-                "pytorch",
-                r * flops / 1e9,
-                "1.00×"
-            ),
-            (None, Some(e)) => println!("{env:<10} {:<10} {e}", "pytorch"),
-            (None, None) => {}
-        }
-        for (i, b) in backends.iter().enumerate() {
-            let rate = median(rates[i].clone());
-            let ratio = torch_rate.map(|t| rate / t);
-            println!(
-                "{env:<10} {:<10} {rate:>10.1} {:>10.1} {:>14}",
-                format!("{b:?}").to_lowercase(),
-                rate * flops / 1e9,
-                ratio
-                    .map(|r| format!("{r:.2}×"))
-                    .unwrap_or_else(|| "peer missing".into())
-            );
-            rows.push(serde_json::json!({
-                "env": env, "obs_dim": obs, "act_dim": act, "backend": format!("{b:?}").to_lowercase(),
-                "updates_per_s": rate, "rounds": rates[i], "gflops": rate * flops / 1e9,
-                "flops_per_update": flops, "pytorch_updates_per_s": torch_rate,
-                "pytorch_rounds": torch_rates, "ratio_vs_pytorch": ratio, "peer_error": torch_err,
-            }));
         }
     }
     println!("medians of {} interleaved rounds; target: ≥ 1.5× PyTorch; GFLOP/s counts the critics' matmuls only", args.rounds.max(1));
@@ -241,7 +289,7 @@ pub fn run(args: BenchTrainArgs) -> Result<()> {
     );
     if let Some(p) = &args.json {
         let doc = serde_json::json!({
-            "threads": threads, "updates": args.updates, "rows": rows,
+            "threads": threads, "updates": args.updates, "cql_updates": args.cql_updates, "rows": rows,
             "sgemm_gflops_one_core": peak_1, "sgemm_gflops_peak": peak_1 * threads as f64,
         });
         std::fs::write(p, serde_json::to_string_pretty(&doc)?)

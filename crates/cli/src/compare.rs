@@ -6,7 +6,7 @@
 
 use crate::eval_run::RunEval;
 use crate::table::Table;
-use anneal_learners::run::RunInfo;
+use anneal_learners::run::{RunInfo, Selection};
 use anneal_learners::{Algo, TrainConfig};
 use anyhow::{bail, Context, Result};
 use clap::Args;
@@ -41,6 +41,12 @@ fn method(info: &RunInfo, cfg: &TrainConfig) -> String {
         Algo::Continuation => "Ours (continuation)".into(),
         Algo::Constant => format!("Constant τ={}", cfg.constant_tau),
         Algo::Bc => "BC".into(),
+        Algo::Cql => match cfg.cql_variant {
+            anneal_learners::CqlVariant::H => format!("CQL(H) α={}", cfg.cql_alpha),
+            anneal_learners::CqlVariant::Rho => {
+                format!("CQL(ρ) threshold={}", cfg.cql_lagrange_threshold)
+            }
+        },
     }
 }
 
@@ -72,6 +78,8 @@ pub fn run(a: CompareArgs) -> Result<()> {
     let mut behavior: BTreeMap<String, Option<f64>> = BTreeMap::new();
     let mut methods: Vec<String> = Vec::new();
     let mut evaluated: Vec<Evaluated> = Vec::new();
+    // dataset → method → the updates at which runs diverged
+    let mut diverged: BTreeMap<String, BTreeMap<String, Vec<u64>>> = BTreeMap::new();
     for run in &a.runs {
         let info = RunInfo::load(run)?;
         let cfg = TrainConfig::load(&run.join("config.toml"))?;
@@ -86,6 +94,14 @@ pub fn run(a: CompareArgs) -> Result<()> {
         };
         let ds = dataset_label(&info);
         let m = method(&info, &cfg);
+        if let Some(u) = Selection::load(run).ok().and_then(|s| s.diverged_at) {
+            diverged
+                .entry(ds.clone())
+                .or_default()
+                .entry(m.clone())
+                .or_default()
+                .push(u);
+        }
         if !methods.contains(&m) {
             methods.push(m.clone());
         }
@@ -117,7 +133,8 @@ pub fn run(a: CompareArgs) -> Result<()> {
     let order = |m: &String| match m.as_str() {
         s if s.starts_with("Ours") => 0,
         s if s.starts_with("Constant") => 1,
-        _ => 2,
+        "BC" => 2,
+        _ => 3,
     };
     methods.sort_by_key(|m| (order(m), m.clone()));
     let mut header = vec!["dataset".to_string(), "Behavior".to_string()];
@@ -145,7 +162,9 @@ pub fn run(a: CompareArgs) -> Result<()> {
             match row.get(m) {
                 Some(v) => {
                     let (mu, sd) = mean_std(v);
-                    let s = format!("{mu:.1} ± {sd:.1} (n={})", v.len());
+                    let dv = diverged.get(ds).and_then(|r| r.get(m));
+                    let mark = if dv.is_some() { " †" } else { "" };
+                    let s = format!("{mu:.1} ± {sd:.1} (n={}){mark}", v.len());
                     if mu == best {
                         t.push(format!("*{s}"));
                         m_cells.push(format!("**{s}**"));
@@ -165,8 +184,24 @@ pub fn run(a: CompareArgs) -> Result<()> {
     }
     println!("{}", term.render());
     println!("return of the selected checkpoint, mean ± std over seeds (n = seeds); * best per row; Behavior = mean return of the dataset's complete episodes");
+    let mut notes = String::new();
+    for (ds, row) in &diverged {
+        for (m, ups) in row {
+            let n = cells.get(ds).and_then(|r| r.get(m)).map_or(0, |v| v.len());
+            notes.push_str(&format!(
+                "† {ds}, {m}: training diverged in {} of {n} seed(s) (at update {}); those seeds count with their last good checkpoint.\n",
+                ups.len(),
+                ups.iter().map(|u| u.to_string()).collect::<Vec<_>>().join(", ")
+            ));
+        }
+    }
+    print!("{notes}");
     if let Some(p) = &a.markdown {
         md.push_str("\nReturn of the checkpoint each run's rule selected, mean ± std over seeds (n = seeds); bold: best per row. Behavior: mean return of the dataset's complete episodes.\n");
+        if !notes.is_empty() {
+            md.push('\n');
+            md.push_str(&notes.replace('\n', "\n\n"));
+        }
         std::fs::write(p, md).with_context(|| format!("writing {}", p.display()))?;
         println!("wrote {}", p.display());
     }

@@ -19,7 +19,7 @@ pub struct TrainArgs {
     /// The run directory, e.g. runs/NAME.
     #[arg(long)]
     pub out: PathBuf,
-    /// Algorithm: continuation, constant or bc; the config's `algo` when not given.
+    /// Algorithm: continuation, constant, bc or cql; the config's `algo` when not given.
     #[arg(long)]
     pub algo: Option<Algo>,
     #[arg(long, default_value_t = 0)]

@@ -264,6 +264,18 @@ fn bad_input_is_refused_with_a_clear_error() {
         Path::new(named).join("actor.bpk").exists(),
         "the last good checkpoint {named} is kept: {e}"
     );
+    // The outcome is recorded: selection.json names that checkpoint and where it diverged.
+    let sel: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("selection.json")).unwrap())
+            .unwrap();
+    assert_eq!(sel["checkpoint"].as_str().unwrap(), named, "{sel}");
+    let at = sel["diverged_at"].as_u64().expect("diverged_at");
+    assert!(
+        e.contains(&format!("diverged at update {at}")),
+        "{e} / {sel}"
+    );
+    assert!(sel["selected_update"].as_u64().unwrap() <= at);
+    assert!(out.join("policy.json").exists());
 }
 
 #[test]

@@ -11,6 +11,9 @@
 //! - **BC**: the actor is fitted to the dataset's actions by maximum likelihood, like β; no
 //!   critic is trained (lines 8–9 and the critic part of 11 are skipped).
 //!
+//! The baselines of Table 1 that are not this method have their own modules and share the
+//! learner's networks, data path and checkpoints: CQL in `crate::cql`.
+//!
 //! Choices the paper leaves open, made here: during behavior cloning the critics evaluate π
 //! with `V(s') = mean_k E Q_k(s', a')` (the KL weight of the value is 0 while the actor's is
 //! ∞; π ≈ β then, so the penalty would be ≈ 0 anyway), which lets the reference x of the
@@ -54,6 +57,11 @@ pub struct UpdateStats {
 pub struct Noise {
     pub eps: Vec<f32>,
     pub eps_next: Vec<f32>,
+    /// Further draws an algorithm needs (CQL: uniform actions in [−1, 1] first, then
+    /// standard normals); empty for the others. [`Learner::noise`] sizes it.
+    pub extra: Vec<f32>,
+    /// How many of `extra` are uniform.
+    pub extra_uniform: usize,
 }
 
 impl Noise {
@@ -61,6 +69,8 @@ impl Noise {
         Noise {
             eps: vec![0.0; batch * act_dim],
             eps_next: vec![0.0; batch * act_dim],
+            extra: Vec::new(),
+            extra_uniform: 0,
         }
     }
     pub fn fill(&mut self, seed: u64, update: u64) {
@@ -68,6 +78,15 @@ impl Noise {
         let mut rng = rand::rngs::StdRng::seed_from_u64(mixed);
         for x in self.eps.iter_mut().chain(self.eps_next.iter_mut()) {
             *x = StandardNormal.sample(&mut rng);
+        }
+        // After ε and ε', so those do not depend on whether extra draws are made.
+        let u = self.extra_uniform;
+        for (i, x) in self.extra.iter_mut().enumerate() {
+            *x = if i < u {
+                rand::Rng::random_range(&mut rng, -1.0f32..1.0)
+            } else {
+                StandardNormal.sample(&mut rng)
+            };
         }
     }
 }
@@ -94,6 +113,8 @@ pub struct Learner {
     /// critic weights, their targets and their Adam state, and `critic` / `target` are
     /// refreshed from it only by [`Learner::sync_critics`] (checkpoints do it).
     pub fused: Option<FusedCritics>,
+    /// CQL's entropy weight and Lagrange multiplier (`crate::cql`), for `Algo::Cql`.
+    pub cql: Option<crate::cql::CqlState>,
 }
 
 impl Learner {
@@ -121,6 +142,13 @@ impl Learner {
                 decay: 1.0,
                 every: cfg.tau_every,
             },
+            // CQL has no τ; its schedule only marks the actor's warm-up (no τ is used).
+            Algo::Cql => TauSchedule {
+                bc_updates: cfg.cql_bc_warmup,
+                tau0: 0.0,
+                decay: 1.0,
+                every: cfg.tau_every,
+            },
             Algo::Continuation | Algo::Bc => TauSchedule {
                 bc_updates: cfg.bc_updates,
                 tau0: cfg.tau0,
@@ -144,13 +172,33 @@ impl Learner {
             critic_opt: adam(),
             schedule,
             fused: None,
+            cql: (algo == Algo::Cql).then(crate::cql::CqlState::default),
         }
     }
 
+    /// The random numbers one update of this learner draws, sized for its algorithm.
+    pub fn noise(&self) -> Noise {
+        let mut n = Noise::new(self.cfg.batch_size, self.act_dim);
+        if self.algo == Algo::Cql {
+            let m = self.cfg.batch_size * self.cfg.cql_samples * self.act_dim;
+            n.extra = vec![
+                0.0;
+                crate::cql::extra_noise_len(
+                    self.cfg.batch_size,
+                    self.act_dim,
+                    self.cfg.cql_samples,
+                )
+            ];
+            n.extra_uniform = m;
+        }
+        n
+    }
+
     /// Moves the critics to the fused CPU engine (same math, fewer and larger kernels; see
-    /// `crate::fused`). Not used by BC, which has no critic.
+    /// `crate::fused`). Not used by BC, which has no critic, nor by CQL, whose regulariser
+    /// needs the critics at many actions per state (it runs on burn's autodiff).
     pub fn use_fused(&mut self) {
-        if self.algo != Algo::Bc {
+        if self.algo.uses_tau() {
             self.fused = Some(FusedCritics::from_modules(
                 &self.critic,
                 &self.target,
@@ -168,11 +216,17 @@ impl Learner {
         }
     }
 
-    fn tensor2(&self, v: &[f32], rows: usize, cols: usize, device: &Device) -> Tensor<2> {
+    pub(crate) fn tensor2(
+        &self,
+        v: &[f32],
+        rows: usize,
+        cols: usize,
+        device: &Device,
+    ) -> Tensor<2> {
         Tensor::from_data(TensorData::new(v.to_vec(), [rows, cols]), device)
     }
 
-    fn tensor1(&self, v: &[f32], device: &Device) -> Tensor<1> {
+    pub(crate) fn tensor1(&self, v: &[f32], device: &Device) -> Tensor<1> {
         Tensor::from_data(TensorData::new(v.to_vec(), [v.len()]), device)
     }
 
@@ -180,7 +234,7 @@ impl Learner {
     /// behavior loss `−(1/B) Σ log β_ψ(a_i | s_i)`, π_θ(·|s) with its reparameterised sample
     /// `a = μ + σ ε`, and `KL(π(·|s) ‖ β(·|s))` in closed form with β detached (a fixed
     /// reference for the actor).
-    fn policy_terms(&self, batch: &Batch, noise: &Noise) -> PolicyTerms {
+    pub(crate) fn policy_terms(&self, batch: &Batch, noise: &Noise) -> PolicyTerms {
         let (b, od, ad) = (batch.size, self.obs_dim, self.act_dim);
         let dev = self.device.clone();
         let s = self.tensor2(&batch.obs, b, od, &dev);
@@ -213,6 +267,9 @@ impl Learner {
 
     /// One update `j` of Algorithm 1 (or of a baseline) on `batch`.
     pub fn update(&mut self, j: u64, batch: &Batch, noise: &Noise) -> UpdateStats {
+        if self.algo == Algo::Cql {
+            return self.update_cql(j, batch, noise);
+        }
         if self.fused.is_some() {
             return self.update_fused(j, batch, noise);
         }
@@ -414,7 +471,7 @@ impl Learner {
 
     /// The s' side of the TD target, shared by both engines, on plain tensors: `s'`,
     /// `a' = μ(s') + σ ε'` and, when τ is finite and positive, τ with `KL(π(·|s') ‖ β(·|s'))`.
-    fn next_side(
+    pub(crate) fn next_side(
         &self,
         batch: &Batch,
         noise: &Noise,
@@ -481,14 +538,14 @@ impl Learner {
 
 /// What [`Learner::policy_terms`] computes: the batch's s and a, β's loss, π's mean,
 /// log-std and sample, and KL(π ‖ β) per row.
-struct PolicyTerms {
-    s: Tensor<2>,
-    a: Tensor<2>,
-    bc_loss: Tensor<1>,
-    mu: Tensor<2>,
-    log_std: Tensor<1>,
-    a_pi: Tensor<2>,
-    kl: Tensor<1>,
+pub(crate) struct PolicyTerms {
+    pub(crate) s: Tensor<2>,
+    pub(crate) a: Tensor<2>,
+    pub(crate) bc_loss: Tensor<1>,
+    pub(crate) mu: Tensor<2>,
+    pub(crate) log_std: Tensor<1>,
+    pub(crate) a_pi: Tensor<2>,
+    pub(crate) kl: Tensor<1>,
 }
 
 /// Rows of `[a | b]`: `a` is `[rows × ac]`, `b` is `[rows × bc]`.

@@ -69,6 +69,9 @@ const STATE_FILES: [&str; 7] = [
 /// The fused engine's Adam state (`crate::fused`), present when the run used it.
 const FUSED_STATE: &str = "critic-fused.bin";
 
+/// CQL's scalars (`crate::cql::CqlState`), present for CQL runs.
+const CQL_STATE: &str = "cql.json";
+
 pub fn dir_name(update: u64) -> String {
     format!("u{update:010}")
 }
@@ -125,6 +128,9 @@ pub fn save(
         .critic_opt
         .save(tmp.join("critic-opt.bpk"))
         .map_err(err)?;
+    if let Some(c) = &learner.cql {
+        write_json(&tmp.join(CQL_STATE), c)?;
+    }
     write_json(&tmp.join("state.json"), state)?;
     write_json(&tmp.join("manifest.json"), manifest)?;
     let dst = root.join(&name);
@@ -183,6 +189,7 @@ pub fn prune(root: &Path) -> Result<(), LearnerError> {
             let _ = std::fs::remove_file(p.join(f));
         }
         let _ = std::fs::remove_file(p.join(FUSED_STATE));
+        let _ = std::fs::remove_file(p.join(CQL_STATE));
     }
     Ok(())
 }
@@ -252,6 +259,12 @@ pub fn load(dir: &Path, learner: &mut Learner) -> Result<LoopState, LearnerError
         f.load_state(&bytes)
             .map_err(|e| LearnerError::ckpt(&p, e))?;
         learner.fused = Some(f);
+    }
+    if learner.cql.is_some() {
+        let p = dir.join(CQL_STATE);
+        let text = std::fs::read_to_string(&p)
+            .map_err(|e| LearnerError::ckpt(dir, format!("{CQL_STATE}: {e}")))?;
+        learner.cql = Some(serde_json::from_str(&text).map_err(|e| LearnerError::ckpt(&p, e))?);
     }
     let sp = dir.join("state.json");
     let text = std::fs::read_to_string(&sp).map_err(|e| LearnerError::io(&sp, e))?;

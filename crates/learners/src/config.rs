@@ -18,6 +18,29 @@ pub enum Algo {
     Constant,
     /// Behavior cloning: π by maximum likelihood on the dataset's actions; no critics.
     Bc,
+    /// Conservative Q-learning (C.2.5; `crate::cql`): SAC on the critic ensemble with the
+    /// CQL(H) or CQL(ρ) regulariser on the critics.
+    Cql,
+}
+
+impl Algo {
+    /// Whether the algorithm has a τ schedule (and so τ-change checkpoints and the stopping
+    /// rule's monitor).
+    pub fn uses_tau(self) -> bool {
+        matches!(self, Algo::Continuation | Algo::Constant)
+    }
+}
+
+/// The two CQL variants of C.2.5.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum CqlVariant {
+    /// CQL(H): `log Σ_a exp Q(s, a)` by importance sampling (uniform actions and π's samples
+    /// at s and s'), with the fixed weight `cql_alpha`.
+    H,
+    /// CQL(ρ): `log E_{a~ρ} exp Q(s, a)` with ρ the current policy, weighted by a Lagrange
+    /// multiplier that keeps the gap at `cql_lagrange_threshold`.
+    Rho,
 }
 
 impl std::str::FromStr for Algo {
@@ -27,8 +50,9 @@ impl std::str::FromStr for Algo {
             "continuation" => Ok(Algo::Continuation),
             "constant" => Ok(Algo::Constant),
             "bc" => Ok(Algo::Bc),
+            "cql" => Ok(Algo::Cql),
             o => Err(format!(
-                "unknown algorithm {o:?}: expected continuation, constant or bc"
+                "unknown algorithm {o:?}: expected continuation, constant, bc or cql"
             )),
         }
     }
@@ -40,6 +64,7 @@ impl std::fmt::Display for Algo {
             Algo::Continuation => "continuation",
             Algo::Constant => "constant",
             Algo::Bc => "bc",
+            Algo::Cql => "cql",
         })
     }
 }
@@ -119,6 +144,23 @@ pub struct TrainConfig {
     pub checkpoint_every: u64,
     /// A loss whose magnitude passes this is divergence (the run stops with an error).
     pub max_abs_loss: f64,
+    /// CQL (C.2.5): `h` (fixed weight, grid {0.1, 1, 10, 100, 1000, 10000}) or `rho`
+    /// (Lagrange, threshold grid {0.1, 0.5, 2, 5, 10}).
+    pub cql_variant: CqlVariant,
+    /// CQL(H)'s fixed weight α of the regulariser (the official code's `min_q_weight`,
+    /// default 1.0). Grid (C.2.5): {0.1, 1, 10, 100, 1000, 10000}.
+    pub cql_alpha: f64,
+    /// CQL(ρ)'s Lagrange threshold (the official `lagrange_thresh`, default 10.0). Grid
+    /// (C.2.5): {0.1, 0.5, 2, 5, 10}.
+    pub cql_lagrange_threshold: f64,
+    /// Actions sampled per state for each term of the regulariser (official: 10).
+    pub cql_samples: usize,
+    /// Updates at the start in which the actor is fitted to the data's actions by maximum
+    /// likelihood (with SAC's entropy term) before it follows the critics (the official
+    /// `policy_eval_start`, 40K).
+    pub cql_bc_warmup: u64,
+    /// Actions lie in `[-b, b]^d` (the uniform proposal of CQL(H)); 1 for the MuJoCo tasks.
+    pub cql_action_bound: f64,
 }
 
 impl Default for TrainConfig {
@@ -154,6 +196,12 @@ impl Default for TrainConfig {
             log_every: 1000,
             checkpoint_every: 10_000,
             max_abs_loss: 1e10,
+            cql_variant: CqlVariant::H,
+            cql_alpha: 1.0,
+            cql_lagrange_threshold: 10.0,
+            cql_samples: 10,
+            cql_bc_warmup: 40_000,
+            cql_action_bound: 1.0,
         }
     }
 }
@@ -229,6 +277,12 @@ impl TrainConfig {
         }
         if self.total_updates < self.bc_updates {
             return bad("total_updates must be at least bc_updates".into());
+        }
+        if self.cql_samples == 0 || !(self.cql_alpha >= 0.0) || !(self.cql_action_bound > 0.0) {
+            return bad(
+                "cql_samples must be positive, cql_alpha non-negative, cql_action_bound positive"
+                    .into(),
+            );
         }
         if self.log_std_min >= self.log_std_max {
             return bad("log_std_min must be below log_std_max".into());

@@ -20,13 +20,14 @@
 pub mod algo;
 pub mod checkpoint;
 pub mod config;
+pub mod cql;
 pub mod fused;
 pub mod gaussian;
 pub mod models;
 pub mod monitor;
 pub mod run;
 
-pub use config::{Algo, PolicyKind, TrainConfig};
+pub use config::{Algo, CqlVariant, PolicyKind, TrainConfig};
 
 use std::path::{Path, PathBuf};
 

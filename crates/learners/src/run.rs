@@ -10,7 +10,7 @@
 //! weights, Adam moments and monitor window come from the checkpoint; so a resumed run ends
 //! with the same weights as an uninterrupted one.
 
-use crate::algo::{Learner, Noise, PolicyExport, UpdateStats, Which};
+use crate::algo::{Learner, PolicyExport, UpdateStats, Which};
 use crate::checkpoint::{self, Kind, LoopState, Manifest};
 use crate::config::{Algo, TrainConfig};
 use crate::monitor::{Phase, StopDecision, VarianceMonitor};
@@ -60,6 +60,10 @@ pub struct Selection {
     pub reason: String,
     pub stop: Option<StopDecision>,
     pub final_update: u64,
+    /// The update at which training diverged, when it did: the run ended there and the last
+    /// good checkpoint is its answer (`anneal train` still exits with the error).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub diverged_at: Option<u64>,
 }
 
 /// What `run.json` says: who trained this run, on what.
@@ -232,7 +236,7 @@ pub fn train(
     }
     let mut sampler = Sampler::new(ds, opts.seed);
     let mut batch = Batch::new(cfg.batch_size, ds.obs_dim, ds.act_dim);
-    let mut noise = Noise::new(cfg.batch_size, ds.act_dim);
+    let mut noise = learner.noise();
     let mut monitor = VarianceMonitor::new(cfg.var_window, cfg.var_threshold);
     let mut start = 0u64;
 
@@ -267,12 +271,12 @@ pub fn train(
         update,
         kind,
         algo: opts.algo.to_string(),
-        tau_trained: if update == 0 || opts.algo == Algo::Bc {
+        tau_trained: if update == 0 || !opts.algo.uses_tau() {
             None
         } else {
             tau_opt(schedule.phase(update - 1))
         },
-        tau_next: if opts.algo == Algo::Bc {
+        tau_next: if !opts.algo.uses_tau() {
             None
         } else {
             tau_opt(schedule.phase(update))
@@ -312,7 +316,7 @@ pub fn train(
     for j in start..end {
         // A checkpoint at every τ change (and the end of behavior cloning), and periodically.
         if j > start || j == 0 {
-            if opts.algo != Algo::Bc && schedule.is_stage_start(j) {
+            if opts.algo.uses_tau() && schedule.is_stage_start(j) {
                 save(&learner, j, Kind::TauChange, &monitor, &mut last_good)?;
             } else if j > 0 && j % cfg.checkpoint_every == 0 {
                 save(&learner, j, Kind::Periodic, &monitor, &mut last_good)?;
@@ -322,9 +326,14 @@ pub fn train(
         noise.fill(opts.seed, j);
         let phase = schedule.phase(j);
         let stats = learner.update(j, &batch, &noise);
-        check_finite(&stats, j, cfg.max_abs_loss, &last_good)?;
+        if let Err(e) = check_finite(&stats, j, cfg.max_abs_loss, &last_good) {
+            // The outcome of a diverged run is recorded like any other: its answer is the
+            // last good checkpoint (a table can show it, marked), then the error goes up.
+            record_divergence(out, &ckpt_root, cfg, ds, &learner, j, &e)?;
+            return Err(e);
+        }
         last = stats;
-        let fired = if opts.algo == Algo::Bc {
+        let fired = if !opts.algo.uses_tau() {
             None
         } else {
             monitor.record(j, phase, &schedule, stats.var_q)
@@ -338,11 +347,14 @@ pub fn train(
         }
         if (j + 1) % cfg.log_every == 0 || j + 1 == cfg.total_updates {
             let tau = match phase {
+                _ if opts.algo == Algo::Cql => "-".to_string(),
                 Phase::BehaviorCloning => "inf".to_string(),
                 Phase::Regularised { tau, .. } => format!("{tau}"),
             };
             let ph = match (opts.algo, phase) {
                 (Algo::Bc, _) => "bc",
+                (Algo::Cql, Phase::BehaviorCloning) => "cql-warmup",
+                (Algo::Cql, _) => "cql",
                 (_, Phase::BehaviorCloning) => "behavior-cloning",
                 _ => "regularised",
             };
@@ -374,7 +386,7 @@ pub fn train(
                 policy: snapshot,
                 update: j + 1,
                 total: cfg.total_updates,
-                tau: if opts.algo == Algo::Bc {
+                tau: if !opts.algo.uses_tau() {
                     None
                 } else {
                     tau_opt(phase)
@@ -416,6 +428,7 @@ pub fn train(
         (_, Algo::Continuation) => (end, format!("y/x stayed ≤ {} to the end: the final policy is the answer", cfg.var_threshold)),
         (_, Algo::Constant) => (end, "constant τ: the final policy is the answer (the stopping rule is the continuation method's)".into()),
         (_, Algo::Bc) => (end, "behavior cloning: the final policy".into()),
+        (_, Algo::Cql) => (end, "CQL: the final policy (the paper reports the baselines' final policies)".into()),
     };
     let sel_dir = ckpt_root.join(checkpoint::dir_name(selected_update));
     // π of the selected checkpoint, loaded on its own (no second learner with critics).
@@ -433,9 +446,47 @@ pub fn train(
         reason,
         stop: monitor.decision.clone(),
         final_update: end,
+        diverged_at: None,
     };
     write(&out.join("selection.json"), &sel)?;
     Ok(sel)
+}
+
+/// `selection.json` and `policy.json` of a run that diverged at update `j`: the newest
+/// checkpoint written before it is the answer. Nothing is written when there is none.
+fn record_divergence(
+    out: &Path,
+    ckpt_root: &Path,
+    cfg: &TrainConfig,
+    ds: &Dataset,
+    learner: &Learner,
+    j: u64,
+    err: &LearnerError,
+) -> Result<(), LearnerError> {
+    let all = checkpoint::list(ckpt_root)?;
+    let Some((dir, m)) = all.iter().rev().find(|(_, m)| m.update <= j) else {
+        return Ok(());
+    };
+    let actor = checkpoint::load_policy(dir, cfg, ds.obs_dim, ds.act_dim)?;
+    let pf = PolicyFile {
+        update: m.update,
+        linear: actor.linear(),
+        actor,
+        behavior: learner.policy_export(Which::Behavior),
+    };
+    write(&out.join("policy.json"), &pf)?;
+    let sel = Selection {
+        selected_update: m.update,
+        checkpoint: dir.display().to_string(),
+        reason: format!(
+            "{err}; its last good checkpoint (u{}) is the answer",
+            m.update
+        ),
+        stop: None,
+        final_update: j,
+        diverged_at: Some(j),
+    };
+    write(&out.join("selection.json"), &sel)
 }
 
 fn write<T: Serialize>(path: &Path, v: &T) -> Result<(), LearnerError> {

@@ -12,6 +12,7 @@ mod eval;
 mod eval_run;
 mod expert;
 mod gridworld;
+mod recsys;
 mod sim;
 mod table;
 mod train;
@@ -46,6 +47,11 @@ enum Cmd {
     Gridworld {
         #[command(subcommand)]
         cmd: gridworld::GridworldCmd,
+    },
+    /// The recommender experiment (section 4.3): MovieLens as a contextual bandit.
+    Recsys {
+        #[command(subcommand)]
+        cmd: recsys::RecsysCmd,
     },
     /// Expert policies (θ_opt of the MuJoCo datasets).
     Expert {
@@ -114,6 +120,7 @@ fn run(cli: Cli) -> Result<()> {
         Cmd::Compare(a) => compare::run(a),
         Cmd::Dataset { cmd } => data::run_dataset(cmd),
         Cmd::Gridworld { cmd } => gridworld::run(cmd),
+        Cmd::Recsys { cmd } => recsys::run(cmd),
         Cmd::Bench { cmd } => match cmd {
             BenchCmd::All(a) => bench_all::run(a),
             BenchCmd::Env(a) => bench_env::run(a),

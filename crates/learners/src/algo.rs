@@ -333,24 +333,7 @@ impl Learner {
             Some(c) => bc_loss + c + actor_loss,
             None => bc_loss + actor_loss,
         };
-        let mut grads = total.backward();
-        let g_beta = GradientsParams::from_module(&mut grads, &self.behavior);
-        let g_actor = GradientsParams::from_module(&mut grads, &self.actor);
-        self.behavior = self
-            .behavior_opt
-            .step(self.cfg.behavior_lr, self.behavior.clone(), g_beta);
-        self.actor = self
-            .actor_opt
-            .step(self.cfg.actor_lr, self.actor.clone(), g_actor);
-        if self.algo != Algo::Bc {
-            let g_critic = GradientsParams::from_module(&mut grads, &self.critic);
-            self.critic = self
-                .critic_opt
-                .step(self.cfg.critic_lr, self.critic.clone(), g_critic);
-            // Target critics: Polyak averaging.
-            let target = std::mem::replace(&mut self.target, self.critic.valid());
-            self.target = target.polyak_toward(&self.critic, self.cfg.polyak);
-        }
+        self.step_burn(total, self.algo != Algo::Bc);
 
         let f: Vec<f32> = figures
             .into_data()
@@ -363,6 +346,30 @@ impl Learner {
             q_mean: f[3] as f64,
             kl: f[4] as f64,
             var_q: f[5] as f64,
+        }
+    }
+
+    /// One backward pass over `total` and a step of each optimiser: β, π and, with `critics`,
+    /// the burn critics followed by the target critics' Polyak step. Each loss in the sum
+    /// reaches only its own parameters.
+    pub(crate) fn step_burn(&mut self, total: Tensor<1>, critics: bool) {
+        let mut grads = total.backward();
+        let g_beta = GradientsParams::from_module(&mut grads, &self.behavior);
+        let g_actor = GradientsParams::from_module(&mut grads, &self.actor);
+        self.behavior = self
+            .behavior_opt
+            .step(self.cfg.behavior_lr, self.behavior.clone(), g_beta);
+        self.actor = self
+            .actor_opt
+            .step(self.cfg.actor_lr, self.actor.clone(), g_actor);
+        if critics {
+            let g_critic = GradientsParams::from_module(&mut grads, &self.critic);
+            self.critic = self
+                .critic_opt
+                .step(self.cfg.critic_lr, self.critic.clone(), g_critic);
+            // Target critics: Polyak averaging.
+            let target = std::mem::replace(&mut self.target, self.critic.valid());
+            self.target = target.polyak_toward(&self.critic, self.cfg.polyak);
         }
     }
 
@@ -512,13 +519,19 @@ impl Learner {
     /// tensors (no autodiff graph). Termination stops the bootstrap; truncation does not
     /// (`Batch::terminal` is 1 only on termination).
     fn td_target(&self, batch: &Batch, noise: &Noise, phase: Phase) -> Tensor<1> {
-        let p = self.plain.clone();
         let (s2, a2, kl2) = self.next_side(batch, noise, phase);
         let q2 = self.target.forward(s2, a2).mean_dim(0).squeeze_dim::<1>(0); // [B]
         let v = match kl2 {
             Some((tau, kl2)) => q2 - kl2.mul_scalar(tau),
             None => q2,
         };
+        self.bootstrap(batch, v)
+    }
+
+    /// `y = r + γ (1 − terminal) v` on plain tensors, as a constant of the autodiff graph.
+    /// Termination stops the bootstrap; truncation does not.
+    pub(crate) fn bootstrap(&self, batch: &Batch, v: Tensor<1>) -> Tensor<1> {
+        let p = self.plain.clone();
         let r = self.tensor1(&batch.rewards, &p);
         let not_done = self.tensor1(&batch.terminal, &p).neg().add_scalar(1.0);
         let y = r + not_done * v.mul_scalar(self.cfg.gamma);

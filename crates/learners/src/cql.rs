@@ -30,7 +30,6 @@ use crate::config::CqlVariant;
 use crate::gaussian;
 use anneal_datasets::sample::Batch;
 use burn::module::Module;
-use burn::optim::GradientsParams;
 use burn::prelude::*;
 use serde::{Deserialize, Serialize};
 
@@ -132,9 +131,7 @@ impl Learner {
             .forward(s2.clone(), a2)
             .min_dim(0)
             .squeeze_dim::<1>(0);
-        let r = self.tensor1(&batch.rewards, &p);
-        let not_done = self.tensor1(&batch.terminal, &p).neg().add_scalar(1.0);
-        let y = Tensor::<1>::from_inner(r + not_done * q2.mul_scalar(self.cfg.gamma)).detach();
+        let y = self.bootstrap(batch, q2);
         let q = self.critic.forward(terms.s.clone(), terms.a.clone()); // [K, B]
         let td = (q.clone() - y.unsqueeze::<2>()).square().mean_dim(1).sum();
 
@@ -232,21 +229,7 @@ impl Learner {
             ],
             0,
         );
-        let mut grads = (terms.bc_loss + critic_loss + actor_loss).backward();
-        let g_beta = GradientsParams::from_module(&mut grads, &self.behavior);
-        let g_actor = GradientsParams::from_module(&mut grads, &self.actor);
-        let g_critic = GradientsParams::from_module(&mut grads, &self.critic);
-        self.behavior = self
-            .behavior_opt
-            .step(self.cfg.behavior_lr, self.behavior.clone(), g_beta);
-        self.actor = self
-            .actor_opt
-            .step(self.cfg.actor_lr, self.actor.clone(), g_actor);
-        self.critic = self
-            .critic_opt
-            .step(self.cfg.critic_lr, self.critic.clone(), g_critic);
-        let target = std::mem::replace(&mut self.target, self.critic.valid());
-        self.target = target.polyak_toward(&self.critic, self.cfg.polyak);
+        self.step_burn(terms.bc_loss + critic_loss + actor_loss, true);
 
         let f: Vec<f32> = figures
             .into_data()

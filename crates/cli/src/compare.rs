@@ -47,6 +47,14 @@ fn method(info: &RunInfo, cfg: &TrainConfig) -> String {
                 format!("CQL(ρ) threshold={}", cfg.cql_lagrange_threshold)
             }
         },
+        Algo::Bcq => format!("BCQ Φ={}", cfg.bcq_phi),
+        Algo::Bear => format!("BEAR ε={}", cfg.bear_epsilon),
+        Algo::Crr => format!("CRR β={}", cfg.crr_beta),
+        Algo::Abm => format!("ABM ε={}", cfg.abm_epsilon),
+        Algo::Brac => match cfg.brac_variant {
+            anneal_learners::BracVariant::Fixed => format!("BRAC α={}", cfg.brac_alpha),
+            anneal_learners::BracVariant::Adaptive => format!("BRAC ε={}", cfg.brac_epsilon),
+        },
     }
 }
 

@@ -12,7 +12,8 @@
 //!   critic is trained (lines 8–9 and the critic part of 11 are skipped).
 //!
 //! The baselines of Table 1 that are not this method have their own modules and share the
-//! learner's networks, data path and checkpoints: CQL in `crate::cql`.
+//! learner's networks, data path and checkpoints: `crate::cql`, `crate::bcq`, `crate::bear`,
+//! `crate::crr`, `crate::abm` and `crate::brac`, with what they add in `crate::baselines`.
 //!
 //! Choices the paper leaves open, made here: during behavior cloning the critics evaluate π
 //! with `V(s') = mean_k E Q_k(s', a')` (the KL weight of the value is 0 while the actor's is
@@ -115,6 +116,8 @@ pub struct Learner {
     pub fused: Option<FusedCritics>,
     /// CQL's entropy weight and Lagrange multiplier (`crate::cql`), for `Algo::Cql`.
     pub cql: Option<crate::cql::CqlState>,
+    /// The modules and scalars of the other baselines (`crate::baselines::Extra`).
+    pub extra: crate::baselines::Extra,
 }
 
 impl Learner {
@@ -142,13 +145,21 @@ impl Learner {
                 decay: 1.0,
                 every: cfg.tau_every,
             },
-            // CQL has no τ; its schedule only marks the actor's warm-up (no τ is used).
-            Algo::Cql => TauSchedule {
-                bc_updates: cfg.cql_bc_warmup,
-                tau0: 0.0,
-                decay: 1.0,
-                every: cfg.tau_every,
-            },
+            // The baselines have no τ; their schedule only marks a warm-up: CQL's actor by
+            // maximum likelihood, BEAR's actor on the MMD alone, BRAC's behavior model alone.
+            Algo::Cql | Algo::Bcq | Algo::Bear | Algo::Crr | Algo::Abm | Algo::Brac => {
+                TauSchedule {
+                    bc_updates: match algo {
+                        Algo::Cql => cfg.cql_bc_warmup,
+                        Algo::Bear => cfg.bear_warmup,
+                        Algo::Brac => cfg.brac_behavior_updates,
+                        _ => 0,
+                    },
+                    tau0: 0.0,
+                    decay: 1.0,
+                    every: cfg.tau_every,
+                }
+            }
             Algo::Continuation | Algo::Bc => TauSchedule {
                 bc_updates: cfg.bc_updates,
                 tau0: cfg.tau0,
@@ -161,6 +172,7 @@ impl Learner {
             algo,
             obs_dim,
             act_dim,
+            extra: crate::baselines::Extra::new(cfg, algo, obs_dim, act_dim, seed, &ad),
             device: ad,
             plain,
             actor,
@@ -179,6 +191,18 @@ impl Learner {
     /// The random numbers one update of this learner draws, sized for its algorithm.
     pub fn noise(&self) -> Noise {
         let mut n = Noise::new(self.cfg.batch_size, self.act_dim);
+        let (b, ad, cfg) = (self.cfg.batch_size, self.act_dim, &self.cfg);
+        let normals = match self.algo {
+            Algo::Bcq => Some(crate::bcq::noise_len(cfg, b, ad)),
+            Algo::Bear => Some(crate::bear::noise_len(cfg, b, ad)),
+            Algo::Crr => Some(crate::crr::noise_len(cfg, b, ad)),
+            Algo::Abm => Some(crate::abm::noise_len(cfg, b, ad)),
+            Algo::Brac => Some(crate::brac::noise_len(cfg, b, ad)),
+            _ => None,
+        };
+        if let Some(len) = normals {
+            n.extra = vec![0.0; len];
+        }
         if self.algo == Algo::Cql {
             let m = self.cfg.batch_size * self.cfg.cql_samples * self.act_dim;
             n.extra = vec![
@@ -267,8 +291,14 @@ impl Learner {
 
     /// One update `j` of Algorithm 1 (or of a baseline) on `batch`.
     pub fn update(&mut self, j: u64, batch: &Batch, noise: &Noise) -> UpdateStats {
-        if self.algo == Algo::Cql {
-            return self.update_cql(j, batch, noise);
+        match self.algo {
+            Algo::Cql => return self.update_cql(j, batch, noise),
+            Algo::Bcq => return self.update_bcq(j, batch, noise),
+            Algo::Bear => return self.update_bear(j, batch, noise),
+            Algo::Crr => return self.update_crr(j, batch, noise),
+            Algo::Abm => return self.update_abm(j, batch, noise),
+            Algo::Brac => return self.update_brac(j, batch, noise),
+            Algo::Continuation | Algo::Constant | Algo::Bc => {}
         }
         if self.fused.is_some() {
             return self.update_fused(j, batch, noise);
@@ -350,8 +380,9 @@ impl Learner {
     }
 
     /// One backward pass over `total` and a step of each optimiser: β, π and, with `critics`,
-    /// the burn critics followed by the target critics' Polyak step. Each loss in the sum
-    /// reaches only its own parameters.
+    /// the burn critics followed by the target critics' Polyak step, then a baseline's extra
+    /// modules (`crate::baselines::Extra::step`). Each loss in the sum reaches only its own
+    /// parameters.
     pub(crate) fn step_burn(&mut self, total: Tensor<1>, critics: bool) {
         let mut grads = total.backward();
         let g_beta = GradientsParams::from_module(&mut grads, &self.behavior);
@@ -371,6 +402,7 @@ impl Learner {
             let target = std::mem::replace(&mut self.target, self.critic.valid());
             self.target = target.polyak_toward(&self.critic, self.cfg.polyak);
         }
+        self.extra.step(&self.cfg, &mut grads);
     }
 
     /// [`Learner::update`] with the critics on the fused engine: the same lines of Algorithm 1

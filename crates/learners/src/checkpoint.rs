@@ -131,6 +131,7 @@ pub fn save(
     if let Some(c) = &learner.cql {
         write_json(&tmp.join(CQL_STATE), c)?;
     }
+    learner.extra.save(&tmp)?;
     write_json(&tmp.join("state.json"), state)?;
     write_json(&tmp.join("manifest.json"), manifest)?;
     let dst = root.join(&name);
@@ -185,7 +186,13 @@ pub fn prune(root: &Path) -> Result<(), LearnerError> {
         let mut m2 = m.clone();
         m2.resumable = false;
         write_json(&p.join("manifest.json"), &m2)?;
-        for f in STATE_FILES.iter().filter(|f| **f != "manifest.json") {
+        // BCQ acts through its first critic: its checkpoints keep the critics.
+        let keep_critic = m.algo == crate::Algo::Bcq.name();
+        for f in STATE_FILES
+            .iter()
+            .filter(|f| **f != "manifest.json" && !(keep_critic && **f == "critic.bpk"))
+            .chain(&crate::baselines::EXTRA_STATE_FILES)
+        {
             let _ = std::fs::remove_file(p.join(f));
         }
         let _ = std::fs::remove_file(p.join(FUSED_STATE));
@@ -266,6 +273,7 @@ pub fn load(dir: &Path, learner: &mut Learner) -> Result<LoopState, LearnerError
             .map_err(|e| LearnerError::ckpt(dir, format!("{CQL_STATE}: {e}")))?;
         learner.cql = Some(serde_json::from_str(&text).map_err(|e| LearnerError::ckpt(&p, e))?);
     }
+    learner.extra.load(dir)?;
     let sp = dir.join("state.json");
     let text = std::fs::read_to_string(&sp).map_err(|e| LearnerError::io(&sp, e))?;
     serde_json::from_str(&text).map_err(|e| LearnerError::ckpt(&sp, e))

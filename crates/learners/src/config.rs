@@ -21,6 +21,23 @@ pub enum Algo {
     /// Conservative Q-learning (C.2.5; `crate::cql`): SAC on the critic ensemble with the
     /// CQL(H) or CQL(ρ) regulariser on the critics.
     Cql,
+    /// Batch-constrained Q-learning (C.2.1; `crate::bcq`): a VAE of the data's actions, a
+    /// perturbation model in `[−Φ, Φ]`, the best of N perturbed samples; no policy network.
+    Bcq,
+    /// Bootstrapping error reduction (C.2.2; `crate::bear`): the linear Gaussian actor under an
+    /// MMD constraint to a VAE of the data's actions, with a Lagrange multiplier.
+    Bear,
+    /// Critic-regularised regression (C.2.4; `crate::crr`), 'mean exp': the actor by
+    /// advantage-weighted maximum likelihood on the data's actions.
+    Crr,
+    /// Advantage-weighted behavior model + SVG (C.2.3; `crate::abm`): a prior fitted to the
+    /// data's actions with non-negative advantage, the actor by SVG(0) within a KL trust
+    /// region ε of the prior.
+    Abm,
+    /// Behavior-regularised actor critic (C.2.7; `crate::brac`): value penalty and policy
+    /// regularisation with the sampled (primal) KL to a behavior model fitted first and then
+    /// frozen; fixed or adaptive weight.
+    Brac,
 }
 
 impl Algo {
@@ -29,6 +46,58 @@ impl Algo {
     pub fn uses_tau(self) -> bool {
         matches!(self, Algo::Continuation | Algo::Constant)
     }
+
+    /// Every algorithm, in the order of the CLI's help.
+    pub const ALL: [Algo; 9] = [
+        Algo::Continuation,
+        Algo::Constant,
+        Algo::Bc,
+        Algo::Cql,
+        Algo::Bcq,
+        Algo::Bear,
+        Algo::Crr,
+        Algo::Abm,
+        Algo::Brac,
+    ];
+
+    /// The baselines of Table 1 that are not this method (`crate::cql`, `crate::bcq`, ...).
+    pub fn is_baseline(self) -> bool {
+        !matches!(self, Algo::Continuation | Algo::Constant | Algo::Bc)
+    }
+
+    pub fn name(self) -> &'static str {
+        match self {
+            Algo::Continuation => "continuation",
+            Algo::Constant => "constant",
+            Algo::Bc => "bc",
+            Algo::Cql => "cql",
+            Algo::Bcq => "bcq",
+            Algo::Bear => "bear",
+            Algo::Crr => "crr",
+            Algo::Abm => "abm",
+            Algo::Brac => "brac",
+        }
+    }
+}
+
+/// BRAC's two ways of setting the weight α of the KL terms (C.2.7).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum BracVariant {
+    /// A fixed α (`brac_alpha`, grid {0.1, 1, 10}); the paper found it the better one.
+    Fixed,
+    /// α as a Lagrange multiplier that holds the KL at `brac_epsilon` (grid {0.05, 0.5, 2}).
+    Adaptive,
+}
+
+/// BEAR's MMD kernel (the official code's `kernel_type`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum MmdKernel {
+    /// `exp(−‖x − y‖₁ / (2σ))` (the official default).
+    Laplacian,
+    /// `exp(−‖x − y‖² / (2σ))`.
+    Gaussian,
 }
 
 /// The two CQL variants of C.2.5.
@@ -46,26 +115,19 @@ pub enum CqlVariant {
 impl std::str::FromStr for Algo {
     type Err = String;
     fn from_str(s: &str) -> Result<Self, String> {
-        match s {
-            "continuation" => Ok(Algo::Continuation),
-            "constant" => Ok(Algo::Constant),
-            "bc" => Ok(Algo::Bc),
-            "cql" => Ok(Algo::Cql),
-            o => Err(format!(
-                "unknown algorithm {o:?}: expected continuation, constant, bc or cql"
-            )),
-        }
+        Algo::ALL
+            .into_iter()
+            .find(|a| a.name() == s)
+            .ok_or_else(|| {
+                let names: Vec<&str> = Algo::ALL.iter().map(|a| a.name()).collect();
+                format!("unknown algorithm {s:?}: expected one of {}", names.join(", "))
+            })
     }
 }
 
 impl std::fmt::Display for Algo {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.write_str(match self {
-            Algo::Continuation => "continuation",
-            Algo::Constant => "constant",
-            Algo::Bc => "bc",
-            Algo::Cql => "cql",
-        })
+        f.write_str(self.name())
     }
 }
 
@@ -159,8 +221,61 @@ pub struct TrainConfig {
     /// likelihood (with SAC's entropy term) before it follows the critics (the official
     /// `policy_eval_start`, 40K).
     pub cql_bc_warmup: u64,
-    /// Actions lie in `[-b, b]^d` (the uniform proposal of CQL(H)); 1 for the MuJoCo tasks.
-    pub cql_action_bound: f64,
+    /// The env's action bound b: actions lie in `[−b, b]^d` (CQL(H)'s uniform proposal, the
+    /// tanh outputs of BCQ's and BEAR's VAE decoders and BCQ's perturbation); 1 for the MuJoCo
+    /// tasks. (`cql_action_bound` is its old name, still read.)
+    #[serde(alias = "cql_action_bound")]
+    pub action_bound: f64,
+
+    /// Hidden layers of the VAE of the data's actions, encoder and decoder alike (BCQ, BEAR;
+    /// both official codes: 750-750). Its latent size is 2·dim(A), as in both.
+    pub vae_hidden: Vec<usize>,
+    /// The VAE's Adam learning rate (C.2.2: 0.001).
+    pub vae_lr: f64,
+    /// BCQ's maximum perturbation Φ, as a fraction of the action bound (C.2.1 grid
+    /// {0.1, 0.2, 0.3}; the official default 0.05).
+    pub bcq_phi: f64,
+    /// BCQ's hidden layers of the perturbation model ξ_φ(s, a) (official: 400-300).
+    pub bcq_perturb_hidden: Vec<usize>,
+    /// λ of the soft clipped double-Q target `λ min_k Q̄_k + (1 − λ) max_k Q̄_k` (BCQ and
+    /// BEAR; both official: 0.75).
+    pub target_lambda: f64,
+    /// Actions sampled per next state for the target (BCQ, BEAR: 10) and per state when BCQ
+    /// acts (official: 10 in training; here also in evaluation).
+    pub bcq_samples: usize,
+    /// BEAR's MMD threshold ε (C.2.2 grid {0.05, 0.1, 0.2}; the BEAR paper's 0.05).
+    pub bear_epsilon: f64,
+    /// Samples of π and of the VAE per state in BEAR's MMD (official `num_samples_match`: 5).
+    pub bear_mmd_samples: usize,
+    /// BEAR's kernel and its width σ (official: Laplacian, `mmd_sigma` 20).
+    pub bear_kernel: MmdKernel,
+    pub bear_mmd_sigma: f64,
+    /// Updates at the start in which BEAR's actor follows the MMD term alone (official: the
+    /// first 20 "epochs" of 5K iterations, i.e. 100K updates).
+    pub bear_warmup: u64,
+    /// CRR 'mean exp': the temperature β of `f(A) = min(exp(A / β), crr_max_weight)` (C.2.4
+    /// grid {0.01, 0.1, 1, 10}; the CRR paper's 1).
+    pub crr_beta: f64,
+    /// CRR's clip of the weight (the CRR paper's 20).
+    pub crr_max_weight: f64,
+    /// Actions of π per state for the advantage baseline `mean_j Q(s, a_j)` (CRR, C.2.4: 4;
+    /// ABM's prior uses the same).
+    pub crr_samples: usize,
+    /// ABM+SVG's trust region ε on KL(π ‖ prior) (C.2.3 grid {0.05, 0.1, 0.2}; the ABM paper's
+    /// 0.2 for SVG).
+    pub abm_epsilon: f64,
+    /// The prior's Adam learning rate (C.2.3: 0.001).
+    pub abm_prior_lr: f64,
+    /// BRAC: fixed or adaptive weight α (C.2.7).
+    pub brac_variant: BracVariant,
+    /// BRAC's fixed α (C.2.7 grid {0.1, 1, 10}); the adaptive variant's starting value.
+    pub brac_alpha: f64,
+    /// BRAC's adaptive threshold ε on the KL (C.2.7 grid {0.05, 0.5, 2}).
+    pub brac_epsilon: f64,
+    /// Updates that fit BRAC's behavior model first, after which it is frozen (C.2.7: 30K).
+    pub brac_behavior_updates: u64,
+    /// Actions sampled per state for BRAC's primal KL estimate (C.2.7: 4).
+    pub brac_kl_samples: usize,
 }
 
 impl Default for TrainConfig {
@@ -201,7 +316,28 @@ impl Default for TrainConfig {
             cql_lagrange_threshold: 10.0,
             cql_samples: 10,
             cql_bc_warmup: 40_000,
-            cql_action_bound: 1.0,
+            action_bound: 1.0,
+            vae_hidden: vec![750, 750],
+            vae_lr: 1e-3,
+            bcq_phi: 0.1,
+            bcq_perturb_hidden: vec![400, 300],
+            target_lambda: 0.75,
+            bcq_samples: 10,
+            bear_epsilon: 0.05,
+            bear_mmd_samples: 5,
+            bear_kernel: MmdKernel::Laplacian,
+            bear_mmd_sigma: 20.0,
+            bear_warmup: 100_000,
+            crr_beta: 1.0,
+            crr_max_weight: 20.0,
+            crr_samples: 4,
+            abm_epsilon: 0.2,
+            abm_prior_lr: 1e-3,
+            brac_variant: BracVariant::Fixed,
+            brac_alpha: 1.0,
+            brac_epsilon: 0.05,
+            brac_behavior_updates: 30_000,
+            brac_kl_samples: 4,
         }
     }
 }
@@ -278,9 +414,46 @@ impl TrainConfig {
         if self.total_updates < self.bc_updates {
             return bad("total_updates must be at least bc_updates".into());
         }
-        if self.cql_samples == 0 || !(self.cql_alpha >= 0.0) || !(self.cql_action_bound > 0.0) {
+        if self.cql_samples == 0 || !(self.cql_alpha >= 0.0) || !(self.action_bound > 0.0) {
             return bad(
-                "cql_samples must be positive, cql_alpha non-negative, cql_action_bound positive"
+                "cql_samples must be positive, cql_alpha non-negative, action_bound positive"
+                    .into(),
+            );
+        }
+        if self.vae_hidden.is_empty() || self.vae_hidden.contains(&0) {
+            return bad("vae_hidden must list positive layer sizes".into());
+        }
+        if self.bcq_perturb_hidden.is_empty() || self.bcq_perturb_hidden.contains(&0) {
+            return bad("bcq_perturb_hidden must list positive layer sizes".into());
+        }
+        let positive = [
+            ("vae_lr", self.vae_lr),
+            ("bcq_phi", self.bcq_phi),
+            ("bear_epsilon", self.bear_epsilon),
+            ("bear_mmd_sigma", self.bear_mmd_sigma),
+            ("crr_beta", self.crr_beta),
+            ("crr_max_weight", self.crr_max_weight),
+            ("abm_epsilon", self.abm_epsilon),
+            ("abm_prior_lr", self.abm_prior_lr),
+            ("brac_epsilon", self.brac_epsilon),
+        ];
+        if let Some((k, v)) = positive.iter().find(|(_, v)| !(*v > 0.0 && v.is_finite())) {
+            return bad(format!("{k} must be positive, got {v}"));
+        }
+        if !(0.0..=1.0).contains(&self.target_lambda) {
+            return bad(format!("target_lambda must be in [0, 1], got {}", self.target_lambda));
+        }
+        if !(self.brac_alpha >= 0.0) {
+            return bad(format!("brac_alpha must be non-negative, got {}", self.brac_alpha));
+        }
+        if self.bcq_samples == 0
+            || self.bear_mmd_samples < 2
+            || self.crr_samples == 0
+            || self.brac_kl_samples == 0
+        {
+            return bad(
+                "bcq_samples, crr_samples and brac_kl_samples must be positive, \
+                 bear_mmd_samples at least 2"
                     .into(),
             );
         }

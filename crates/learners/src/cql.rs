@@ -26,6 +26,7 @@
 //! the plain TD update only).
 
 use crate::algo::{Learner, Noise, UpdateStats};
+use crate::baselines::repeat_rows;
 use crate::config::CqlVariant;
 use crate::gaussian;
 use anneal_datasets::sample::Batch;
@@ -107,12 +108,6 @@ pub fn cql_rho_regulariser(q_pi: Tensor<3>, q_data: Tensor<2>) -> Tensor<1> {
     (lme - q_data).mean_dim(1).squeeze_dim::<1>(1)
 }
 
-/// Each row of `x [B, d]` `n` times: `[B·n, d]`, row `i·n + j` = row `i`.
-fn repeat_rows(x: Tensor<2>, n: usize) -> Tensor<2> {
-    let [b, d] = x.dims();
-    x.unsqueeze_dim::<3>(1).repeat_dim(1, n).reshape([b * n, d])
-}
-
 impl Learner {
     /// One CQL update (module doc).
     pub(crate) fn update_cql(&mut self, j: u64, batch: &Batch, noise: &Noise) -> UpdateStats {
@@ -158,12 +153,12 @@ impl Learner {
             CqlVariant::H => {
                 let s2_rep = repeat_rows(s2, n);
                 let (a_s2, lp_s2) = sample(s2_rep, &extra[2 * m..3 * m]);
-                let bound = self.cfg.cql_action_bound as f32;
+                let bound = self.cfg.action_bound as f32;
                 let u: Vec<f32> = extra[..m].iter().map(|x| x * bound).collect();
                 let a_u = self.tensor2(&u, b * n, ad, &p);
                 let lp_u = Tensor::<1>::full(
                     [b * n],
-                    -(ad as f64) * (2.0 * self.cfg.cql_action_bound).ln(),
+                    -(ad as f64) * (2.0 * self.cfg.action_bound).ln(),
                     &p,
                 );
                 // One pass of the critics over all 3N proposals: rows (kind, state, sample).

@@ -17,17 +17,23 @@
 //! Not for: environments, data collection or evaluation rollouts (`anneal-datasets`,
 //! `anneal-evaluators`), or drawing figures.
 
+pub mod abm;
 pub mod algo;
+pub mod baselines;
+pub mod bcq;
+pub mod bear;
+pub mod brac;
 pub mod checkpoint;
 pub mod config;
 pub mod cql;
+pub mod crr;
 pub mod fused;
 pub mod gaussian;
 pub mod models;
 pub mod monitor;
 pub mod run;
 
-pub use config::{Algo, CqlVariant, PolicyKind, TrainConfig};
+pub use config::{Algo, BracVariant, CqlVariant, MmdKernel, PolicyKind, TrainConfig};
 
 use std::path::{Path, PathBuf};
 

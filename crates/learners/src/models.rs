@@ -25,7 +25,12 @@ pub struct Dense {
 }
 
 impl Dense {
-    fn init(rng: &mut rand::rngs::StdRng, inp: usize, out: usize, device: &Device) -> Self {
+    pub(crate) fn init(
+        rng: &mut rand::rngs::StdRng,
+        inp: usize,
+        out: usize,
+        device: &Device,
+    ) -> Self {
         let bound = 1.0 / (inp as f32).sqrt();
         let w = Tensor::from_data(
             TensorData::new(uniform(rng, inp * out, bound), [inp, out]),

@@ -347,16 +347,18 @@ pub fn train(
         }
         if (j + 1) % cfg.log_every == 0 || j + 1 == cfg.total_updates {
             let tau = match phase {
-                _ if opts.algo == Algo::Cql => "-".to_string(),
+                _ if opts.algo.is_baseline() => "-".to_string(),
                 Phase::BehaviorCloning => "inf".to_string(),
                 Phase::Regularised { tau, .. } => format!("{tau}"),
             };
             let ph = match (opts.algo, phase) {
-                (Algo::Bc, _) => "bc",
-                (Algo::Cql, Phase::BehaviorCloning) => "cql-warmup",
-                (Algo::Cql, _) => "cql",
-                (_, Phase::BehaviorCloning) => "behavior-cloning",
-                _ => "regularised",
+                (Algo::Bc, _) => "bc".to_string(),
+                // CQL's actor by maximum likelihood, BEAR's actor on the MMD alone, BRAC's
+                // behavior model alone.
+                (a, Phase::BehaviorCloning) if a.is_baseline() => format!("{a}-warmup"),
+                (a, _) if a.is_baseline() => a.to_string(),
+                (_, Phase::BehaviorCloning) => "behavior-cloning".to_string(),
+                _ => "regularised".to_string(),
             };
             let ratio = monitor.ratio().map(|r| format!("{r}")).unwrap_or_default();
             writeln!(
@@ -428,7 +430,7 @@ pub fn train(
         (_, Algo::Continuation) => (end, format!("y/x stayed ≤ {} to the end: the final policy is the answer", cfg.var_threshold)),
         (_, Algo::Constant) => (end, "constant τ: the final policy is the answer (the stopping rule is the continuation method's)".into()),
         (_, Algo::Bc) => (end, "behavior cloning: the final policy".into()),
-        (_, Algo::Cql) => (end, "CQL: the final policy (the paper reports the baselines' final policies)".into()),
+        (_, a) => (end, format!("{}: the final policy (the paper reports the baselines' final policies)", a.name().to_uppercase())),
     };
     let sel_dir = ckpt_root.join(checkpoint::dir_name(selected_update));
     // π of the selected checkpoint, loaded on its own (no second learner with critics).

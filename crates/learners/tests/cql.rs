@@ -2,13 +2,12 @@
 //! Lagrange multiplier's direction, and learning on a small continuous task with a known
 //! optimum a policy clearly better than the data's.
 
-use anneal_datasets::sample::Batch;
+mod common;
+
 use anneal_learners::algo::{Learner, Which};
 use anneal_learners::cql::{cql_h_regulariser, cql_rho_regulariser, logsumexp3, ScalarAdam};
 use anneal_learners::{Algo, CqlVariant, TrainConfig};
 use burn::prelude::*;
-use rand::{Rng, SeedableRng};
-use rand_distr::{Distribution, StandardNormal};
 
 fn dev() -> Device {
     Device::flex()
@@ -88,59 +87,14 @@ fn scalar_adam_descends() {
     assert!((x.value - 3.0).abs() < 1e-2, "{}", x.value);
 }
 
-/// The task: s ∈ R², s' = 0.9 s + 0.3 a, r = −|s'|², episodes of 20 steps (truncated).
-/// The optimum is a = −3 s (s' = 0, return 0); the data come from a = −0.3 s + 0.5 ε.
-fn rollout(policy: impl Fn(&[f32]) -> [f32; 2], starts: &[[f32; 2]]) -> f64 {
-    let mut total = 0.0;
-    for s0 in starts {
-        let mut s = *s0;
-        for _ in 0..20 {
-            let a = policy(&s);
-            let s2 = [0.9 * s[0] + 0.3 * a[0], 0.9 * s[1] + 0.3 * a[1]];
-            total -= (s2[0] * s2[0] + s2[1] * s2[1]) as f64;
-            s = s2;
-        }
-    }
-    total / starts.len() as f64
-}
-
 #[test]
 fn cql_learns_a_policy_clearly_better_than_the_data_on_a_known_task() {
-    let (od, ad, n) = (2usize, 2usize, 20_000usize);
-    let mut rng = rand::rngs::StdRng::seed_from_u64(5);
-    // The dataset: 1000 episodes of the behavior policy.
-    let (mut obs, mut act, mut rew, mut nobs) = (vec![], vec![], vec![], vec![]);
-    let mut s = [0f32; 2];
-    let mut data_return = 0.0;
-    for i in 0..n {
-        if i % 20 == 0 {
-            s = [rng.random_range(-1.0..1.0), rng.random_range(-1.0..1.0)];
-        }
-        let a: Vec<f32> = (0..2)
-            .map(|d| {
-                -0.3 * s[d]
-                    + 0.5 * {
-                        let e: f64 = StandardNormal.sample(&mut rng);
-                        e as f32
-                    }
-            })
-            .collect();
-        let s2 = [0.9 * s[0] + 0.3 * a[0], 0.9 * s[1] + 0.3 * a[1]];
-        let r = -(s2[0] * s2[0] + s2[1] * s2[1]);
-        data_return += r as f64;
-        obs.extend(s);
-        act.extend(&a);
-        rew.push(r);
-        nobs.extend(s2);
-        s = s2;
-    }
-    data_return /= (n / 20) as f64;
-
+    let mut toy = common::Toy::new(20_000, 5);
     let cfg = TrainConfig {
         algo: Algo::Cql,
         cql_variant: CqlVariant::H,
         cql_alpha: 1.0,
-        cql_action_bound: 2.0,
+        action_bound: 2.0,
         cql_bc_warmup: 200,
         cql_samples: 5,
         critic_hidden: vec![32, 32],
@@ -150,45 +104,17 @@ fn cql_learns_a_policy_clearly_better_than_the_data_on_a_known_task() {
         total_updates: 1500,
         ..TrainConfig::default()
     };
-    let mut l = Learner::new(&cfg, Algo::Cql, od, ad, 3, &dev());
-    let mut noise = l.noise();
-    let mut batch = Batch::new(cfg.batch_size, od, ad);
-    for j in 0..cfg.total_updates {
-        for k in 0..cfg.batch_size {
-            let i = rng.random_range(0..n);
-            batch.obs[k * od..(k + 1) * od].copy_from_slice(&obs[i * od..(i + 1) * od]);
-            batch.next_obs[k * od..(k + 1) * od].copy_from_slice(&nobs[i * od..(i + 1) * od]);
-            batch.actions[k * ad..(k + 1) * ad].copy_from_slice(&act[i * ad..(i + 1) * ad]);
-            batch.rewards[k] = rew[i];
-            batch.terminal[k] = 0.0;
-        }
-        noise.fill(3, j);
-        let st = l.update(j, &batch, &noise);
-        assert!(
-            st.critic_loss.is_finite() && st.actor_loss.is_finite(),
-            "update {j}: {st:?}"
-        );
-    }
+    let mut l = Learner::new(&cfg, Algo::Cql, common::OBS, common::ACT, 3, &dev());
+    toy.train(&mut l, cfg.total_updates, 3);
     let p = l.policy_export(Which::Actor);
-    let starts: Vec<[f32; 2]> = (0..200)
-        .map(|_| [rng.random_range(-1.0..1.0), rng.random_range(-1.0..1.0)])
-        .collect();
-    let learned = rollout(
+    let starts = toy.starts();
+    let learned = common::rollout(
         |s| {
             let m = p.mean(s);
             [m[0], m[1]]
         },
         &starts,
     );
-    let behavior_mean = rollout(|s| [-0.3 * s[0], -0.3 * s[1]], &starts);
-    eprintln!(
-        "CQL {learned:.3}, data {data_return:.3}, β's mean {behavior_mean:.3}, W = {:?}",
-        p.linear().map(|l| l.w)
-    );
-    // Returns are costs (≤ 0): "clearly better" = less than half the data's cost.
-    assert!(
-        learned > 0.5 * data_return && learned > behavior_mean,
-        "CQL's policy returns {learned:.3}; the data {data_return:.3}, β's mean action {behavior_mean:.3}; W = {:?}",
-        p.linear().map(|l| l.w)
-    );
+    eprintln!("W = {:?}", p.linear().map(|l| l.w));
+    common::assert_clearly_better("CQL", learned, &toy, &starts);
 }

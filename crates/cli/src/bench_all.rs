@@ -232,7 +232,7 @@ pub fn run(a: BenchAllArgs) -> Result<()> {
         },
         python: None,
         threads: None,
-        algos: "continuation,cql".into(),
+        algos: "continuation,cql,bcq,bear,crr,abm,brac".into(),
         cql_updates: if a.quick { 3 } else { 30 },
     })
     .context("bench train")?;
@@ -410,7 +410,7 @@ fn report(
     let _ = writeln!(s, "\n## Training updates/s (`anneal bench train`)\n");
     let _ = writeln!(
         s,
-        "One full update of the continuation learner (β by MLE, K = 4 critics 400-300 with their targets, the linear actor), batch 100, {} threads on both sides, {} timed updates per configuration; the peer is the same update written in PyTorch eager (`scripts/peers/bench_train_torch.py`). The CQL(H) rows time the baseline's update (N = 10 proposals of each kind per state, SAC actor) on burn-flex against the same update in PyTorch, {} timed updates. GFLOP/s counts the critics' matmuls only.\n",
+        "One full update of the continuation learner (β by MLE, K = 4 critics 400-300 with their targets, the linear actor), batch 100, {} threads on both sides, {} timed updates per configuration; the peer is the same update written in PyTorch eager (`scripts/peers/bench_train_torch.py`). The CQL(H) rows time the baseline's update (N = 10 proposals of each kind per state, SAC actor) on burn-flex against the same update in PyTorch; the BCQ, BEAR, CRR, ABM and BRAC rows time theirs on burn-flex with no peer (the peer exists for the continuation update and CQL); {} timed updates per baseline. GFLOP/s counts the critics' matmuls of the continuation and CQL updates only.\n",
         train["threads"], train["updates"], train["cql_updates"]
     );
     let _ = writeln!(
@@ -426,10 +426,11 @@ fn report(
         ) {
             (Some(p), _) => format!("{p:.1}"),
             (None, Some(e)) => format!("peer missing ({})", e.lines().next().unwrap_or("")),
-            _ => "-".into(),
+            _ => "no peer".into(),
         };
         let backend = match (row["algo"].as_str(), row["backend"].as_str()) {
             (Some("cql"), Some(b)) => format!("CQL(H), {b}"),
+            (Some(a), Some(b)) if a != "continuation" => format!("{}, {b}", a.to_uppercase()),
             (_, Some(b)) => b.to_string(),
             _ => "?".into(),
         };
@@ -464,7 +465,7 @@ fn report(
     }
     if train["rows"]
         .as_array()
-        .is_some_and(|r| r.iter().any(|r| r["pytorch_updates_per_s"].is_null()))
+        .is_some_and(|r| r.iter().any(|r| !r["peer_error"].is_null()))
     {
         let _ = writeln!(
             s,

@@ -35,11 +35,14 @@ pub struct BenchTrainArgs {
     /// Threads for the peer (and RAYON_NUM_THREADS for the Rust side when set).
     #[arg(long)]
     pub threads: Option<usize>,
-    /// Algorithms to measure (comma-separated): `continuation` (on every --backends) and
-    /// `cql` (CQL(H), N = 10, on burn-flex: the fused engine does not run it).
+    /// Algorithms to measure (comma-separated): `continuation` (on every --backends) and the
+    /// baselines `cql` (CQL(H), N = 10), `bcq`, `bear`, `crr`, `abm`, `brac` (on burn-flex: the
+    /// fused engine runs the continuation method's update only). The PyTorch peer exists for
+    /// continuation and cql.
     #[arg(long, default_value = "continuation")]
     pub algos: String,
-    /// Timed updates of CQL per configuration (each costs ~30× a continuation update).
+    /// Timed updates of each baseline per configuration (a CQL update costs ~30× a
+    /// continuation update).
     #[arg(long, default_value_t = 30)]
     pub cql_updates: u64,
 }
@@ -62,6 +65,11 @@ fn flops_per_update(obs: usize, act: usize, cfg: &TrainConfig, algo: Algo) -> f6
         _ => 1,
     };
     (3 * trained_rows + 3) as f64 * fwd as f64
+}
+
+/// Whether `bench_train_torch.py` has this algorithm.
+fn has_peer(algo: Algo) -> bool {
+    matches!(algo, Algo::Continuation | Algo::Cql)
 }
 
 #[allow(clippy::too_many_arguments)]
@@ -93,12 +101,10 @@ fn measure(
         *r = rng.random_range(-1.0..1.0);
     }
     let mut noise = l.noise();
-    // Updates past J (past CQL's warm-up), so every part of the update runs (τ finite, KL
-    // in the value; CQL's actor on the critics).
-    let j0 = match algo {
-        Algo::Cql => cfg.cql_bc_warmup,
-        _ => cfg.bc_updates,
-    };
+    // Updates past J (past a baseline's warm-up), so every part of the update runs (τ
+    // finite, KL in the value; CQL's and BEAR's actors on the critics, BRAC past its
+    // behavior phase).
+    let j0 = l.schedule.bc_updates;
     for j in 0..warmup {
         noise.fill(0, j0 + j);
         l.update(j0 + j, &batch, &noise);
@@ -119,9 +125,10 @@ fn peer(
     args: &BenchTrainArgs,
     threads: usize,
 ) -> Result<f64, String> {
-    let updates = match algo {
-        Algo::Cql => args.cql_updates,
-        _ => args.updates,
+    let updates = if algo.is_baseline() {
+        args.cql_updates
+    } else {
+        args.updates
     };
     let script =
         PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../scripts/peers/bench_train_torch.py");
@@ -200,12 +207,15 @@ pub fn run(args: BenchTrainArgs) -> Result<()> {
         .collect::<Result<_>>()?;
     if let Some(a) = algos
         .iter()
-        .find(|a| !matches!(a, Algo::Continuation | Algo::Cql))
+        .find(|a| matches!(a, Algo::Constant | Algo::Bc))
     {
-        anyhow::bail!("bench train measures continuation and cql, not {a}");
+        anyhow::bail!(
+            "bench train measures continuation and the baselines cql, bcq, bear, crr, abm, \
+             brac, not {a} (constant is the continuation update with λ = 1)"
+        );
     }
     println!(
-        "full update (behavior + {} critics {:?} + actor + targets), batch {}, {} threads, {} timed updates ({} for CQL)",
+        "full update (behavior + {} critics {:?} + actor + targets), batch {}, {} threads, {} timed updates ({} for the baselines)",
         cfg.num_critics, cfg.critic_hidden, cfg.batch_size, threads, args.updates, args.cql_updates
     );
     println!(
@@ -218,21 +228,30 @@ pub fn run(args: BenchTrainArgs) -> Result<()> {
         v[v.len() / 2]
     };
     for &algo in &algos {
-        // CQL runs on burn's autodiff only (its regulariser is not in the fused engine).
-        let (bks, n) = match algo {
-            Algo::Cql => (vec![Backend::Flex], args.cql_updates),
-            _ => (backends.clone(), args.updates),
+        // The baselines run on burn's autodiff only (the fused engine does the continuation
+        // method's plain TD update).
+        let (bks, n) = if algo.is_baseline() {
+            (vec![Backend::Flex], args.cql_updates)
+        } else {
+            (backends.clone(), args.updates)
         };
         for (env, obs, act) in [("Hopper", 11usize, 3usize), ("Walker2d", 17, 6)] {
-            let flops = flops_per_update(obs, act, &cfg, algo);
+            // Counted for the continuation update and CQL only.
+            let flops = if has_peer(algo) {
+                flops_per_update(obs, act, &cfg, algo)
+            } else {
+                f64::NAN
+            };
             // Interleaved rounds, median of each: a change in machine load hits all alike.
             let mut torch_rates = Vec::new();
             let mut torch_err = None;
             let mut rates: Vec<Vec<f64>> = vec![Vec::new(); bks.len()];
             for _ in 0..args.rounds.max(1) {
-                match peer(&python, algo, obs, act, &args, threads) {
-                    Ok(r) => torch_rates.push(r),
-                    Err(e) => torch_err = Some(e),
+                if has_peer(algo) {
+                    match peer(&python, algo, obs, act, &args, threads) {
+                        Ok(r) => torch_rates.push(r),
+                        Err(e) => torch_err = Some(e),
+                    }
                 }
                 for (i, b) in bks.iter().enumerate() {
                     rates[i].push(
@@ -242,9 +261,12 @@ pub fn run(args: BenchTrainArgs) -> Result<()> {
                 }
             }
             let torch_rate = (!torch_rates.is_empty()).then(|| median(torch_rates.clone()));
-            let label = |b: &str| match algo {
-                Algo::Cql => format!("cql/{b}"),
-                _ => b.to_string(),
+            let label = |b: &str| {
+                if algo.is_baseline() {
+                    format!("{algo}/{b}")
+                } else {
+                    b.to_string()
+                }
             };
             match (torch_rate, &torch_err) {
                 (Some(r), _) => println!(
@@ -260,19 +282,29 @@ pub fn run(args: BenchTrainArgs) -> Result<()> {
                 let rate = median(rates[i].clone());
                 let ratio = torch_rate.map(|t| rate / t);
                 let name = format!("{b:?}").to_lowercase();
+                let gf = if flops.is_nan() {
+                    "-".to_string()
+                } else {
+                    format!("{:.1}", rate * flops / 1e9)
+                };
                 println!(
-                    "{env:<10} {:<18} {rate:>10.1} {:>10.1} {:>14}",
+                    "{env:<10} {:<18} {rate:>10.1} {gf:>10} {:>14}",
                     label(&name),
-                    rate * flops / 1e9,
-                    ratio
-                        .map(|r| format!("{r:.2}×"))
-                        .unwrap_or_else(|| "peer missing".into())
+                    ratio.map(|r| format!("{r:.2}×")).unwrap_or_else(|| {
+                        if has_peer(algo) {
+                            "peer missing"
+                        } else {
+                            "no peer"
+                        }
+                        .into()
+                    })
                 );
                 rows.push(serde_json::json!({
                     "algo": algo.to_string(),
                     "env": env, "obs_dim": obs, "act_dim": act, "backend": name,
-                    "updates_per_s": rate, "rounds": rates[i], "gflops": rate * flops / 1e9,
-                    "flops_per_update": flops, "pytorch_updates_per_s": torch_rate,
+                    "updates_per_s": rate, "rounds": rates[i],
+                    "gflops": has_peer(algo).then(|| rate * flops / 1e9),
+                    "flops_per_update": has_peer(algo).then_some(flops), "pytorch_updates_per_s": torch_rate,
                     "pytorch_rounds": torch_rates, "ratio_vs_pytorch": ratio, "peer_error": torch_err,
                 }));
             }

@@ -26,6 +26,21 @@ pub struct CompareArgs {
     /// with gray vertical lines where the stopping rule took the continuation method's policy.
     #[arg(long)]
     pub curves: Option<PathBuf>,
+    /// Keep each family's best hyper-parameter per dataset, as the paper's grid search did
+    /// (C.2: "a grid search of their algorithm-specific hyper-parameters for each game and
+    /// each dataset"): one column per family (Constant, CQL(H), CQL(ρ), BCQ, BEAR, CRR, ABM,
+    /// BRAC), the chosen value beside each cell. The curves then show the chosen runs only.
+    #[arg(long)]
+    pub best: bool,
+}
+
+/// The family of a method column (what `--best` groups): the label's first word, e.g.
+/// "BCQ" of "BCQ Φ=0.2"; none for Ours and BC, which have no grid.
+fn family(m: &str) -> Option<&str> {
+    if m.starts_with("Ours") || m == "BC" {
+        return None;
+    }
+    m.split_once(' ').map(|(f, _)| f)
 }
 
 /// One evaluated run, as the table and the curves need it.
@@ -138,11 +153,71 @@ pub fn run(a: CompareArgs) -> Result<()> {
             eval: ev,
         });
     }
-    let order = |m: &String| match m.as_str() {
-        s if s.starts_with("Ours") => 0,
-        s if s.starts_with("Constant") => 1,
-        "BC" => 2,
-        _ => 3,
+    // --best: each family's best member per dataset becomes the family's cell.
+    let mut chosen_label: BTreeMap<(String, String), String> = BTreeMap::new();
+    if a.best {
+        let mut best_cells: BTreeMap<String, BTreeMap<String, Vec<f64>>> = BTreeMap::new();
+        let mut best_div: BTreeMap<String, BTreeMap<String, Vec<u64>>> = BTreeMap::new();
+        let mut keep: Vec<(String, String)> = Vec::new();
+        for (ds, row) in &cells {
+            let mut fam_best: BTreeMap<String, (&String, f64)> = BTreeMap::new();
+            for (m, v) in row {
+                let col = family(m).unwrap_or(m).to_string();
+                let mu = mean_std(v).0;
+                let e = fam_best.entry(col).or_insert((m, mu));
+                if mu > e.1 {
+                    *e = (m, mu);
+                }
+            }
+            for (col, (m, _)) in fam_best {
+                best_cells
+                    .entry(ds.clone())
+                    .or_default()
+                    .insert(col.clone(), row[m].clone());
+                if let Some(d) = diverged.get(ds).and_then(|r| r.get(m)) {
+                    best_div
+                        .entry(ds.clone())
+                        .or_default()
+                        .insert(col.clone(), d.clone());
+                }
+                if family(m).is_some() {
+                    let n = row.keys().filter(|o| family(o) == family(m)).count();
+                    let value = m.split_once(' ').map_or("", |(_, v)| v);
+                    chosen_label.insert((ds.clone(), col.clone()), format!("{value}, best of {n}"));
+                }
+                keep.push((ds.clone(), m.clone()));
+            }
+        }
+        evaluated.retain(|e| keep.contains(&(e.dataset.clone(), e.method.clone())));
+        for e in evaluated.iter_mut() {
+            e.method = family(&e.method).unwrap_or(&e.method).to_string();
+        }
+        let mut fams: Vec<String> = Vec::new();
+        for m in &methods {
+            let f = family(m).unwrap_or(m).to_string();
+            if !fams.contains(&f) {
+                fams.push(f);
+            }
+        }
+        methods = fams;
+        cells = best_cells;
+        diverged = best_div;
+    }
+    // Ours, its own baselines, then Table 1's order: BCQ, BEAR, ABM, CRR, CQL, BRAC.
+    let order = |m: &String| {
+        let f = family(m).unwrap_or(m);
+        match f {
+            s if s.starts_with("Ours") => 0,
+            "Constant" => 1,
+            "BC" => 2,
+            "BCQ" => 3,
+            "BEAR" => 4,
+            "ABM" => 5,
+            "CRR" => 6,
+            s if s.starts_with("CQL") => 7,
+            "BRAC" => 8,
+            _ => 9,
+        }
     };
     methods.sort_by_key(|m| (order(m), m.clone()));
     let mut header = vec!["dataset".to_string(), "Behavior".to_string()];
@@ -172,7 +247,11 @@ pub fn run(a: CompareArgs) -> Result<()> {
                     let (mu, sd) = mean_std(v);
                     let dv = diverged.get(ds).and_then(|r| r.get(m));
                     let mark = if dv.is_some() { " †" } else { "" };
-                    let s = format!("{mu:.1} ± {sd:.1} (n={}){mark}", v.len());
+                    let chosen = chosen_label
+                        .get(&(ds.clone(), m.clone()))
+                        .map(|c| format!(" [{c}]"))
+                        .unwrap_or_default();
+                    let s = format!("{mu:.1} ± {sd:.1} (n={}){chosen}{mark}", v.len());
                     if mu == best {
                         t.push(format!("*{s}"));
                         m_cells.push(format!("**{s}**"));

@@ -29,6 +29,47 @@ impl GaussianPolicy for Exported {
     }
 }
 
+/// What a checkpoint acts with: π (every algorithm with a policy network), or BCQ's
+/// VAE + perturbation + first critic (BCQ has no policy network; its action is a function of
+/// the state, so "mean action" and "sampled" are the same for it).
+pub enum CheckpointPolicy {
+    Gaussian(Exported),
+    Bcq(anneal_learners::bcq::BcqPolicy),
+}
+
+impl CheckpointPolicy {
+    pub fn load(
+        dir: &Path,
+        info: &RunInfo,
+        cfg: &TrainConfig,
+    ) -> Result<CheckpointPolicy, anneal_learners::LearnerError> {
+        Ok(match info.algo {
+            anneal_learners::Algo::Bcq => CheckpointPolicy::Bcq(
+                anneal_learners::bcq::BcqPolicy::load(dir, cfg, info.obs_dim, info.act_dim)?,
+            ),
+            _ => CheckpointPolicy::Gaussian(Exported(checkpoint::load_policy(
+                dir,
+                cfg,
+                info.obs_dim,
+                info.act_dim,
+            )?)),
+        })
+    }
+}
+
+impl GaussianPolicy for CheckpointPolicy {
+    fn mean_log_std(&mut self, obs: &[f32], rows: usize, mean: &mut [f32], log_std: &mut [f32]) {
+        match self {
+            CheckpointPolicy::Gaussian(p) => p.mean_log_std(obs, rows, mean, log_std),
+            CheckpointPolicy::Bcq(p) => {
+                p.act(obs, rows, mean);
+                // No Gaussian noise around BCQ's action (refused for --sampled anyway).
+                log_std.fill(f32::NEG_INFINITY);
+            }
+        }
+    }
+}
+
 /// One evaluated checkpoint.
 #[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct CheckpointEval {
@@ -135,6 +176,13 @@ pub fn run(a: RunArgs) -> Result<()> {
     if chosen.is_empty() {
         bail!("{}: no checkpoint to evaluate", a.run.display());
     }
+    if info.algo == anneal_learners::Algo::Bcq && !a.deterministic {
+        bail!(
+            "{}: BCQ has no Gaussian policy to sample from (it acts with the best of its \
+             perturbed VAE samples); evaluate it without --sampled",
+            a.run.display()
+        );
+    }
     let mut pool = VecEnv::start(
         PoolConfig::new(&info.env_id)
             .workers(a.workers)
@@ -174,14 +222,14 @@ pub fn run(a: RunArgs) -> Result<()> {
     let t0 = Instant::now();
     let mut rows = Vec::new();
     for (dir, m) in &chosen {
-        let pol = checkpoint::load_policy(dir, &cfg, info.obs_dim, info.act_dim)?;
-        let r: EvalReport = evaluate(&mut pool, &mut Exported(pol), &ecfg)
+        let mut pol = CheckpointPolicy::load(dir, &info, &cfg)?;
+        let r: EvalReport = evaluate(&mut pool, &mut pol, &ecfg)
             .with_context(|| format!("evaluating {}", dir.display()))?;
         let selected = m.update == sel.selected_update;
         let tau = m
             .tau_trained
             .map(|t| format!("{t:.4}"))
-            .unwrap_or_else(|| "∞".into());
+            .unwrap_or_else(|| if info.algo.is_baseline() { "-" } else { "∞" }.into());
         println!(
             "  u{:>8}  τ {tau:>9}  return {:>8.1} ± {:>6.1}  (min {:>7.1}, max {:>7.1})  length {:>6.1}{}{}",
             m.update,

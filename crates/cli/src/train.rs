@@ -19,7 +19,8 @@ pub struct TrainArgs {
     /// The run directory, e.g. runs/NAME.
     #[arg(long)]
     pub out: PathBuf,
-    /// Algorithm: continuation, constant, bc or cql; the config's `algo` when not given.
+    /// Algorithm: continuation, constant, bc, cql, bcq, bear, crr, abm or brac; the config's
+    /// `algo` when not given.
     #[arg(long)]
     pub algo: Option<Algo>,
     #[arg(long, default_value_t = 0)]
@@ -72,6 +73,12 @@ pub fn run(args: TrainArgs) -> Result<()> {
         ProgressStyle::with_template("{bar:30} {pos}/{len} updates  {msg}  eta {eta}")
             .expect("template"),
     );
+    if opts.algo == anneal_learners::Algo::Bcq && args.eval_every.is_some() {
+        anyhow::bail!(
+            "--eval-every evaluates π, and BCQ has no policy network: evaluate its checkpoints \
+             afterwards with `anneal eval --run`"
+        );
+    }
     let background = match args.eval_every {
         Some(0) => anyhow::bail!("--eval-every must be positive"),
         Some(_) => Some(

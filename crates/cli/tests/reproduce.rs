@@ -1,6 +1,7 @@
 //! `scripts/reproduce-mujoco` end to end at toy size, through real sidecars: collect, train
 //! three methods, evaluate every checkpoint, the table, the curves and the report; a rerun
-//! reuses everything, and a run whose end was lost is resumed and evaluated again.
+//! reuses everything, and a run whose end was lost is resumed and evaluated again. Then every
+//! baseline of Table 1 through the same script, and `anneal compare --best` over a grid.
 
 use std::path::{Path, PathBuf};
 use std::process::Command;
@@ -10,6 +11,11 @@ fn root() -> PathBuf {
 }
 
 fn reproduce(out: &Path) -> String {
+    let quick = root().join("configs/quick.toml");
+    reproduce_with(out, "ours,constant1,bc", "600", &quick)
+}
+
+fn reproduce_with(out: &Path, methods: &str, updates: &str, config: &Path) -> String {
     let mut c = Command::new(root().join("scripts/reproduce-mujoco"));
     c.env("ANNEAL", env!("CARGO_BIN_EXE_anneal"));
     if std::env::var_os("ANNEAL_PYTHON").is_none() {
@@ -17,10 +23,10 @@ fn reproduce(out: &Path) -> String {
     }
     let o = c
         .args(["--out", out.to_str().unwrap()])
-        .args(["--samples", "3000", "--updates", "600", "--episodes", "3"])
-        .args(["--methods", "ours,constant1,bc"])
+        .args(["--samples", "3000", "--updates", updates, "--episodes", "3"])
+        .args(["--methods", methods])
         .arg("--config")
-        .arg(root().join("configs/quick.toml"))
+        .arg(config)
         .output()
         .unwrap();
     let text = String::from_utf8_lossy(&o.stdout).into_owned();
@@ -112,4 +118,103 @@ fn reproduce_mujoco_runs_every_method_writes_the_report_and_resumes() {
     );
     assert!(st2[st.len() + 1].starts_with("eval Hopper-v5 a0.6 ours s0,"));
     assert!(runs.join("ours-s0/selection.json").exists());
+}
+
+#[test]
+fn every_baseline_trains_evaluates_and_appears_in_the_table_and_best_keeps_a_familys_best() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("repro");
+    // The quick profile with small VAE / perturbation networks and short warm-ups.
+    let cfg = dir.path().join("baselines.toml");
+    let mut text = std::fs::read_to_string(root().join("configs/quick.toml")).unwrap();
+    text.push_str(
+        "vae_hidden = [64, 64]\nbcq_perturb_hidden = [64, 64]\ncql_bc_warmup = 50\n\
+         bear_warmup = 50\nbrac_behavior_updates = 100\ncql_samples = 4\n",
+    );
+    std::fs::write(&cfg, text).unwrap();
+    let methods =
+        "bcq-phi0.1,bear-eps0.05,abm-eps0.2,crr-beta1,crr-beta10,cql-h1,brac-a1,brac-eps0.5";
+    reproduce_with(&out, methods, "200", &cfg);
+
+    let runs = out.join("runs/Hopper-v5-a0.6");
+    for m in methods.split(',') {
+        let ev: serde_json::Value = serde_json::from_str(
+            &std::fs::read_to_string(runs.join(format!("{m}-s0/eval.json"))).unwrap(),
+        )
+        .unwrap();
+        let sel: Vec<&serde_json::Value> = ev["checkpoints"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .filter(|c| c["selected"] == true)
+            .collect();
+        assert_eq!(sel.len(), 1, "{m}: {ev}");
+        assert_eq!(
+            sel[0]["update"], 200,
+            "{m}: the final policy is a baseline's answer"
+        );
+        assert!(sel[0]["mean"].as_f64().unwrap().is_finite(), "{m}");
+    }
+    // BCQ has no policy network: no policy.json, and its checkpoints keep what it acts with.
+    assert!(!runs.join("bcq-phi0.1-s0/policy.json").exists());
+    assert!(runs.join("crr-beta1-s0/policy.json").exists());
+    let report = std::fs::read_to_string(out.join("report.md")).unwrap();
+    let header = report
+        .lines()
+        .find(|l| l.starts_with("| dataset |"))
+        .unwrap_or_else(|| panic!("no table in the report:\n{report}"));
+    assert_eq!(
+        header,
+        "| dataset | Behavior | BCQ Φ=0.1 | BEAR ε=0.05 | ABM ε=0.2 | CRR β=1 | CRR β=10 | \
+         CQL(H) α=1 | BRAC α=1 | BRAC ε=0.5 |"
+    );
+
+    // --best: one column per family, the chosen value beside the cell.
+    let md = dir.path().join("best.md");
+    let run_dirs: Vec<PathBuf> = methods
+        .split(',')
+        .map(|m| runs.join(format!("{m}-s0")))
+        .collect();
+    let o = Command::new(env!("CARGO_BIN_EXE_anneal"))
+        .arg("compare")
+        .args(&run_dirs)
+        .arg("--best")
+        .arg("--markdown")
+        .arg(&md)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let best = std::fs::read_to_string(&md).unwrap();
+    let mut lines = best.lines();
+    assert_eq!(
+        lines.next().unwrap(),
+        "| dataset | Behavior | BCQ | BEAR | ABM | CRR | CQL(H) | BRAC |"
+    );
+    let row = best.lines().nth(2).unwrap();
+    let crr: Vec<f64> = ["crr-beta1", "crr-beta10"]
+        .iter()
+        .map(|m| {
+            let ev: serde_json::Value = serde_json::from_str(
+                &std::fs::read_to_string(runs.join(format!("{m}-s0/eval.json"))).unwrap(),
+            )
+            .unwrap();
+            ev["checkpoints"]
+                .as_array()
+                .unwrap()
+                .iter()
+                .find(|c| c["selected"] == true)
+                .unwrap()["mean"]
+                .as_f64()
+                .unwrap()
+        })
+        .collect();
+    let want = if crr[0] >= crr[1] { "β=1" } else { "β=10" };
+    assert!(
+        row.contains(&format!("[{want}, best of 2]")),
+        "CRR {crr:?}: {row}"
+    );
+    assert!(
+        row.contains("best of 2]") && row.matches(" ± ").count() == 6,
+        "{row}"
+    );
 }

@@ -259,15 +259,32 @@ impl Learner {
     /// `a = μ + σ ε`, and `KL(π(·|s) ‖ β(·|s))` in closed form with β detached (a fixed
     /// reference for the actor).
     pub(crate) fn policy_terms(&self, batch: &Batch, noise: &Noise) -> PolicyTerms {
+        self.policy_terms_with(batch, noise, true)
+    }
+
+    /// [`Learner::policy_terms`]; with `fit_beta = false` β is a constant (its loss is then
+    /// a figure only, with no graph): an update that leaves β alone must not build autodiff
+    /// nodes on its parameters (see [`behavior_loss`]).
+    pub(crate) fn policy_terms_with(
+        &self,
+        batch: &Batch,
+        noise: &Noise,
+        fit_beta: bool,
+    ) -> PolicyTerms {
         let (b, od, ad) = (batch.size, self.obs_dim, self.act_dim);
         let dev = self.device.clone();
         let s = self.tensor2(&batch.obs, b, od, &dev);
         let a = self.tensor2(&batch.actions, b, ad, &dev);
-        let beta_mean = self.behavior.mean(s.clone());
-        let beta_log_std = self.behavior.log_std();
-        let bc_loss = gaussian::log_prob(beta_mean.clone(), beta_log_std.clone(), a.clone())
-            .mean()
-            .neg();
+        let (beta_mean, beta_log_std) = if fit_beta {
+            (self.behavior.mean(s.clone()), self.behavior.log_std())
+        } else {
+            let beta = self.behavior.valid();
+            (
+                Tensor::from_inner(beta.mean(s.clone().inner())),
+                Tensor::from_inner(beta.log_std()),
+            )
+        };
+        let bc_loss = behavior_loss(beta_mean.clone(), beta_log_std.clone(), a.clone());
         let mu = self.actor.mean(s.clone());
         let log_std = self.actor.log_std();
         let eps = self.tensor2(&noise.eps, b, ad, &dev);
@@ -579,6 +596,14 @@ impl Learner {
         };
         export(p)
     }
+}
+
+/// Line 6's behavior loss `−(1/B) Σ log β_ψ(a_i | s_i)` from β's mean and log-std at the
+/// batch's states. An update in which π takes no gradient computes this alone, not
+/// [`Learner::policy_terms`]: autodiff nodes built on parameters that no backward pass reaches
+/// pile up in burn's graph (BCQ's backward grew from 4 ms to ~100 ms in 1500 updates).
+pub(crate) fn behavior_loss(mean: Tensor<2>, log_std: Tensor<1>, a: Tensor<2>) -> Tensor<1> {
+    gaussian::log_prob(mean, log_std, a).mean().neg()
 }
 
 /// What [`Learner::policy_terms`] computes: the batch's s and a, β's loss, π's mean,

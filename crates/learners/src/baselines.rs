@@ -63,7 +63,13 @@ pub struct Vae {
 }
 
 impl Vae {
-    pub fn init(cfg: &TrainConfig, obs_dim: usize, act_dim: usize, seed: u64, device: &Device) -> Self {
+    pub fn init(
+        cfg: &TrainConfig,
+        obs_dim: usize,
+        act_dim: usize,
+        seed: u64,
+        device: &Device,
+    ) -> Self {
         let latent = 2 * act_dim;
         let sizes = |i: usize, o: usize| {
             let mut v = vec![i];
@@ -73,7 +79,11 @@ impl Vae {
         };
         Vae {
             encoder: Mlp::init(&sizes(obs_dim + act_dim, 2 * latent), seed, device),
-            decoder: Mlp::init(&sizes(obs_dim + latent, act_dim), seed.wrapping_add(1), device),
+            decoder: Mlp::init(
+                &sizes(obs_dim + latent, act_dim),
+                seed.wrapping_add(1),
+                device,
+            ),
             latent,
             bound: cfg.action_bound,
         }
@@ -170,7 +180,13 @@ impl Extra {
             scalars: BTreeMap::new(),
         };
         if matches!(algo, Algo::Bcq | Algo::Bear) {
-            e.vae = Some(Vae::init(cfg, obs_dim, act_dim, seed.wrapping_add(11), device));
+            e.vae = Some(Vae::init(
+                cfg,
+                obs_dim,
+                act_dim,
+                seed.wrapping_add(11),
+                device,
+            ));
             e.vae_opt = adam();
         }
         if algo == Algo::Bcq {
@@ -246,7 +262,9 @@ impl Extra {
             m.clone().save_file(dir.join("perturb.bpk")).map_err(err)?;
         }
         if let Some(m) = &self.perturb_target {
-            m.clone().save_file(dir.join("perturb-target.bpk")).map_err(err)?;
+            m.clone()
+                .save_file(dir.join("perturb-target.bpk"))
+                .map_err(err)?;
         }
         opt(&self.perturb_opt, "perturb-opt.bpk")?;
         if let Some(m) = &self.prior {
@@ -291,7 +309,10 @@ impl Extra {
         }
         if let Some(m) = self.perturb.take() {
             self.perturb = Some(m.try_load_file(need("perturb.bpk")?).map_err(err)?);
-            let t = self.perturb_target.take().expect("BCQ has a perturbation target");
+            let t = self
+                .perturb_target
+                .take()
+                .expect("BCQ has a perturbation target");
             self.perturb_target = Some(t.try_load_file(need("perturb-target.bpk")?).map_err(err)?);
             load_opt(&mut self.perturb_opt, need("perturb-opt.bpk")?, dir)?;
         }
@@ -316,8 +337,10 @@ pub fn polyak(target: Mlp, online: &Mlp, rho: f64) -> Mlp {
         .into_iter()
         .zip(online.layers)
         .map(|(t, o)| Dense {
-            w: t.w.map(|x| x.mul_scalar(1.0 - rho) + o.w.val().mul_scalar(rho)),
-            b: t.b.map(|x| x.mul_scalar(1.0 - rho) + o.b.val().mul_scalar(rho)),
+            w: t.w
+                .map(|x| x.mul_scalar(1.0 - rho) + o.w.val().mul_scalar(rho)),
+            b: t.b
+                .map(|x| x.mul_scalar(1.0 - rho) + o.b.val().mul_scalar(rho)),
         })
         .collect();
     Mlp { layers }

@@ -1,16 +1,365 @@
-//! (being written)
+//! Batch-constrained Q-learning (Fujimoto et al. 2019), continuous, the paper's BCQ baseline
+//! (C.2.1), on the learner's critic ensemble, data and checkpoints. BCQ has no policy
+//! network: it acts by perturbing samples of a generative model of the data's actions and
+//! keeping the best one.
+//!
+//! One update (after the official `BCQ.train`, github.com/sfujim/BCQ):
+//! 1. The VAE of the data's actions ([`Vae`]): `‖D(s, z) − a‖² + ½ KL`, `z = μ_z + σ_z ε`.
+//! 2. Critics: for each s', N = `bcq_samples` actions `a'_j = ξ̄(s', D(s', z_j))`, z_j standard
+//!    normals clipped to `[−0.5, 0.5]`, with the TARGET perturbation model
+//!    `ξ(s, a) = clamp(a + Φ b tanh(f([s, a])), −b, b)` ([`perturb`]; Φ = `bcq_phi`, b =
+//!    `action_bound`); `y = r + γ (1 − terminal) max_j [λ min_k Q̄_k(s', a'_j) + (1 − λ)
+//!    max_k Q̄_k(s', a'_j)]` ([`soft_clipped_max`], λ = `target_lambda`: the official "soft
+//!    clipped double Q-learning"), on plain tensors; loss `Σ_k mean (Q_k(s, a) − y)²`.
+//! 3. The perturbation model ξ_φ: `−mean Q_1(s, ξ_φ(s, D(s, z)))` with the decoded action
+//!    detached, through a no-grad view of the first critic (the official `critic.q1`).
+//! 4. β_ψ by maximum likelihood, as in every algorithm here (it only feeds the KL figure,
+//!    which is reported as 0: BCQ has no π); π (`Learner::actor`) is not used.
+//! 5. One backward pass over the sum of the four losses; Adam steps of β, the critics (then
+//!    their Polyak target), the VAE (`vae_lr`) and ξ_φ (`actor_lr`, then its Polyak target).
+//!
+//! The figures `q_mean` / `var_q` are the critics at BCQ's chosen actions on the batch (the
+//! argmax over N perturbed samples at s, as when acting): mean and population variance over
+//! the K critics, batch mean.
+//!
+//! Acting ([`BcqPolicy`]): N candidates `ξ_φ(s, D(s, z_j))` (online perturbation model), the
+//! argmax of Q_1. The official code draws 100 candidates from a fresh random generator at
+//! every call; here N = `bcq_samples` (as in training) and the latents of a state are drawn
+//! from a generator seeded by a hash of its observation, so evaluation is deterministic: the
+//! action is a function of the state alone.
+//!
+//! Where this differs from the official code: K = `num_critics` (4) critics instead of 2 (the
+//! min/max of the target run over all K; the actor follows Q_1, the ensemble's first); the
+//! four losses take one backward pass on this update's networks (the official code steps the
+//! VAE, then the critics, then the actor in turn, each on the networks the previous step left),
+//! so the actor sees the critics before, not after, this update's critic step.
 
-use crate::algo::{Learner, Noise, UpdateStats};
+use crate::algo::{behavior_loss, Learner, Noise, UpdateStats};
+use crate::baselines::{clipped_latent, repeat_rows, Draws, Mlp, Vae};
 use crate::config::TrainConfig;
+use crate::models::CriticEnsemble;
+use crate::LearnerError;
 use anneal_datasets::sample::Batch;
+use burn::module::Module;
+use burn::prelude::*;
+use rand::SeedableRng;
+use rand_distr::{Distribution, StandardNormal};
 
-/// How many extra standard normals one update draws.
-pub fn noise_len(_cfg: &TrainConfig, _batch: usize, _act_dim: usize) -> usize {
-    0
+/// How many extra standard normals one update draws: the VAE's ε `[B, L]`, the latents of
+/// the N target samples at s' `[B·N, L]` and of the N candidates at s `[B·N, L]` (L = 2·dim A).
+pub fn noise_len(cfg: &TrainConfig, batch: usize, act_dim: usize) -> usize {
+    let latent = 2 * act_dim;
+    batch * latent * (1 + 2 * cfg.bcq_samples)
+}
+
+/// The perturbation `ξ = Φ b tanh(model([s, a]))`, each entry in `[−Φ b, Φ b]`.
+pub fn perturbation(model: &Mlp, s: Tensor<2>, a: Tensor<2>, phi: f64, bound: f64) -> Tensor<2> {
+    model
+        .forward(Tensor::cat(vec![s, a], 1))
+        .tanh()
+        .mul_scalar(phi * bound)
+}
+
+/// The perturbed action `clamp(a + ξ(s, a), −b, b)` (the official `Actor.forward`).
+pub fn perturb(model: &Mlp, s: Tensor<2>, a: Tensor<2>, phi: f64, bound: f64) -> Tensor<2> {
+    let xi = perturbation(model, s, a.clone(), phi, bound);
+    (a + xi).clamp(-bound, bound)
+}
+
+/// The value of each state from the critics at N sampled actions (BCQ's and BEAR's target):
+/// `max_j [λ min_k q_{k,(i,j)} + (1 − λ) max_k q_{k,(i,j)}]` for `q [K, B·N]` whose column
+/// `i·N + j` is sample j of state i (the layout of [`repeat_rows`]); `[B]`.
+pub fn soft_clipped_max(q: Tensor<2>, lambda: f64, n: usize) -> Tensor<1> {
+    let [_, bn] = q.dims();
+    assert!(n > 0 && bn % n == 0, "{bn} columns are not B groups of {n}");
+    let mixed = q.clone().min_dim(0).mul_scalar(lambda) + q.max_dim(0).mul_scalar(1.0 - lambda);
+    mixed.reshape([bn / n, n]).max_dim(1).squeeze_dim::<1>(1)
+}
+
+/// The ensemble's first critic alone (K = 1), sharing its weights' values: Q_1, the critic
+/// BCQ's actor follows and acts with.
+pub fn first_critic(c: &CriticEnsemble) -> CriticEnsemble {
+    let first = |ps: &[burn::module::Param<Tensor<3>>]| {
+        ps.iter()
+            .map(|p| p.clone().map(|t| t.narrow(0, 0, 1)))
+            .collect()
+    };
+    CriticEnsemble {
+        w: first(&c.w),
+        b: first(&c.b),
+    }
+}
+
+/// BCQ's choice among N candidates per state: `cand [B·N, A]` (decoded samples, rows as
+/// [`repeat_rows`] lays them out) are perturbed by `model` at `s_rep [B·N, S]`, and each
+/// state keeps the one of highest `Q_1` (`q1`, a one-critic ensemble): `[B, A]`.
+fn choose(
+    q1: &CriticEnsemble,
+    model: &Mlp,
+    s_rep: Tensor<2>,
+    cand: Tensor<2>,
+    n: usize,
+    phi: f64,
+    bound: f64,
+) -> Tensor<2> {
+    let [bn, ad] = cand.dims();
+    let b = bn / n;
+    let a = perturb(model, s_rep.clone(), cand, phi, bound);
+    let q = q1.forward(s_rep, a.clone()).reshape([b, n]);
+    let idx = q.argmax(1).unsqueeze_dim::<3>(2).repeat_dim(2, ad); // [B, 1, A]
+    a.reshape([b, n, ad]).gather(1, idx).reshape([b, ad])
+}
+
+fn perturb_sizes(cfg: &TrainConfig, obs_dim: usize, act_dim: usize) -> Vec<usize> {
+    let mut sizes = vec![obs_dim + act_dim];
+    sizes.extend(&cfg.bcq_perturb_hidden);
+    sizes.push(act_dim);
+    sizes
 }
 
 impl Learner {
-    pub(crate) fn update_bcq(&mut self, _j: u64, _batch: &Batch, _noise: &Noise) -> UpdateStats {
-        unimplemented!("bcq is not built yet")
+    /// One BCQ update (module doc).
+    pub(crate) fn update_bcq(&mut self, _j: u64, batch: &Batch, noise: &Noise) -> UpdateStats {
+        let (b, od, ad) = (batch.size, self.obs_dim, self.act_dim);
+        let n = self.cfg.bcq_samples;
+        let (phi, bound) = (self.cfg.bcq_phi, self.cfg.action_bound);
+        let p = self.plain.clone();
+        let dev = self.device.clone();
+        // β's loss alone, not `policy_terms`: π takes no part in BCQ (see `behavior_loss`).
+        let s = self.tensor2(&batch.obs, b, od, &dev);
+        let a = self.tensor2(&batch.actions, b, ad, &dev);
+        let bc_loss = behavior_loss(
+            self.behavior.mean(s.clone()),
+            self.behavior.log_std(),
+            a.clone(),
+        );
+        let vae = self.extra.vae.as_ref().expect("BCQ has a VAE");
+        let perturb_model = self
+            .extra
+            .perturb
+            .as_ref()
+            .expect("BCQ has a perturbation model");
+        let perturb_target = self
+            .extra
+            .perturb_target
+            .as_ref()
+            .expect("BCQ has a perturbation target");
+        let lat = vae.latent;
+        let mut d = Draws::new(&noise.extra);
+
+        // ── 1. The VAE of the data's actions. ──
+        let eps = self.tensor2(d.take(b * lat), b, lat, &dev);
+        let vae_loss = vae.loss(s.clone(), a.clone(), eps);
+
+        // ── 2. Critics: y = r + γ (1 − terminal) max_j soft-clipped Q̄(s', ξ̄(s', D(s', z_j))). ──
+        let vae_p = vae.valid();
+        let s2_rep = repeat_rows(self.tensor2(&batch.next_obs, b, od, &p), n);
+        let z2 = self.tensor2(&clipped_latent(d.take(b * n * lat)), b * n, lat, &p);
+        let a2 = perturb(
+            perturb_target,
+            s2_rep.clone(),
+            vae_p.decode(s2_rep.clone(), z2),
+            phi,
+            bound,
+        );
+        let q2 = self.target.forward(s2_rep, a2); // [K, B·N]
+        let y = self.bootstrap(batch, soft_clipped_max(q2, self.cfg.target_lambda, n));
+        let q = self.critic.forward(s.clone(), a.clone()); // [K, B]
+        let critic_loss = (q - y.unsqueeze::<2>()).square().mean_dim(1).sum();
+
+        // ── N decoded candidates per state at s (plain: constants for ξ_φ and the critics). ──
+        let s_p = self.tensor2(&batch.obs, b, od, &p);
+        let s_rep = repeat_rows(s_p.clone(), n);
+        let z = self.tensor2(&clipped_latent(d.take(b * n * lat)), b * n, lat, &p);
+        let cand = vae_p.decode(s_rep.clone(), z); // [B·N, A]
+
+        // ── 3. ξ_φ: −mean Q_1(s, ξ_φ(s, D(s, z))), one decoded sample per state (detached). ──
+        let sampled = cand
+            .clone()
+            .reshape([b, n, ad])
+            .narrow(1, 0, 1)
+            .reshape([b, ad]);
+        let a_actor = perturb(
+            perturb_model,
+            s.clone(),
+            Tensor::from_inner(sampled),
+            phi,
+            bound,
+        );
+        let q1_view = first_critic(&self.critic.clone().no_grad());
+        let actor_loss = q1_view.forward(s.clone(), a_actor).mean().neg();
+
+        // ── The figures at BCQ's chosen actions (the argmax of Q_1 over the N candidates). ──
+        let critic_p = self.critic.valid();
+        let chosen = choose(
+            &first_critic(&critic_p),
+            &perturb_model.valid(),
+            s_rep,
+            cand,
+            n,
+            phi,
+            bound,
+        );
+        let q_ch = Tensor::<2>::from_inner(critic_p.forward(s_p, chosen)); // [K, B]
+        let figures = Tensor::cat(
+            vec![
+                bc_loss.clone().detach(),
+                critic_loss.clone().detach(),
+                actor_loss.clone().detach(),
+                q_ch.clone().mean(),
+                q_ch.var_bias(0).mean(),
+            ],
+            0,
+        );
+
+        // ── 4–5. One backward pass over the sum; each loss reaches only its own parameters. ──
+        self.step_burn(bc_loss + vae_loss + critic_loss + actor_loss, true);
+
+        let f: Vec<f32> = figures
+            .into_data()
+            .try_into_vec::<f32>()
+            .expect("f32 figures");
+        UpdateStats {
+            bc_loss: f[0] as f64,
+            critic_loss: f[1] as f64,
+            actor_loss: f[2] as f64,
+            q_mean: f[3] as f64,
+            kl: 0.0,
+            var_q: f[4] as f64,
+        }
     }
+}
+
+/// BCQ's policy as plain numbers for evaluation (no autodiff, CPU).
+#[derive(Debug)]
+pub struct BcqPolicy {
+    vae: Vae,
+    perturb: Mlp,
+    /// Q_1 alone (a one-critic ensemble).
+    q1: CriticEnsemble,
+    phi: f64,
+    bound: f64,
+    samples: usize,
+    obs_dim: usize,
+    act_dim: usize,
+    device: Device,
+}
+
+impl BcqPolicy {
+    /// From a checkpoint directory (files vae.bpk, perturb.bpk, critic.bpk; `Extra::save` and
+    /// checkpoint.rs write them and keep them in every checkpoint of a BCQ run).
+    pub fn load(
+        dir: &std::path::Path,
+        cfg: &TrainConfig,
+        obs_dim: usize,
+        act_dim: usize,
+    ) -> Result<BcqPolicy, LearnerError> {
+        let device = Device::flex();
+        let err = |e: burn::store::RecordError| LearnerError::ckpt(dir, e);
+        let file = |name: &str| -> Result<std::path::PathBuf, LearnerError> {
+            let p = dir.join(name);
+            if p.exists() {
+                Ok(p)
+            } else {
+                Err(LearnerError::ckpt(
+                    dir,
+                    format!("{name} is missing: not a checkpoint of a BCQ run"),
+                ))
+            }
+        };
+        let vae = Vae::init(cfg, obs_dim, act_dim, 0, &device)
+            .try_load_file(file("vae.bpk")?)
+            .map_err(err)?;
+        let perturb = Mlp::init(&perturb_sizes(cfg, obs_dim, act_dim), 0, &device)
+            .try_load_file(file("perturb.bpk")?)
+            .map_err(err)?;
+        let critic = CriticEnsemble::init(cfg, obs_dim, act_dim, 0, &device)
+            .try_load_file(file("critic.bpk")?)
+            .map_err(err)?;
+        Ok(BcqPolicy {
+            vae,
+            perturb,
+            q1: first_critic(&critic),
+            phi: cfg.bcq_phi,
+            bound: cfg.action_bound,
+            samples: cfg.bcq_samples,
+            obs_dim,
+            act_dim,
+            device,
+        })
+    }
+
+    /// From a live learner (for tests).
+    pub fn from_learner(l: &Learner) -> BcqPolicy {
+        let device = Device::flex();
+        let vae = l.extra.vae.as_ref().expect("a BCQ learner has a VAE");
+        let perturb = l
+            .extra
+            .perturb
+            .as_ref()
+            .expect("a BCQ learner has a perturbation model");
+        BcqPolicy {
+            vae: vae.valid().to_device(&device),
+            perturb: perturb.valid().to_device(&device),
+            q1: first_critic(&l.critic.valid()).to_device(&device),
+            phi: l.cfg.bcq_phi,
+            bound: l.cfg.action_bound,
+            samples: l.cfg.bcq_samples,
+            obs_dim: l.obs_dim,
+            act_dim: l.act_dim,
+            device,
+        }
+    }
+
+    /// Actions for `rows` observations (row-major), into out [rows × act_dim]. Deterministic:
+    /// the latent draws of a row come from a generator seeded by a hash of that row's
+    /// observation bits, so the action is a function of the state alone (independent of
+    /// batching or of which env asks).
+    pub fn act(&self, obs: &[f32], rows: usize, out: &mut [f32]) {
+        let (od, ad, n, lat) = (self.obs_dim, self.act_dim, self.samples, self.vae.latent);
+        assert_eq!(obs.len(), rows * od, "obs is not rows × obs_dim");
+        assert_eq!(out.len(), rows * ad, "out is not rows × act_dim");
+        if rows == 0 {
+            return;
+        }
+        let mut z = Vec::with_capacity(rows * n * lat);
+        for r in 0..rows {
+            let mut rng = rand::rngs::StdRng::seed_from_u64(obs_seed(&obs[r * od..(r + 1) * od]));
+            z.extend((0..n * lat).map(|_| {
+                let e: f32 = StandardNormal.sample(&mut rng);
+                e.clamp(-0.5, 0.5)
+            }));
+        }
+        let s = Tensor::<2>::from_data(TensorData::new(obs.to_vec(), [rows, od]), &self.device);
+        let z = Tensor::<2>::from_data(TensorData::new(z, [rows * n, lat]), &self.device);
+        let s_rep = repeat_rows(s, n);
+        let cand = self.vae.decode(s_rep.clone(), z);
+        let a = choose(
+            &self.q1,
+            &self.perturb,
+            s_rep,
+            cand,
+            n,
+            self.phi,
+            self.bound,
+        );
+        let v: Vec<f32> = a.into_data().try_into_vec::<f32>().expect("f32 actions");
+        out.copy_from_slice(&v);
+    }
+}
+
+/// A seed from an observation's bits (FNV-1a, then SplitMix64's finaliser).
+fn obs_seed(obs: &[f32]) -> u64 {
+    let mut h = 0xcbf2_9ce4_8422_2325u64;
+    for x in obs {
+        for byte in x.to_bits().to_le_bytes() {
+            h ^= byte as u64;
+            h = h.wrapping_mul(0x0000_0100_0000_01b3);
+        }
+    }
+    h ^= h >> 30;
+    h = h.wrapping_mul(0xbf58_476d_1ce4_e5b9);
+    h ^= h >> 27;
+    h = h.wrapping_mul(0x94d0_49bb_1331_11eb);
+    h ^ (h >> 31)
 }

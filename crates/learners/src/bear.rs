@@ -1,16 +1,191 @@
-//! (being written)
+//! Bootstrapping error accumulation reduction (Kumar et al. 2019), the paper's BEAR baseline
+//! (C.2.2), on the learner's critic ensemble, linear Gaussian policy, data and checkpoints.
+//!
+//! One update (after the official `BEAR.train`, github.com/aviralkumar2907/BEAR, `mode='auto'`,
+//! `version='0'`):
+//! 1. The VAE of the data's actions (`crate::baselines::Vae`), as in BCQ.
+//! 2. Critics: N = `bcq_samples` actions `a'_j = μ(s') + σ ε_j` of π per next state,
+//!    `y = r + γ (1 − terminal) max_j [λ min_k Q̄_k(s', a'_j) + (1 − λ) max_k Q̄_k(s', a'_j)]`
+//!    (`crate::bcq::soft_clipped_max`, λ = `target_lambda`), on plain tensors; loss
+//!    `Σ_k mean (Q_k(s, a) − y)²`.
+//! 3. Actor π_θ: M = `bear_mmd_samples` reparameterised samples `y_j` of π(·|s) and M decoded
+//!    VAE samples `x_j = D(s, z_j)` (latents clipped to `[−0.5, 0.5]`, detached); the support
+//!    matching distance [`mmd`] per state (Laplacian or Gaussian kernel of width σ =
+//!    `bear_mmd_sigma`, the official `mmd_loss_laplacian` / `mmd_loss_gaussian`); the value
+//!    term `Q(s) = min_k mean_j Q_k(s, y_j)` (the official order: the mean over samples, then
+//!    the minimum over the ensemble) through a no-grad view of the critics. The loss is
+//!    `mean α·mmd` during the warm-up (`bear_warmup` updates, the official first 20 epochs)
+//!    and `mean (−Q + α·mmd)` afterwards.
+//! 4. β_ψ by maximum likelihood, as in every algorithm here (it feeds the KL figure).
+//! 5. One backward pass over the sum of the losses; Adam steps of β, π, the critics (then
+//!    their Polyak target) and the VAE (`vae_lr`).
+//! 6. The Lagrange multiplier α = exp(log α), `bear_log_alpha` in `scalars.json`: the official
+//!    `lagrange_loss = −(−Q + α (mmd − ε)).mean()` is descended in log α (Adam at `actor_lr`,
+//!    the official 1e-3), i.e. the gradient `−α (mean mmd − ε)`: α rises while the MMD
+//!    exceeds ε = `bear_epsilon`; log α is then clamped to `[−5, 10]` (the official
+//!    `lagrange_thresh`). Every update, the warm-up included, as in the official code.
+//!
+//! The figures `q_mean` / `var_q` are the critics at π's first sample `a = μ(s) + σ ε`
+//! (`Noise::eps`, the learner's usual a~π; the official `std_q` is also taken at the first
+//! sample); `kl` is KL(π ‖ β_ψ).
+//!
+//! Where this differs from the official code: K = `num_critics` (4) critics instead of 2; the
+//! actor is the paper's linear Gaussian policy (no tanh), so the MMD compares π's actions with
+//! the VAE's decoded actions `b tanh(·)` in action space (the official code compares the
+//! pre-tanh outputs of its tanh-Gaussian actor and of the decoder); the critics' target samples
+//! the current π (the official code keeps a Polyak target of the actor); the ensemble-variance
+//! penalty of the actor's loss (`_lambda · sqrt((1 − δ)/δ) · std_q`, `use_ensemble`) is not
+//! used; log α starts at 0 (the official draws it from N(0, 1)); all losses take one backward
+//! pass on this update's networks (the official code steps the VAE, the critics and the actor
+//! in turn).
 
 use crate::algo::{Learner, Noise, UpdateStats};
-use crate::config::TrainConfig;
+use crate::baselines::{clipped_latent, repeat_rows, Draws};
+use crate::bcq::soft_clipped_max;
+use crate::config::{MmdKernel, TrainConfig};
+use crate::monitor::Phase;
 use anneal_datasets::sample::Batch;
+use burn::module::Module;
+use burn::prelude::*;
 
-/// How many extra standard normals one update draws.
-pub fn noise_len(_cfg: &TrainConfig, _batch: usize, _act_dim: usize) -> usize {
-    0
+/// The name of log α in `Extra::scalars`.
+pub const LOG_ALPHA: &str = "bear_log_alpha";
+
+/// How many extra standard normals one update draws: the VAE's ε `[B, L]`, π's N target
+/// samples at s' `[B·N, A]`, π's samples 2..M at s `[B, M − 1, A]` (the first is `Noise::eps`)
+/// and the latents of the M VAE samples at s `[B·M, L]` (L = 2·dim A).
+pub fn noise_len(cfg: &TrainConfig, batch: usize, act_dim: usize) -> usize {
+    let (n, m, latent) = (cfg.bcq_samples, cfg.bear_mmd_samples, 2 * act_dim);
+    batch * (latent + n * act_dim + m.saturating_sub(1) * act_dim + m * latent)
+}
+
+/// The mean kernel value between the sample sets of each state: `mean_{j,j'} k(a_j, b_j')`
+/// for `a [B, N, A]`, `b [B, M, A]`; `[B]`.
+fn mean_kernel(a: Tensor<3>, b: Tensor<3>, kernel: MmdKernel, sigma: f64) -> Tensor<1> {
+    let [bs, n, ad] = a.dims();
+    let m = b.dims()[1];
+    let diff = a.unsqueeze_dim::<4>(2).expand([bs, n, m, ad])
+        - b.unsqueeze_dim::<4>(1).expand([bs, n, m, ad]); // [B, N, M, A]
+    let dist = match kernel {
+        MmdKernel::Laplacian => diff.abs(),
+        MmdKernel::Gaussian => diff.square(),
+    }
+    .sum_dim(3); // [B, N, M, 1]
+    dist.div_scalar(-2.0 * sigma)
+        .exp()
+        .reshape([bs, n * m])
+        .mean_dim(1)
+        .squeeze_dim::<1>(1)
+}
+
+/// BEAR's MMD between the sample sets of each state, `x [B, M, A]` (the VAE's) and
+/// `y [B, M', A]` (π's): `sqrt(mean k(x, x') + mean k(y, y') − 2 mean k(x, y) + 1e−6)` with
+/// the Laplacian kernel `exp(−‖x − y‖₁ / (2σ))` or the Gaussian `exp(−‖x − y‖² / (2σ))`
+/// (the official `mmd_loss_laplacian` / `mmd_loss_gaussian`); `[B]`.
+pub fn mmd(x: Tensor<3>, y: Tensor<3>, kernel: MmdKernel, sigma: f64) -> Tensor<1> {
+    let kxx = mean_kernel(x.clone(), x.clone(), kernel, sigma);
+    let kyy = mean_kernel(y.clone(), y.clone(), kernel, sigma);
+    let kxy = mean_kernel(x, y, kernel, sigma);
+    (kxx + kyy - kxy.mul_scalar(2.0)).add_scalar(1e-6).sqrt()
 }
 
 impl Learner {
-    pub(crate) fn update_bear(&mut self, _j: u64, _batch: &Batch, _noise: &Noise) -> UpdateStats {
-        unimplemented!("bear is not built yet")
+    /// One BEAR update (module doc).
+    pub(crate) fn update_bear(&mut self, j: u64, batch: &Batch, noise: &Noise) -> UpdateStats {
+        let (b, od, ad) = (batch.size, self.obs_dim, self.act_dim);
+        let (n, m) = (self.cfg.bcq_samples, self.cfg.bear_mmd_samples);
+        let k = self.cfg.num_critics;
+        let p = self.plain.clone();
+        let dev = self.device.clone();
+        let terms = self.policy_terms(batch, noise);
+        let vae = self.extra.vae.as_ref().expect("BEAR has a VAE");
+        let lat = vae.latent;
+        let mut d = Draws::new(&noise.extra);
+        let log_alpha = self.extra.scalar_value(LOG_ALPHA, 0.0).clamp(-5.0, 10.0);
+        let alpha = log_alpha.exp();
+
+        // ── 1. The VAE of the data's actions. ──
+        let eps = self.tensor2(d.take(b * lat), b, lat, &dev);
+        let vae_loss = vae.loss(terms.s.clone(), terms.a.clone(), eps);
+
+        // ── 2. Critics: y = r + γ (1 − terminal) max_j soft-clipped Q̄(s', a'_j), a'_j ~ π. ──
+        let actor_p = self.actor.valid();
+        let s2_rep = repeat_rows(self.tensor2(&batch.next_obs, b, od, &p), n);
+        let e2 = self.tensor2(d.take(b * n * ad), b * n, ad, &p);
+        let a2 = actor_p.mean(s2_rep.clone()) + actor_p.log_std().exp().unsqueeze::<2>() * e2;
+        let q2 = self.target.forward(s2_rep, a2); // [K, B·N]
+        let y = self.bootstrap(batch, soft_clipped_max(q2, self.cfg.target_lambda, n));
+        let q = self.critic.forward(terms.s.clone(), terms.a.clone()); // [K, B]
+        let critic_loss = (q - y.unsqueeze::<2>()).square().mean_dim(1).sum();
+
+        // ── 3. The actor: M samples of π (the first is terms.a_pi) against M of the VAE. ──
+        let mut e = vec![self.tensor2(&noise.eps, b, ad, &dev).reshape([b, 1, ad])];
+        if m > 1 {
+            let rest = self.tensor2(d.take(b * (m - 1) * ad), b, (m - 1) * ad, &dev);
+            e.push(rest.reshape([b, m - 1, ad]));
+        }
+        let e = Tensor::cat(e, 1); // [B, M, A]
+        let y_pi = terms.mu.clone().unsqueeze_dim::<3>(1)
+            + terms.log_std.clone().exp().reshape([1, 1, ad]) * e; // [B, M, A]
+        let s_rep_p = repeat_rows(self.tensor2(&batch.obs, b, od, &p), m);
+        let z = self.tensor2(&clipped_latent(d.take(b * m * lat)), b * m, lat, &p);
+        let x_vae = Tensor::<3>::from_inner(vae.valid().decode(s_rep_p, z).reshape([b, m, ad]));
+        let mmd_s = mmd(
+            x_vae,
+            y_pi.clone(),
+            self.cfg.bear_kernel,
+            self.cfg.bear_mmd_sigma,
+        ); // [B]
+        let q_pi = self
+            .critic
+            .clone()
+            .no_grad()
+            .forward(repeat_rows(terms.s.clone(), m), y_pi.reshape([b * m, ad]))
+            .reshape([k, b, m]);
+        let q_value = q_pi
+            .clone()
+            .mean_dim(2)
+            .reshape([k, b])
+            .min_dim(0)
+            .reshape([b]);
+        let actor_loss = match self.schedule.phase(j) {
+            Phase::BehaviorCloning => mmd_s.clone().mul_scalar(alpha).mean(),
+            Phase::Regularised { .. } => (q_value.neg() + mmd_s.clone().mul_scalar(alpha)).mean(),
+        };
+
+        let q_first = q_pi.narrow(2, 0, 1).reshape([k, b]).detach(); // at terms.a_pi
+        let figures = Tensor::cat(
+            vec![
+                terms.bc_loss.clone().detach(),
+                critic_loss.clone().detach(),
+                actor_loss.clone().detach(),
+                q_first.clone().mean(),
+                terms.kl.detach().mean(),
+                q_first.var_bias(0).mean(),
+                mmd_s.detach().mean(),
+            ],
+            0,
+        );
+
+        // ── 4–5. One backward pass over the sum; each loss reaches only its own parameters. ──
+        self.step_burn(terms.bc_loss + vae_loss + critic_loss + actor_loss, true);
+
+        let f: Vec<f32> = figures
+            .into_data()
+            .try_into_vec::<f32>()
+            .expect("f32 figures");
+        // ── 6. The dual step: d(−lagrange_loss)/d log α = −α (mean mmd − ε). ──
+        let (lr, adam_eps, thr) = (self.cfg.actor_lr, self.cfg.adam_eps, self.cfg.bear_epsilon);
+        let la = self.extra.scalar(LOG_ALPHA, 0.0);
+        la.step(-alpha * (f[6] as f64 - thr), lr, adam_eps);
+        la.value = la.value.clamp(-5.0, 10.0);
+        UpdateStats {
+            bc_loss: f[0] as f64,
+            critic_loss: f[1] as f64,
+            actor_loss: f[2] as f64,
+            q_mean: f[3] as f64,
+            kl: f[4] as f64,
+            var_q: f[5] as f64,
+        }
     }
 }

@@ -120,7 +120,10 @@ impl std::str::FromStr for Algo {
             .find(|a| a.name() == s)
             .ok_or_else(|| {
                 let names: Vec<&str> = Algo::ALL.iter().map(|a| a.name()).collect();
-                format!("unknown algorithm {s:?}: expected one of {}", names.join(", "))
+                format!(
+                    "unknown algorithm {s:?}: expected one of {}",
+                    names.join(", ")
+                )
             })
     }
 }
@@ -404,14 +407,16 @@ impl TrainConfig {
         if self.var_window == 0 || self.var_threshold <= 0.0 {
             return bad("var_window and var_threshold must be positive".into());
         }
-        if self.bc_updates < self.var_window as u64 {
+        // J and the variance window belong to the continuation method's schedule (Constant
+        // and BC share it); the baselines have their own warm-ups.
+        if !self.algo.is_baseline() && self.bc_updates < self.var_window as u64 {
             return bad(format!(
                 "bc_updates ({}) must be at least var_window ({}): the reference x is the mean \
                  of the last var_window updates of behavior cloning (C.2.8)",
                 self.bc_updates, self.var_window
             ));
         }
-        if self.total_updates < self.bc_updates {
+        if !self.algo.is_baseline() && self.total_updates < self.bc_updates {
             return bad("total_updates must be at least bc_updates".into());
         }
         if self.cql_samples == 0 || !(self.cql_alpha >= 0.0) || !(self.action_bound > 0.0) {
@@ -441,10 +446,16 @@ impl TrainConfig {
             return bad(format!("{k} must be positive, got {v}"));
         }
         if !(0.0..=1.0).contains(&self.target_lambda) {
-            return bad(format!("target_lambda must be in [0, 1], got {}", self.target_lambda));
+            return bad(format!(
+                "target_lambda must be in [0, 1], got {}",
+                self.target_lambda
+            ));
         }
         if !(self.brac_alpha >= 0.0) {
-            return bad(format!("brac_alpha must be non-negative, got {}", self.brac_alpha));
+            return bad(format!(
+                "brac_alpha must be non-negative, got {}",
+                self.brac_alpha
+            ));
         }
         if self.bcq_samples == 0
             || self.bear_mmd_samples < 2

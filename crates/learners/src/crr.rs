@@ -1,16 +1,165 @@
-//! (being written)
+//! Critic-regularised regression (Wang et al. 2020), the paper's CRR baseline (C.2.4), in its
+//! 'mean exp' variant, on the same critic ensemble, linear Gaussian policy, data and
+//! checkpoints as the continuation method.
+//!
+//! One update:
+//! - β_ψ by maximum likelihood, as in every algorithm here (it only feeds the KL figure).
+//! - Critics: `Σ_k mean (Q_k(s, a) − y)²` with `y = r + γ (1 − terminal) mean_k Q̄_k(s', a')`,
+//!   `a' ~ π(·|s')`, on plain tensors. The paper keeps this non-distributional critic for every
+//!   method (the CRR paper's is distributional).
+//! - Advantage, no gradient: `A(s, a) = Q(s, a) − (1/m) Σ_j Q(s, a_j)`, `a_j ~ π(·|s)`,
+//!   m = `crr_samples` (4, as the CRR paper), with `Q = mean_k Q_k` the mean of the K = 4
+//!   critics of the ensemble (the CRR paper has one critic).
+//! - Weight 'exp': `f = min(exp(A / β), crr_max_weight)` ([`crr_weights`]; β = `crr_beta`,
+//!   the clip 20 of the CRR paper).
+//! - Actor: `−mean_b f_b log π(a_b | s_b)` on the data's actions, f a constant (weighted
+//!   maximum likelihood; the policy is the paper's linear Gaussian of C.2, where the CRR paper
+//!   has an MLP).
+//! - Target critics: Polyak (update period 1), in the one backward pass and optimiser steps of
+//!   `Learner::step_burn`.
+//!
+//! The advantage's baseline sees the critics before this update's step, like the TD target.
+//! The critics run through burn's autodiff (not the fused engine).
 
-use crate::algo::{Learner, Noise, UpdateStats};
+use crate::algo::{Learner, Noise, PolicyTerms, UpdateStats};
+use crate::baselines::{repeat_rows, Draws};
 use crate::config::TrainConfig;
+use crate::gaussian;
+use crate::monitor::Phase;
 use anneal_datasets::sample::Batch;
+use burn::module::Module;
+use burn::prelude::*;
 
-/// How many extra standard normals one update draws.
-pub fn noise_len(_cfg: &TrainConfig, _batch: usize, _act_dim: usize) -> usize {
-    0
+/// How many extra standard normals one update draws: m = `crr_samples` actions of π per state
+/// for the advantage's baseline.
+pub fn noise_len(cfg: &TrainConfig, batch: usize, act_dim: usize) -> usize {
+    cfg.crr_samples * batch * act_dim
+}
+
+/// `A = q_data − mean_j q_samples[·, j]`: `q_data [B]` at the data's actions, `q_samples [B, m]`
+/// at m samples of π per state.
+pub fn advantages(q_data: Tensor<1>, q_samples: Tensor<2>) -> Tensor<1> {
+    q_data - q_samples.mean_dim(1).squeeze_dim::<1>(1)
+}
+
+/// CRR's 'exp' weights `min(exp(A / β), max_weight)`, `[B]`, with A from [`advantages`].
+/// Computed as `exp(min(A / β, ln max_weight))` (no overflow for small β).
+pub fn crr_weights(
+    q_data: Tensor<1>,
+    q_samples: Tensor<2>,
+    beta: f64,
+    max_weight: f64,
+) -> Tensor<1> {
+    advantages(q_data, q_samples)
+        .div_scalar(beta)
+        .clamp_max(max_weight.ln())
+        .exp()
+}
+
+/// The critic side CRR and ABM share (`crate::abm` uses it too).
+pub(crate) struct CriticSide {
+    /// `Σ_k mean (Q_k(s, a) − y)²`, autodiff.
+    pub(crate) critic_loss: Tensor<1>,
+    /// `mean_k Q_k(s, a)` at the data's actions, plain `[B]`.
+    pub(crate) q_data: Tensor<1>,
+    /// `mean_k Q_k(s, a_j)`, `a_j ~ π(·|s)`, plain `[B, m]`.
+    pub(crate) q_samples: Tensor<2>,
+    /// `Q_k(s, ã)` at π's reparameterised sample, plain `[K, B]`, when asked for.
+    pub(crate) q_pi: Option<Tensor<2>>,
 }
 
 impl Learner {
-    pub(crate) fn update_crr(&mut self, _j: u64, _batch: &Batch, _noise: &Noise) -> UpdateStats {
-        unimplemented!("crr is not built yet")
+    /// The critics' TD loss on the mean of the target critics at `a' ~ π(·|s')`, and the
+    /// critics (before this update's step) at the data's actions and at m = `crr_samples`
+    /// samples of π per state (drawn from `noise.extra`), and with `with_pi` at `terms.a_pi`
+    /// (one plain pass of the critics over the samples and ã).
+    pub(crate) fn crr_critic_side(
+        &self,
+        batch: &Batch,
+        noise: &Noise,
+        terms: &PolicyTerms,
+        with_pi: bool,
+    ) -> CriticSide {
+        let (b, ad) = (batch.size, self.act_dim);
+        let m = self.cfg.crr_samples;
+        let k = self.cfg.num_critics;
+        let p = self.plain.clone();
+
+        // ── y = r + γ (1 − terminal) mean_k Q̄_k(s', a'). ──
+        let (s2, a2, _) = self.next_side(batch, noise, Phase::BehaviorCloning);
+        let q2 = self.target.forward(s2, a2).mean_dim(0).squeeze_dim::<1>(0);
+        let y = self.bootstrap(batch, q2);
+        let q = self.critic.forward(terms.s.clone(), terms.a.clone()); // [K, B]
+        let critic_loss = (q.clone() - y.unsqueeze::<2>()).square().mean_dim(1).sum();
+
+        // ── The baseline's samples a_j = μ(s) + σ ε_j, rows (state, sample). ──
+        let mut d = Draws::new(&noise.extra);
+        let eps = self.tensor2(d.take(b * m * ad), b * m, ad, &p);
+        let actor = self.actor.valid();
+        let s = terms.s.clone().inner();
+        let s_rep = repeat_rows(s.clone(), m);
+        let a_j = actor.mean(s_rep.clone()) + actor.log_std().exp().unsqueeze::<2>() * eps;
+        let (s_all, a_all) = if with_pi {
+            (
+                Tensor::cat(vec![s_rep, s], 0),
+                Tensor::cat(vec![a_j, terms.a_pi.clone().inner()], 0),
+            )
+        } else {
+            (s_rep, a_j)
+        };
+        let q_all = self.critic.valid().forward(s_all, a_all); // [K, B·m (+ B)]
+        let q_samples = q_all
+            .clone()
+            .slice([0..k, 0..b * m])
+            .mean_dim(0)
+            .reshape([b, m]);
+        let q_pi = with_pi.then(|| q_all.slice([0..k, b * m..b * m + b]));
+        CriticSide {
+            critic_loss,
+            q_data: q.detach().inner().mean_dim(0).squeeze_dim::<1>(0),
+            q_samples,
+            q_pi,
+        }
+    }
+
+    /// One CRR update (module doc).
+    pub(crate) fn update_crr(&mut self, _j: u64, batch: &Batch, noise: &Noise) -> UpdateStats {
+        let terms = self.policy_terms(batch, noise);
+        let side = self.crr_critic_side(batch, noise, &terms, true);
+        let f = crr_weights(
+            side.q_data,
+            side.q_samples,
+            self.cfg.crr_beta,
+            self.cfg.crr_max_weight,
+        );
+        // ── Actor: weighted maximum likelihood of the data's actions, f a constant. ──
+        let lp = gaussian::log_prob(terms.mu.clone(), terms.log_std.clone(), terms.a.clone());
+        let actor_loss = (lp * Tensor::from_inner(f)).mean().neg();
+
+        let q_pi = Tensor::from_inner(side.q_pi.expect("asked for Q at ã"));
+        let figures = Tensor::cat(
+            vec![
+                terms.bc_loss.clone().detach(),
+                side.critic_loss.clone().detach(),
+                actor_loss.clone().detach(),
+                q_pi.clone().mean(),
+                terms.kl.clone().detach().mean(),
+                q_pi.var_bias(0).mean(),
+            ],
+            0,
+        );
+        self.step_burn(terms.bc_loss + side.critic_loss + actor_loss, true);
+        let f: Vec<f32> = figures
+            .into_data()
+            .try_into_vec::<f32>()
+            .expect("f32 figures");
+        UpdateStats {
+            bc_loss: f[0] as f64,
+            critic_loss: f[1] as f64,
+            actor_loss: f[2] as f64,
+            q_mean: f[3] as f64,
+            kl: f[4] as f64,
+            var_q: f[5] as f64,
+        }
     }
 }

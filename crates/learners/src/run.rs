@@ -3,7 +3,8 @@
 //!
 //! A run directory holds `config.toml` (the config used), `run.json` (algorithm, seed,
 //! dataset), `metrics.csv`, `checkpoints/u<update>/`, `selection.json` (which checkpoint is
-//! the answer and why) and `policy.json` (that checkpoint's π as plain numbers).
+//! the answer and why) and `policy.json` (that checkpoint's π as plain numbers; none for BCQ,
+//! which has no policy network).
 //!
 //! Resume is exact: the sampler is re-created with the run's seed and fast-forwarded by the
 //! number of updates done, the per-update noise is a function of (seed, update), and the
@@ -169,7 +170,12 @@ pub fn train(
     opts: &RunOptions,
     on_progress: &mut dyn FnMut(&Progress),
 ) -> Result<Selection, LearnerError> {
-    cfg.validate()?;
+    // Checked as the algorithm that runs (`--algo` may differ from the file's `algo`).
+    TrainConfig {
+        algo: opts.algo,
+        ..cfg.clone()
+    }
+    .validate()?;
     check_dataset(cfg, ds)?;
     let out = &opts.out;
     let ckpt_root = out.join("checkpoints");
@@ -433,15 +439,7 @@ pub fn train(
         (_, a) => (end, format!("{}: the final policy (the paper reports the baselines' final policies)", a.name().to_uppercase())),
     };
     let sel_dir = ckpt_root.join(checkpoint::dir_name(selected_update));
-    // π of the selected checkpoint, loaded on its own (no second learner with critics).
-    let actor = checkpoint::load_policy(&sel_dir, cfg, ds.obs_dim, ds.act_dim)?;
-    let pf = PolicyFile {
-        update: selected_update,
-        linear: actor.linear(),
-        actor,
-        behavior: learner.policy_export(Which::Behavior),
-    };
-    write(&out.join("policy.json"), &pf)?;
+    write_policy_file(out, &sel_dir, selected_update, cfg, ds, &learner)?;
     let sel = Selection {
         selected_update,
         checkpoint: sel_dir.display().to_string(),
@@ -452,6 +450,30 @@ pub fn train(
     };
     write(&out.join("selection.json"), &sel)?;
     Ok(sel)
+}
+
+/// `policy.json`: π of the checkpoint `dir`, loaded on its own (no second learner with
+/// critics), and β. BCQ has no policy network (it acts through its checkpoint's VAE,
+/// perturbation model and critic, `crate::bcq::BcqPolicy`): no `policy.json` for it.
+fn write_policy_file(
+    out: &Path,
+    dir: &Path,
+    update: u64,
+    cfg: &TrainConfig,
+    ds: &Dataset,
+    learner: &Learner,
+) -> Result<(), LearnerError> {
+    if learner.algo == Algo::Bcq {
+        return Ok(());
+    }
+    let actor = checkpoint::load_policy(dir, cfg, ds.obs_dim, ds.act_dim)?;
+    let pf = PolicyFile {
+        update,
+        linear: actor.linear(),
+        actor,
+        behavior: learner.policy_export(Which::Behavior),
+    };
+    write(&out.join("policy.json"), &pf)
 }
 
 /// `selection.json` and `policy.json` of a run that diverged at update `j`: the newest
@@ -469,14 +491,7 @@ fn record_divergence(
     let Some((dir, m)) = all.iter().rev().find(|(_, m)| m.update <= j) else {
         return Ok(());
     };
-    let actor = checkpoint::load_policy(dir, cfg, ds.obs_dim, ds.act_dim)?;
-    let pf = PolicyFile {
-        update: m.update,
-        linear: actor.linear(),
-        actor,
-        behavior: learner.policy_export(Which::Behavior),
-    };
-    write(&out.join("policy.json"), &pf)?;
+    write_policy_file(out, dir, m.update, cfg, ds, learner)?;
     let sel = Selection {
         selected_update: m.update,
         checkpoint: dir.display().to_string(),

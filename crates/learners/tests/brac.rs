@@ -1,0 +1,138 @@
+//! BRAC (C.2.7): the sampled KL against a hand computation, the adaptive weight's direction,
+//! the two phases (β alone, then β frozen), and learning on the small task with a known
+//! optimum a policy clearly better than the data's.
+
+mod common;
+
+use anneal_learners::algo::{export, Learner, Which};
+use anneal_learners::brac::{alpha_dual_grad, sampled_kl};
+use anneal_learners::gaussian::log_prob_f64;
+use anneal_learners::{Algo, BracVariant, TrainConfig};
+use burn::prelude::*;
+
+fn dev() -> Device {
+    Device::flex()
+}
+fn t1(v: &[f32]) -> Tensor<1> {
+    Tensor::from_data(TensorData::new(v.to_vec(), [v.len()]), &dev())
+}
+
+#[test]
+fn sampled_kl_matches_a_hand_computation() {
+    // Two states, n = 3 samples each, 1-d actions: π = N(0.5, 0.8²), β = N(−0.2, 1.2²).
+    let a = [0.1f64, 0.9, -0.4, 1.3, 0.0, 0.6];
+    let (lp, lb): (Vec<f32>, Vec<f32>) = a
+        .iter()
+        .map(|&x| {
+            (
+                log_prob_f64(&[0.5], &[0.8f64.ln()], &[x]) as f32,
+                log_prob_f64(&[-0.2], &[1.2f64.ln()], &[x]) as f32,
+            )
+        })
+        .unzip();
+    let got: Vec<f32> = sampled_kl(t1(&lp), t1(&lb), 3)
+        .into_data()
+        .try_into_vec()
+        .unwrap();
+    for s in 0..2 {
+        let hand: f64 = (0..3)
+            .map(|j| (lp[s * 3 + j] - lb[s * 3 + j]) as f64)
+            .sum::<f64>()
+            / 3.0;
+        assert!(
+            (got[s] as f64 - hand).abs() < 1e-5,
+            "state {s}: {} vs {hand}",
+            got[s]
+        );
+    }
+}
+
+#[test]
+fn the_adaptive_weight_rises_while_the_divergence_exceeds_epsilon() {
+    // A descent step on d/d log α: a negative derivative raises α.
+    assert!(alpha_dual_grad(1.0, 0.05, 0.5) < 0.0);
+    assert!(alpha_dual_grad(1.0, 0.5, 0.05) > 0.0);
+    assert_eq!(alpha_dual_grad(2.0, 0.3, 0.3), 0.0);
+}
+
+fn small(updates: u64) -> TrainConfig {
+    TrainConfig {
+        algo: Algo::Brac,
+        critic_hidden: vec![32, 32],
+        gamma: 0.9,
+        bc_updates: 10,
+        var_window: 10,
+        total_updates: updates,
+        ..TrainConfig::default()
+    }
+}
+
+#[test]
+fn phase_one_fits_beta_alone_then_beta_is_frozen() {
+    let mut toy = common::Toy::new(2_000, 1);
+    let cfg = TrainConfig {
+        brac_behavior_updates: 50,
+        ..small(100)
+    };
+    let mut l = Learner::new(&cfg, Algo::Brac, common::OBS, common::ACT, 2, &dev());
+    let (pi0, beta0) = (export(&l.actor), export(&l.behavior));
+    toy.train(&mut l, 50, 2);
+    let (pi1, beta1) = (export(&l.actor), export(&l.behavior));
+    assert_eq!(pi0, pi1, "π must wait during phase 1");
+    assert_ne!(beta0, beta1, "β is fitted in phase 1");
+    // Phase 2 (updates 50..100): β stays, π moves.
+    let mut noise = l.noise();
+    let mut batch = anneal_datasets::sample::Batch::new(cfg.batch_size, 2, 2);
+    for j in 50..60u64 {
+        for k in 0..cfg.batch_size {
+            batch.obs[k * 2..k * 2 + 2].copy_from_slice(&toy.obs[k * 2..k * 2 + 2]);
+            batch.next_obs[k * 2..k * 2 + 2].copy_from_slice(&toy.next_obs[k * 2..k * 2 + 2]);
+            batch.actions[k * 2..k * 2 + 2].copy_from_slice(&toy.act[k * 2..k * 2 + 2]);
+            batch.rewards[k] = toy.rew[k];
+        }
+        noise.fill(2, j);
+        let st = l.update(j, &batch, &noise);
+        assert!(st.critic_loss > 0.0 && st.critic_loss.is_finite(), "{st:?}");
+    }
+    assert_eq!(export(&l.behavior), beta1, "β is frozen in phase 2");
+    assert_ne!(export(&l.actor), pi1, "π trains in phase 2");
+}
+
+fn learns(variant: BracVariant) {
+    let mut toy = common::Toy::new(20_000, 5);
+    let cfg = TrainConfig {
+        brac_variant: variant,
+        // A small α: the data are far from the optimum (a = −0.3 s vs −3 s).
+        brac_alpha: 0.1,
+        brac_epsilon: 0.5,
+        brac_behavior_updates: 300,
+        ..small(1_500)
+    };
+    let mut l = Learner::new(&cfg, Algo::Brac, common::OBS, common::ACT, 3, &dev());
+    toy.train(&mut l, cfg.total_updates, 3);
+    let p = l.policy_export(Which::Actor);
+    let starts = toy.starts();
+    let learned = common::rollout(
+        |s| {
+            let m = p.mean(s);
+            [m[0], m[1]]
+        },
+        &starts,
+    );
+    eprintln!(
+        "BRAC {variant:?}: α = {}, W = {:?}",
+        l.brac_alpha(),
+        p.linear().map(|l| l.w)
+    );
+    common::assert_clearly_better(&format!("BRAC {variant:?}"), learned, &toy, &starts);
+}
+
+#[test]
+fn brac_fixed_learns_a_policy_clearly_better_than_the_data_on_a_known_task() {
+    learns(BracVariant::Fixed);
+}
+
+#[test]
+fn brac_adaptive_learns_a_policy_clearly_better_than_the_data_on_a_known_task() {
+    learns(BracVariant::Adaptive);
+}

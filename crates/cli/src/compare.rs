@@ -369,7 +369,19 @@ fn curves(
         if rs.len() > 1 {
             bands.push(Series::band("", &dn, &up).colour(c));
         }
-        lines.push(Series::line(format!("{m} (n={})", rs.len()), mean).colour(c));
+        // Past the palette's ten colours the lines are dashed; Ours is drawn thicker.
+        let name = format!("{m} (n={})", rs.len());
+        let line = if i >= PALETTE.len() {
+            Series::dashed(name, mean)
+        } else {
+            Series::line(name, mean)
+        }
+        .colour(c);
+        lines.push(if m.starts_with("Ours") {
+            line.width(3)
+        } else {
+            line
+        });
     }
     if !lo.is_finite() {
         bail!("{ds}: no evaluated checkpoints to draw");

@@ -32,7 +32,7 @@
 //! and prior of C.2 (the paper's are MLPs). `UpdateStats::kl` is KL(π ‖ β), the figure every
 //! algorithm reports, not the trust region's KL(π ‖ prior).
 
-use crate::algo::{Learner, Noise, UpdateStats};
+use crate::algo::{read_figures, update_figures, Learner, Noise, UpdateStats};
 use crate::config::TrainConfig;
 use crate::cql::ScalarAdam;
 use crate::crr::advantages;
@@ -71,8 +71,8 @@ pub fn abm_prior_loss(log_prob: Tensor<1>, weights: Tensor<1>) -> Tensor<1> {
 /// `η (ε − mean KL)`, so η grows while the KL exceeds ε. Keeps log η in [`LOG_ETA_RANGE`].
 pub fn eta_dual_step(log_eta: &mut ScalarAdam, mean_kl: f64, epsilon: f64, lr: f64, adam_eps: f64) {
     let eta = log_eta.value.exp();
-    log_eta.step(eta * (epsilon - mean_kl), lr, adam_eps);
-    log_eta.value = log_eta.value.clamp(LOG_ETA_RANGE.0, LOG_ETA_RANGE.1);
+    let (lo, hi) = LOG_ETA_RANGE;
+    log_eta.step_within(eta * (epsilon - mean_kl), lr, adam_eps, lo, hi);
 }
 
 impl Learner {
@@ -110,27 +110,19 @@ impl Learner {
             + kl_prior.clone().mul_scalar(eta))
         .mean();
 
-        let q_pi_d = q_pi.detach();
-        let figures = Tensor::cat(
-            vec![
-                terms.bc_loss.clone().detach(),
-                side.critic_loss.clone().detach(),
-                actor_loss.clone().detach(),
-                q_pi_d.clone().mean(),
-                terms.kl.clone().detach().mean(),
-                q_pi_d.var_bias(0).mean(),
-                kl_prior.detach().mean(),
-            ],
-            0,
+        let figures = update_figures(
+            &terms.bc_loss,
+            &side.critic_loss,
+            &actor_loss,
+            q_pi,
+            terms.kl.clone(),
+            vec![kl_prior.detach().mean()],
         );
         self.step_burn(
             terms.bc_loss + side.critic_loss + prior_loss + actor_loss,
             true,
         );
-        let f: Vec<f32> = figures
-            .into_data()
-            .try_into_vec::<f32>()
-            .expect("f32 figures");
+        let (stats, f) = read_figures(figures);
 
         // ── η's dual step on this update's KL(π ‖ prior). ──
         let (eps, lr, adam_eps) = (self.cfg.abm_epsilon, self.cfg.actor_lr, self.cfg.adam_eps);
@@ -141,13 +133,6 @@ impl Learner {
             lr,
             adam_eps,
         );
-        UpdateStats {
-            bc_loss: f[0] as f64,
-            critic_loss: f[1] as f64,
-            actor_loss: f[2] as f64,
-            q_mean: f[3] as f64,
-            kl: f[4] as f64,
-            var_q: f[5] as f64,
-        }
+        stats
     }
 }

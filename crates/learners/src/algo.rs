@@ -598,6 +598,49 @@ impl Learner {
     }
 }
 
+/// A baseline's figures of one update as one tensor, read back in one transfer by
+/// [`read_figures`] after the optimiser step: β's loss, the critics' loss, the actor's loss,
+/// mean and ensemble variance (population, over K, batch mean) of the critics `q [K, B]` at
+/// the policy's action, mean KL(π ‖ β) of `kl [B]`, then the algorithm's own `extra` scalars.
+pub(crate) fn update_figures(
+    bc_loss: &Tensor<1>,
+    critic_loss: &Tensor<1>,
+    actor_loss: &Tensor<1>,
+    q: Tensor<2>,
+    kl: Tensor<1>,
+    extra: Vec<Tensor<1>>,
+) -> Tensor<1> {
+    let q = q.detach();
+    let mut v = vec![
+        bc_loss.clone().detach(),
+        critic_loss.clone().detach(),
+        actor_loss.clone().detach(),
+        q.clone().mean(),
+        kl.detach().mean(),
+        q.var_bias(0).mean(),
+    ];
+    v.extend(extra);
+    Tensor::cat(v, 0)
+}
+
+/// [`update_figures`] read back: the update's stats and every figure (`f[6..]` are the
+/// algorithm's extras).
+pub(crate) fn read_figures(figures: Tensor<1>) -> (UpdateStats, Vec<f32>) {
+    let f: Vec<f32> = figures
+        .into_data()
+        .try_into_vec::<f32>()
+        .expect("f32 figures");
+    let stats = UpdateStats {
+        bc_loss: f[0] as f64,
+        critic_loss: f[1] as f64,
+        actor_loss: f[2] as f64,
+        q_mean: f[3] as f64,
+        kl: f[4] as f64,
+        var_q: f[5] as f64,
+    };
+    (stats, f)
+}
+
 /// Line 6's behavior loss `−(1/B) Σ log β_ψ(a_i | s_i)` from β's mean and log-std at the
 /// batch's states. An update in which π takes no gradient computes this alone, not
 /// [`Learner::policy_terms`]: autodiff nodes built on parameters that no backward pass reaches

@@ -34,7 +34,7 @@
 //! VAE, then the critics, then the actor in turn, each on the networks the previous step left),
 //! so the actor sees the critics before, not after, this update's critic step.
 
-use crate::algo::{behavior_loss, Learner, Noise, UpdateStats};
+use crate::algo::{behavior_loss, read_figures, update_figures, Learner, Noise, UpdateStats};
 use crate::baselines::{clipped_latent, repeat_rows, Draws, Mlp, Vae};
 use crate::config::TrainConfig;
 use crate::models::CriticEnsemble;
@@ -201,32 +201,20 @@ impl Learner {
             bound,
         );
         let q_ch = Tensor::<2>::from_inner(critic_p.forward(s_p, chosen)); // [K, B]
-        let figures = Tensor::cat(
-            vec![
-                bc_loss.clone().detach(),
-                critic_loss.clone().detach(),
-                actor_loss.clone().detach(),
-                q_ch.clone().mean(),
-                q_ch.var_bias(0).mean(),
-            ],
-            0,
+                                                                           // KL(π ‖ β) means nothing for BCQ, which has no π: reported as 0.
+        let figures = update_figures(
+            &bc_loss,
+            &critic_loss,
+            &actor_loss,
+            q_ch,
+            Tensor::zeros([1], &dev),
+            vec![],
         );
 
         // ── 4–5. One backward pass over the sum; each loss reaches only its own parameters. ──
         self.step_burn(bc_loss + vae_loss + critic_loss + actor_loss, true);
 
-        let f: Vec<f32> = figures
-            .into_data()
-            .try_into_vec::<f32>()
-            .expect("f32 figures");
-        UpdateStats {
-            bc_loss: f[0] as f64,
-            critic_loss: f[1] as f64,
-            actor_loss: f[2] as f64,
-            q_mean: f[3] as f64,
-            kl: 0.0,
-            var_q: f[4] as f64,
-        }
+        read_figures(figures).0
     }
 }
 

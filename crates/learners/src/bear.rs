@@ -39,7 +39,7 @@
 //! pass on this update's networks (the official code steps the VAE, the critics and the actor
 //! in turn).
 
-use crate::algo::{Learner, Noise, UpdateStats};
+use crate::algo::{read_figures, update_figures, Learner, Noise, UpdateStats};
 use crate::baselines::{clipped_latent, repeat_rows, Draws};
 use crate::bcq::soft_clipped_max;
 use crate::config::{MmdKernel, TrainConfig};
@@ -153,39 +153,24 @@ impl Learner {
             Phase::Regularised { .. } => (q_value.neg() + mmd_s.clone().mul_scalar(alpha)).mean(),
         };
 
-        let q_first = q_pi.narrow(2, 0, 1).reshape([k, b]).detach(); // at terms.a_pi
-        let figures = Tensor::cat(
-            vec![
-                terms.bc_loss.clone().detach(),
-                critic_loss.clone().detach(),
-                actor_loss.clone().detach(),
-                q_first.clone().mean(),
-                terms.kl.detach().mean(),
-                q_first.var_bias(0).mean(),
-                mmd_s.detach().mean(),
-            ],
-            0,
+        let q_first = q_pi.narrow(2, 0, 1).reshape([k, b]); // at terms.a_pi
+        let figures = update_figures(
+            &terms.bc_loss,
+            &critic_loss,
+            &actor_loss,
+            q_first,
+            terms.kl,
+            vec![mmd_s.detach().mean()],
         );
 
         // ── 4–5. One backward pass over the sum; each loss reaches only its own parameters. ──
         self.step_burn(terms.bc_loss + vae_loss + critic_loss + actor_loss, true);
 
-        let f: Vec<f32> = figures
-            .into_data()
-            .try_into_vec::<f32>()
-            .expect("f32 figures");
+        let (stats, f) = read_figures(figures);
         // ── 6. The dual step: d(−lagrange_loss)/d log α = −α (mean mmd − ε). ──
         let (lr, adam_eps, thr) = (self.cfg.actor_lr, self.cfg.adam_eps, self.cfg.bear_epsilon);
         let la = self.extra.scalar(LOG_ALPHA, 0.0);
-        la.step(-alpha * (f[6] as f64 - thr), lr, adam_eps);
-        la.value = la.value.clamp(-5.0, 10.0);
-        UpdateStats {
-            bc_loss: f[0] as f64,
-            critic_loss: f[1] as f64,
-            actor_loss: f[2] as f64,
-            q_mean: f[3] as f64,
-            kl: f[4] as f64,
-            var_q: f[5] as f64,
-        }
+        la.step_within(-alpha * (f[6] as f64 - thr), lr, adam_eps, -5.0, 10.0);
+        stats
     }
 }

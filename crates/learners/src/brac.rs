@@ -22,7 +22,7 @@
 //! critics where the official code has 2. The closed-form KL(π ‖ β) is still reported in
 //! `metrics.csv`, as for every algorithm.
 
-use crate::algo::{behavior_loss, Learner, Noise, UpdateStats};
+use crate::algo::{behavior_loss, read_figures, update_figures, Learner, Noise, UpdateStats};
 use crate::baselines::{mean_groups, repeat_rows, Draws};
 use crate::config::{BracVariant, TrainConfig};
 use crate::gaussian;
@@ -134,37 +134,24 @@ impl Learner {
             + d.clone().mul_scalar(alpha))
         .mean();
 
-        let q_pi_d = q_pi.detach();
-        let figures = Tensor::cat(
-            vec![
-                terms.bc_loss.clone().detach(),
-                critic_loss.clone().detach(),
-                actor_loss.clone().detach(),
-                q_pi_d.clone().mean(),
-                terms.kl.detach().mean(),
-                q_pi_d.var_bias(0).mean(),
-                d.detach().mean(),
-            ],
-            0,
+        let figures = update_figures(
+            &terms.bc_loss,
+            &critic_loss,
+            &actor_loss,
+            q_pi,
+            terms.kl,
+            vec![d.detach().mean()],
         );
         // β is frozen now: its loss (a figure here) is left out of the sum; it takes no step.
         self.step_burn(critic_loss + actor_loss, true);
-        let f: Vec<f32> = figures.into_data().try_into_vec::<f32>().expect("f32");
+        let (stats, f) = read_figures(figures);
         if self.cfg.brac_variant == BracVariant::Adaptive {
             let init = self.cfg.brac_alpha.max(1e-8).ln();
             let (lr, eps) = (self.cfg.actor_lr, self.cfg.adam_eps);
             let g = alpha_dual_grad(alpha, self.cfg.brac_epsilon, f[6] as f64);
             let s = self.extra.scalar(LOG_ALPHA, init);
-            s.step(g, lr, eps);
-            s.value = s.value.clamp(-10.0, 10.0);
+            s.step_within(g, lr, eps, -10.0, 10.0);
         }
-        UpdateStats {
-            bc_loss: f[0] as f64,
-            critic_loss: f[1] as f64,
-            actor_loss: f[2] as f64,
-            q_mean: f[3] as f64,
-            kl: f[4] as f64,
-            var_q: f[5] as f64,
-        }
+        stats
     }
 }

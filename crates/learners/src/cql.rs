@@ -25,7 +25,7 @@
 //! checkpoints as `cql.json`. The critics run through burn's autodiff (the fused engine does
 //! the plain TD update only).
 
-use crate::algo::{Learner, Noise, UpdateStats};
+use crate::algo::{read_figures, update_figures, Learner, Noise, UpdateStats};
 use crate::baselines::repeat_rows;
 use crate::config::CqlVariant;
 use crate::gaussian;
@@ -60,6 +60,12 @@ impl ScalarAdam {
         let mh = self.m / (1.0 - 0.9f64.powi(self.t as i32));
         let vh = self.v / (1.0 - 0.999f64.powi(self.t as i32));
         self.value -= lr * mh / (vh.sqrt() + eps);
+    }
+    /// [`ScalarAdam::step`], then the value kept in `[lo, hi]` (the Lagrange multipliers'
+    /// log ranges of BEAR, ABM and BRAC).
+    pub fn step_within(&mut self, grad: f64, lr: f64, eps: f64, lo: f64, hi: f64) {
+        self.step(grad, lr, eps);
+        self.value = self.value.clamp(lo, hi);
     }
 }
 
@@ -210,26 +216,17 @@ impl Learner {
             (lp_pi.clone().mul_scalar(alpha_h) - q_pi.clone().min_dim(0).squeeze_dim::<1>(0)).mean()
         };
 
-        let q_pi_d = q_pi.detach();
-        let figures = Tensor::cat(
-            vec![
-                terms.bc_loss.clone().detach(),
-                critic_loss.clone().detach(),
-                actor_loss.clone().detach(),
-                q_pi_d.clone().mean(),
-                terms.kl.detach().mean(),
-                q_pi_d.var_bias(0).mean(),
-                lp_pi.detach().mean(),
-                reg_sum.detach().div_scalar(k as f64),
-            ],
-            0,
+        let figures = update_figures(
+            &terms.bc_loss,
+            &critic_loss,
+            &actor_loss,
+            q_pi,
+            terms.kl,
+            vec![lp_pi.detach().mean(), reg_sum.detach().div_scalar(k as f64)],
         );
         self.step_burn(terms.bc_loss + critic_loss + actor_loss, true);
 
-        let f: Vec<f32> = figures
-            .into_data()
-            .try_into_vec::<f32>()
-            .expect("f32 figures");
+        let (stats, f) = read_figures(figures);
         // The scalars: α_H toward the target entropy −dim(A), α' up while the gap is above
         // the threshold (the official losses; their derivatives by the log values).
         let mut state = state;
@@ -249,13 +246,6 @@ impl Learner {
                 .step(-ap * gap, self.cfg.critic_lr, self.cfg.adam_eps);
         }
         self.cql = Some(state);
-        UpdateStats {
-            bc_loss: f[0] as f64,
-            critic_loss: f[1] as f64,
-            actor_loss: f[2] as f64,
-            q_mean: f[3] as f64,
-            kl: f[4] as f64,
-            var_q: f[5] as f64,
-        }
+        stats
     }
 }

@@ -21,7 +21,7 @@
 //! The advantage's baseline sees the critics before this update's step, like the TD target.
 //! The critics run through burn's autodiff (not the fused engine).
 
-use crate::algo::{Learner, Noise, PolicyTerms, UpdateStats};
+use crate::algo::{read_figures, update_figures, Learner, Noise, PolicyTerms, UpdateStats};
 use crate::baselines::{repeat_rows, Draws};
 use crate::config::TrainConfig;
 use crate::gaussian;
@@ -137,29 +137,15 @@ impl Learner {
         let actor_loss = (lp * Tensor::from_inner(f)).mean().neg();
 
         let q_pi = Tensor::from_inner(side.q_pi.expect("asked for Q at ã"));
-        let figures = Tensor::cat(
-            vec![
-                terms.bc_loss.clone().detach(),
-                side.critic_loss.clone().detach(),
-                actor_loss.clone().detach(),
-                q_pi.clone().mean(),
-                terms.kl.clone().detach().mean(),
-                q_pi.var_bias(0).mean(),
-            ],
-            0,
+        let figures = update_figures(
+            &terms.bc_loss,
+            &side.critic_loss,
+            &actor_loss,
+            q_pi,
+            terms.kl.clone(),
+            vec![],
         );
         self.step_burn(terms.bc_loss + side.critic_loss + actor_loss, true);
-        let f: Vec<f32> = figures
-            .into_data()
-            .try_into_vec::<f32>()
-            .expect("f32 figures");
-        UpdateStats {
-            bc_loss: f[0] as f64,
-            critic_loss: f[1] as f64,
-            actor_loss: f[2] as f64,
-            q_mean: f[3] as f64,
-            kl: f[4] as f64,
-            var_q: f[5] as f64,
-        }
+        read_figures(figures).0
     }
 }

@@ -13,6 +13,12 @@ object on stdout::
         -> {"episodes_per_s": ..., "steps_per_s": ..., "mean_return": ...}
     python -m anneal_sim.bench_peers collectloop --policy ... --alpha 0.6 --samples N --out F.npz
         -> {"transitions_per_s": ..., "load_seconds": ...}
+
+Atari: ``inproc`` and ``async`` take the sidecar's env kwargs, so ``--env-kwargs
+'{"preprocess": "dqn"}'`` builds gymnasium's ``AtariPreprocessing`` over the frameskip-1 ALE env
+exactly as the sidecar does (``anneal_sim.atari``), and ``--stack 4`` adds gymnasium's
+``FrameStackObservation(env, 4, padding_type="reset")`` in each env (for ``async``: inside each
+worker, so the stacks travel through AsyncVectorEnv's shared memory, the usual way).
 """
 
 from __future__ import annotations
@@ -23,21 +29,33 @@ import sys
 import time
 
 
-def _make(env_id: str, kwargs: dict):
+def _make(env_id: str, kwargs: dict, stack: int = 0):
+    """``gymnasium.make`` with its defaults (env checker on) and the sidecar's kwargs, including
+    ``"preprocess": "dqn"``; ``stack > 0`` adds ``FrameStackObservation(stack, "reset")``."""
     import gymnasium
 
-    from . import envs  # noqa: F401  (registers the built-in envs)
+    from . import atari, envs  # noqa: F401  (envs registers the built-in envs)
 
     if env_id.startswith("ALE/"):
         import ale_py
 
         gymnasium.register_envs(ale_py)
-    return gymnasium.make(env_id, **envs.make_kwargs(env_id, kwargs))
+    preprocess, rest = atari.split_kwargs(env_id, kwargs)
+    make_kw = envs.make_kwargs(env_id, rest)
+    if preprocess is None:
+        env = gymnasium.make(env_id, **make_kw)
+    else:
+        env = atari.make(env_id, preprocess, **make_kw)
+    if stack > 0:
+        from gymnasium.wrappers import FrameStackObservation
+
+        env = FrameStackObservation(env, stack, padding_type="reset")
+    return env
 
 
-def inproc(env_id: str, steps: int, seed: int, kwargs: dict) -> dict:
+def inproc(env_id: str, steps: int, seed: int, kwargs: dict, stack: int = 0) -> dict:
     """One env in this process: ``gymnasium.make`` with its defaults (env checker on)."""
-    env = _make(env_id, kwargs)
+    env = _make(env_id, kwargs, stack)
     env.reset(seed=seed)
     env.action_space.seed(seed)
 
@@ -56,18 +74,12 @@ def inproc(env_id: str, steps: int, seed: int, kwargs: dict) -> dict:
     return {"steps_per_s": steps / dt, "steps": steps}
 
 
-def async_vec(env_id: str, num_envs: int, steps: int, seed: int, kwargs: dict) -> dict:
+def async_vec(env_id: str, num_envs: int, steps: int, seed: int, kwargs: dict, stack: int = 0) -> dict:
     """``gymnasium.vector.AsyncVectorEnv`` with ``num_envs`` worker processes."""
     import gymnasium
 
-    from . import envs  # noqa: F401
-
-    if env_id.startswith("ALE/"):
-        import ale_py
-
-        gymnasium.register_envs(ale_py)
-    make_kw = envs.make_kwargs(env_id, kwargs)
-    vec = gymnasium.vector.AsyncVectorEnv([lambda: gymnasium.make(env_id, **make_kw) for _ in range(num_envs)])
+    _make(env_id, kwargs, stack).close()  # bad kwargs fail here, with their own message
+    vec = gymnasium.vector.AsyncVectorEnv([lambda: _make(env_id, kwargs, stack) for _ in range(num_envs)])
     vec.reset(seed=seed)
     vec.action_space.seed(seed)
     vec_steps = max(steps // num_envs, 1)
@@ -220,12 +232,14 @@ def main(argv=None) -> int:
     a.add_argument("--steps", type=int, default=20000)
     a.add_argument("--seed", type=int, default=0)
     a.add_argument("--env-kwargs", default=None)
+    a.add_argument("--stack", type=int, default=0, help="FrameStackObservation of this many frames (0: none)")
     b = sub.add_parser("async", help="gymnasium.vector.AsyncVectorEnv")
     b.add_argument("--env", required=True)
     b.add_argument("--num-envs", type=int, required=True)
     b.add_argument("--steps", type=int, default=20000, help="total env steps")
     b.add_argument("--seed", type=int, default=0)
     b.add_argument("--env-kwargs", default=None)
+    b.add_argument("--stack", type=int, default=0, help="FrameStackObservation of this many frames (0: none)")
     c = sub.add_parser("pipe", help="multiprocessing.Pipe round trip")
     c.add_argument("--bytes", type=int, default=64)
     c.add_argument("--iters", type=int, default=20000)
@@ -242,9 +256,9 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
     kwargs = json.loads(args.env_kwargs) if getattr(args, "env_kwargs", None) else {}
     if args.mode == "inproc":
-        out = inproc(args.env, args.steps, args.seed, kwargs)
+        out = inproc(args.env, args.steps, args.seed, kwargs, args.stack)
     elif args.mode == "async":
-        out = async_vec(args.env, args.num_envs, args.steps, args.seed, kwargs)
+        out = async_vec(args.env, args.num_envs, args.steps, args.seed, kwargs, args.stack)
     elif args.mode == "evalloop":
         out = evalloop(args.policy, args.episodes, args.seed)
     elif args.mode == "collectloop":

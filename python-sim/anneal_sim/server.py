@@ -175,11 +175,21 @@ def make_envs(env_id: str, num_envs: int, env_kwargs: dict) -> list:
                 f"install with: pip install -e python-sim"
             ) from None
         gymnasium.register_envs(ale_py)
-    kw = builtin_envs.make_kwargs(env_id, env_kwargs)
+    # "preprocess": "dqn" wraps an ALE env in gymnasium's AtariPreprocessing (atari.py).
+    from . import atari
+
+    try:
+        preprocess, env_kwargs_rest = atari.split_kwargs(env_id, env_kwargs)
+    except atari.PreprocessError as e:
+        raise StartupError(str(e)) from None
+    kw = builtin_envs.make_kwargs(env_id, env_kwargs_rest)
     out = []
     for i in range(num_envs):
         try:
-            env = gymnasium.make(env_id, disable_env_checker=True, **kw)
+            if preprocess is None:
+                env = gymnasium.make(env_id, disable_env_checker=True, **kw)
+            else:
+                env = atari.make(env_id, preprocess, disable_env_checker=True, **kw)
         except gymnasium.error.DependencyNotInstalled as e:
             raise StartupError(
                 f"env '{env_id}' needs a package that is missing: {_one_line(e)}"

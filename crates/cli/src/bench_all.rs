@@ -203,6 +203,8 @@ pub fn run(a: BenchAllArgs) -> Result<()> {
         spin_us: None,
         sidecar_spin_us: None,
         json: Some(json_path("env")),
+        env_kwargs: None,
+        preprocess: None,
     })
     .context("bench env")?;
     let env = read_json(&json_path("env"))?;

@@ -6,12 +6,20 @@
 //! - latency: round-trip percentiles of a no-op step (small payload, and a 100 KB u8
 //!   observation) vs. a multiprocessing Pipe round trip of the same payload.
 //!
+//! `--env-kwargs` goes to both sides. `--preprocess dqn` measures Atari the way it is used:
+//! the sidecars apply gymnasium's `AtariPreprocessing` (one 84 × 84 u8 frame per env and step
+//! crosses the bridge) and the Rust side stacks 4 frames per env with
+//! `anneal_datasets::frames::FrameStacker`, inside the timed loop; the peers build the same
+//! `AtariPreprocessing` plus gymnasium's `FrameStackObservation(4, padding_type="reset")` in
+//! every env (for AsyncVectorEnv: in its workers, the stacks travel through its shared memory).
+//!
 //! The peers are `python -m anneal_sim.bench_peers` processes, run one at a time between
 //! our own measurements so that no two measurements share the machine.
 
 use crate::sim::RandomActions;
 use crate::table::Table;
-use anyhow::{bail, Context, Result};
+use anneal_datasets::frames::{FrameStacker, FRAME_LEN, SIDE, STACK};
+use anyhow::{bail, ensure, Context, Result};
 use clap::Args;
 use serde_json::{json, Value};
 use sim_bridge::{PoolConfig, SpinPolicy, VecEnv};
@@ -52,6 +60,94 @@ pub struct BenchEnvArgs {
     /// Write raw figures and ratios as JSON here.
     #[arg(long)]
     pub json: Option<PathBuf>,
+    /// Env kwargs (a JSON object) for the throughput figures, given to the sidecars and the
+    /// gymnasium peers alike, e.g. `{"max_episode_steps": 4000}`.
+    #[arg(long)]
+    pub env_kwargs: Option<String>,
+    /// Atari preprocessing on both sides (`dqn`: `"preprocess": "dqn"` in the env kwargs, see
+    /// PROTOCOL.md), with 4-frame stacks: built on the Rust side from the bridge's single frames,
+    /// by `FrameStackObservation(4)` in the peers.
+    #[arg(long, value_parser = ["dqn"])]
+    pub preprocess: Option<String>,
+}
+
+/// The throughput figures' env: kwargs for both sides, and frame stacking.
+struct EnvSetup {
+    /// The env kwargs JSON object (None: the env's defaults).
+    kwargs: Option<String>,
+    /// Frames per stack (0: no stacking).
+    stack: usize,
+}
+
+impl EnvSetup {
+    fn new(env_kwargs: Option<&str>, preprocess: Option<&str>) -> Result<Self> {
+        let mut kw = match env_kwargs {
+            None => serde_json::Map::new(),
+            Some(text) => match serde_json::from_str::<Value>(text)
+                .with_context(|| format!("--env-kwargs is not valid JSON: {text}"))?
+            {
+                Value::Object(m) => m,
+                other => {
+                    bail!("--env-kwargs must be a JSON object like '{{\"key\": 1}}', got {other}")
+                }
+            },
+        };
+        if let Some(p) = preprocess {
+            if let Some(old) = kw.get("preprocess").filter(|v| v.as_str() != Some(p)) {
+                bail!("--preprocess {p} contradicts \"preprocess\": {old} in --env-kwargs");
+            }
+            kw.insert("preprocess".into(), Value::String(p.into()));
+        }
+        let stack = if preprocess.is_some() { STACK } else { 0 };
+        let kwargs = (!kw.is_empty()).then(|| Value::Object(kw).to_string());
+        Ok(EnvSetup { kwargs, stack })
+    }
+
+    /// The peers' arguments for the same env.
+    fn peer_args(&self) -> Vec<String> {
+        let mut v = vec![];
+        if let Some(kw) = &self.kwargs {
+            v.extend(["--env-kwargs".to_string(), kw.clone()]);
+        }
+        if self.stack > 0 {
+            v.extend(["--stack".to_string(), self.stack.to_string()]);
+        }
+        v
+    }
+}
+
+/// The Rust side's frame stacks over a pool's single frames (see the module doc).
+struct Stacks(FrameStacker);
+
+impl Stacks {
+    fn new(pool: &VecEnv) -> Result<Self> {
+        let obs = &pool.spec().obs;
+        ensure!(
+            obs.dtype == sim_bridge::ObsDtype::U8 && obs.shape == [SIDE, SIDE],
+            "frame stacking needs {SIDE}×{SIDE} u8 frames, the env has {:?} {:?}",
+            obs.dtype,
+            obs.shape
+        );
+        Ok(Stacks(FrameStacker::new(pool.num_envs())))
+    }
+
+    fn reset(&mut self, obs: &sim_bridge::ObsBuf) {
+        for (g, f) in obs.u8().chunks_exact(FRAME_LEN).enumerate() {
+            self.0.reset(g, f);
+        }
+    }
+
+    /// After a step: every env's transition frame, then the ended envs' next episodes.
+    fn step(&mut self, out: &sim_bridge::StepOutput) {
+        for (g, f) in out.next_obs.u8().chunks_exact(FRAME_LEN).enumerate() {
+            self.0.push(g, f);
+        }
+        for &g in &out.ended {
+            self.0
+                .reset(g, &out.obs.u8()[g * FRAME_LEN..(g + 1) * FRAME_LEN]);
+        }
+        std::hint::black_box(self.0.all());
+    }
 }
 
 /// One peer measurement from `python -m anneal_sim.bench_peers`.
@@ -84,9 +180,11 @@ fn num(v: &Value, key: &str) -> Result<f64> {
         .with_context(|| format!("peer result has no number `{key}`: {v}"))
 }
 
-/// Env steps/s through the bridge with W × N envs and random actions.
+/// Env steps/s through the bridge with W × N envs and random actions (and the Rust side's
+/// frame stacks when `setup` asks for them).
 fn bridge_steps_per_s(
     env: &str,
+    setup: &EnvSetup,
     w: usize,
     n: usize,
     steps: usize,
@@ -94,6 +192,7 @@ fn bridge_steps_per_s(
     sidecar_spin_us: Option<u32>,
 ) -> Result<f64> {
     let mut cfg = PoolConfig::new(env).workers(w).envs_per_worker(n);
+    cfg.env_kwargs = setup.kwargs.clone();
     if let Some(us) = spin_us {
         cfg.spin = match us {
             0 => SpinPolicy::Block,
@@ -106,15 +205,30 @@ fn bridge_steps_per_s(
     let mut pool =
         VecEnv::start(cfg).with_context(|| format!("starting {w}×{n} sidecars of {env}"))?;
     let total = pool.num_envs();
-    pool.reset(&vec![None; total])?;
+    let mut stacks = if setup.stack > 0 {
+        Some(Stacks::new(&pool)?)
+    } else {
+        None
+    };
+    let first = pool.reset(&vec![None; total])?;
+    if let Some(s) = stacks.as_mut() {
+        s.reset(first);
+    }
     let mut actions = RandomActions::new(&pool.spec().action, total, 1);
     let batches = (steps / total).max(1);
+    let mut step = |pool: &mut VecEnv| -> Result<()> {
+        let out = pool.step(actions.sample())?;
+        if let Some(s) = stacks.as_mut() {
+            s.step(out);
+        }
+        Ok(())
+    };
     for _ in 0..(batches / 10).clamp(10, 200) {
-        pool.step(actions.sample())?;
+        step(&mut pool)?;
     }
     let t0 = Instant::now();
     for _ in 0..batches {
-        pool.step(actions.sample())?;
+        step(&mut pool)?;
     }
     let secs = t0.elapsed().as_secs_f64();
     pool.close()?;
@@ -185,6 +299,18 @@ pub fn run(a: BenchEnvArgs) -> Result<()> {
     };
     let (w, n) = (a.workers, a.envs_per_worker);
     let env = a.env.as_str();
+    let setup = EnvSetup::new(a.env_kwargs.as_deref(), a.preprocess.as_deref())?;
+    let peer_extra = setup.peer_args();
+    let peer_with = |base: &[&str]| -> Result<Value> {
+        let mut v: Vec<&str> = base.to_vec();
+        v.extend(peer_extra.iter().map(String::as_str));
+        peer(&v)
+    };
+    // What the throughput rows measure, e.g. `ALE/Pong-v5 (dqn, 4-frame stacks)`.
+    let label = match (&a.preprocess, setup.stack) {
+        (Some(p), k) if k > 0 => format!("{env} ({p}, {k}-frame stacks)"),
+        _ => env.to_string(),
+    };
     let steps_s = steps.to_string();
     let total_s = (w * n).to_string();
     let say = |what: &str| eprintln!("bench env: {what} ...");
@@ -196,6 +322,7 @@ pub fn run(a: BenchEnvArgs) -> Result<()> {
         say(&format!("{round}: {env}, 1 env through the bridge"));
         b1.push(bridge_steps_per_s(
             env,
+            &setup,
             1,
             1,
             steps / 2,
@@ -205,12 +332,13 @@ pub fn run(a: BenchEnvArgs) -> Result<()> {
         say(&format!("{round}: {env}, 1 env in-process gymnasium loop"));
         let half = (steps / 2).to_string();
         ip.push(num(
-            &peer(&["inproc", "--env", env, "--steps", &half])?,
+            &peer_with(&["inproc", "--env", env, "--steps", &half])?,
             "steps_per_s",
         )?);
         say(&format!("{round}: {env}, {w}×{n} envs through the bridge"));
         bwn.push(bridge_steps_per_s(
             env,
+            &setup,
             w,
             n,
             steps,
@@ -227,7 +355,7 @@ pub fn run(a: BenchEnvArgs) -> Result<()> {
             "--steps",
             &steps_s,
         ];
-        av.push(num(&peer(&args)?, "steps_per_s")?);
+        av.push(num(&peer_with(&args)?, "steps_per_s")?);
     }
     let (bridge1, inproc, bridge_wn, asyncv) =
         (median(&b1), median(&ip), median(&bwn), median(&av));
@@ -278,7 +406,7 @@ pub fn run(a: BenchEnvArgs) -> Result<()> {
     let mark =
         |r: f64, target: f64| format!("≥ {target}× {}", if r >= target { "met" } else { "MISSED" });
     t.row(vec![
-        format!("{env} steps/s, 1 env"),
+        format!("{label} steps/s, 1 env"),
         f0(bridge1),
         "in-process gymnasium loop".into(),
         f0(inproc),
@@ -286,7 +414,7 @@ pub fn run(a: BenchEnvArgs) -> Result<()> {
         mark(r1, 0.95),
     ]);
     t.row(vec![
-        format!("{env} steps/s, {w}×{n} envs"),
+        format!("{label} steps/s, {w}×{n} envs"),
         f0(bridge_wn),
         format!("AsyncVectorEnv({})", w * n),
         f0(asyncv),
@@ -294,7 +422,7 @@ pub fn run(a: BenchEnvArgs) -> Result<()> {
         mark(r_async, 2.5),
     ]);
     t.row(vec![
-        format!("{env} steps/s, {w}×{n} envs"),
+        format!("{label} steps/s, {w}×{n} envs"),
         f0(bridge_wn),
         "in-process gymnasium loop".into(),
         f0(inproc),
@@ -331,6 +459,15 @@ pub fn run(a: BenchEnvArgs) -> Result<()> {
         m["cores"],
         m["memory_gib"].as_f64().unwrap_or(0.0)
     );
+    if let Some(kw) = &setup.kwargs {
+        println!("env kwargs (both sides): {kw}");
+    }
+    if setup.stack > 0 {
+        println!(
+            "frame stacks of {}: Rust-side FrameStacker over the bridge's 84×84 u8 frames (in the timed loop); FrameStackObservation({}) in the peers",
+            setup.stack, setup.stack
+        );
+    }
     println!("{}", t.render());
     println!("(throughput: median of {rounds} interleaved round(s); latency: {iters} round trips)");
 
@@ -339,6 +476,9 @@ pub fn run(a: BenchEnvArgs) -> Result<()> {
             "benchmark": "env",
             "machine": m,
             "env": env,
+            "env_kwargs": setup.kwargs.as_deref().map(serde_json::from_str::<Value>).transpose()?,
+            "preprocess": a.preprocess,
+            "frame_stack": setup.stack,
             "workers": w,
             "envs_per_worker": n,
             "steps": steps,

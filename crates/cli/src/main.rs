@@ -2,6 +2,7 @@
 //! this is the edge where errors get their context and where process-wide choices are made
 //! (logging, the Ctrl-C handler).
 
+mod atari;
 mod bench_all;
 mod bench_env;
 mod bench_eval;
@@ -71,6 +72,11 @@ enum Cmd {
     Eval(eval::EvalArgs),
     /// One table of methods × datasets from evaluated runs (like the paper's Table 1).
     Compare(compare::CompareArgs),
+    /// Atari (section 4.2): the DQN behavior agent, collection, discrete learners, evaluation.
+    Atari {
+        #[command(subcommand)]
+        cmd: atari::AtariCmd,
+    },
     /// Benchmarks: figures and ratios against peers measured in the same run.
     Bench {
         #[command(subcommand)]
@@ -121,6 +127,7 @@ fn run(cli: Cli) -> Result<()> {
         Cmd::Dataset { cmd } => data::run_dataset(cmd),
         Cmd::Gridworld { cmd } => gridworld::run(cmd),
         Cmd::Recsys { cmd } => recsys::run(cmd),
+        Cmd::Atari { cmd } => atari::run(cmd),
         Cmd::Bench { cmd } => match cmd {
             BenchCmd::All(a) => bench_all::run(a),
             BenchCmd::Env(a) => bench_env::run(a),

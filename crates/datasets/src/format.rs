@@ -123,10 +123,14 @@ pub enum FormatError {
     #[error("{path}: not an anneal dataset (bad magic {found:?})")]
     NotADataset { path: String, found: Vec<u8> },
     #[error(
-        "{path}: dataset format version {found}, this anneal reads version {FORMAT_VERSION}; \
+        "{path}: dataset format version {found}, this anneal reads version {expected}; \
          re-create it with this version (anneal collect) or convert it"
     )]
-    Version { path: String, found: u32 },
+    Version {
+        path: String,
+        found: u32,
+        expected: u32,
+    },
     #[error("{path}: truncated: {what} needs bytes up to {needed}, the file has {len}")]
     Truncated {
         path: String,
@@ -345,6 +349,7 @@ impl Dataset {
             return Err(FormatError::Version {
                 path: p(),
                 found: version,
+                expected: FORMAT_VERSION,
             });
         }
         let hlen = u64::from_le_bytes(b[16..24].try_into().unwrap());

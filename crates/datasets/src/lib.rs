@@ -11,6 +11,7 @@
 pub mod ars;
 pub mod collect;
 pub mod format;
+pub mod frames;
 pub mod interchange;
 pub mod policy;
 pub mod rollout;

@@ -27,6 +27,7 @@ pub mod checkpoint;
 pub mod config;
 pub mod cql;
 pub mod crr;
+pub mod discrete;
 pub mod fused;
 pub mod gaussian;
 pub mod models;

@@ -541,6 +541,13 @@ fn check_finite(
 /// Keeps the header and the rows of updates ≤ `upto` (a killed run may have logged past its
 /// last checkpoint, or died mid-line).
 fn truncate_metrics(path: &Path, upto: u64) -> Result<(), LearnerError> {
+    truncate_csv(path, upto, METRICS_HEADER)
+}
+
+/// Keeps the header line and the rows of a metrics CSV whose first column (the update) is
+/// ≤ `upto` and that have as many columns as `header` (a row cut mid-line is dropped). Shared
+/// by every training loop's `--resume` (this one and the Atari one).
+pub fn truncate_csv(path: &Path, upto: u64, header: &str) -> Result<(), LearnerError> {
     let Ok(text) = std::fs::read_to_string(path) else {
         return Ok(());
     };
@@ -554,7 +561,7 @@ fn truncate_metrics(path: &Path, upto: u64) -> Result<(), LearnerError> {
         let Some(u) = line.split(',').next().and_then(|u| u.parse::<u64>().ok()) else {
             continue;
         };
-        if u <= upto && line.split(',').count() == METRICS_HEADER.split(',').count() {
+        if u <= upto && line.split(',').count() == header.split(',').count() {
             out.push_str(line);
             out.push('\n');
         }

@@ -1,0 +1,399 @@
+//! The offline training loop of a discrete learner on an Atari [`FrameDataset`]: a run
+//! directory like the MuJoCo one (`anneal_learners::run`), with the same τ schedule and
+//! stopping rule (`anneal_learners::monitor::{TauSchedule, VarianceMonitor}`, shared, not
+//! copied) and the same `selection.json` (`anneal_learners::run::Selection`).
+//!
+//! A run directory holds `config.toml` (the [`DiscreteConfig`] used), `run.json`,
+//! `metrics.csv`, `checkpoints/u<update>/` (the learner's modules plus `state.json`: the
+//! update, τ, the monitor) and `selection.json`. Checkpoints are written at every τ change
+//! (the stopping rule's answer is one of them) and every `checkpoint_every` updates; every
+//! checkpoint is complete (written into a temporary directory and renamed), so a killed run
+//! loses at most the updates since its newest checkpoint, and `--resume` continues from it
+//! (same sampler stream; see [`TrainOptions::resume`] for what is not restored).
+
+use anneal_datasets::frames::{FrameBatch, FrameDataset, FrameSampler};
+use anneal_learners::checkpoint::dir_name;
+use anneal_learners::discrete::config::{DiscreteAlgo, DiscreteConfig};
+use anneal_learners::discrete::learner::{DiscreteLearner, DiscreteStats};
+use anneal_learners::monitor::{Phase, VarianceMonitor};
+use anneal_learners::run::Selection;
+use anyhow::{bail, Context, Result};
+use burn::prelude::Device;
+use serde::{Deserialize, Serialize};
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+pub struct TrainOptions {
+    pub algo: DiscreteAlgo,
+    pub seed: u64,
+    pub out: PathBuf,
+    /// Continue from the newest checkpoint. The weights, the monitor and the sampler's
+    /// position are restored; the optimisers' moments are restored only where the learner's
+    /// checkpoint holds them (see `DiscreteLearner::save`).
+    pub resume: bool,
+    pub device: Device,
+    pub dataset_path: Option<PathBuf>,
+}
+
+/// What `run.json` says.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct RunInfo {
+    pub algo: DiscreteAlgo,
+    pub seed: u64,
+    pub dataset: Option<String>,
+    pub env_id: String,
+    pub n_actions: u32,
+    pub config_hash: String,
+}
+
+impl RunInfo {
+    pub fn load(run: &Path) -> Result<Self> {
+        let p = run.join("run.json");
+        let text = std::fs::read_to_string(&p)
+            .with_context(|| format!("{}: not an Atari run directory", run.display()))?;
+        serde_json::from_str(&text).with_context(|| p.display().to_string())
+    }
+}
+
+/// `checkpoints/u<update>/state.json`.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct CheckpointState {
+    pub update: u64,
+    /// "tau-change", "periodic" or "final".
+    pub kind: String,
+    /// The τ the policy was trained with up to here (`None`: behavior cloning or no τ).
+    pub tau_trained: Option<f64>,
+    pub var_ratio: Option<f64>,
+    pub monitor: VarianceMonitor,
+}
+
+/// Reported to the progress callback every 10 updates.
+#[derive(Debug, Clone)]
+pub struct Progress {
+    pub update: u64,
+    pub total: u64,
+    pub tau: Option<f64>,
+    pub var_ratio: Option<f64>,
+    pub updates_per_s: f64,
+    pub stats: DiscreteStats,
+}
+
+pub const METRICS_HEADER: &str =
+    "update,phase,tau,bc_loss,critic_loss,actor_loss,q_mean,kl,var_q,var_avg,var_ratio,updates_per_s";
+
+/// The checkpoints of a run, oldest first.
+pub fn checkpoints(run: &Path) -> Result<Vec<(PathBuf, CheckpointState)>> {
+    let root = run.join("checkpoints");
+    let mut out = Vec::new();
+    let rd = match std::fs::read_dir(&root) {
+        Ok(rd) => rd,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(out),
+        Err(e) => return Err(e).with_context(|| root.display().to_string()),
+    };
+    for e in rd {
+        let p = e?.path();
+        let name = p
+            .file_name()
+            .map(|n| n.to_string_lossy().into_owned())
+            .unwrap_or_default();
+        if !name.starts_with('u') || !p.is_dir() {
+            continue; // temporary directories of an interrupted write start with '.'
+        }
+        let sp = p.join("state.json");
+        let text = std::fs::read_to_string(&sp).with_context(|| sp.display().to_string())?;
+        let st: CheckpointState =
+            serde_json::from_str(&text).with_context(|| sp.display().to_string())?;
+        out.push((p, st));
+    }
+    out.sort_by_key(|(_, s)| s.update);
+    Ok(out)
+}
+
+/// Every checkpoint but the newest keeps only what acting needs: the target networks and
+/// the Adam moments (two thirds of a checkpoint of Ours) go; `--resume` uses the newest.
+pub fn prune(run: &Path) -> Result<()> {
+    let all = checkpoints(run)?;
+    for (dir, _) in all.iter().rev().skip(1) {
+        for e in std::fs::read_dir(dir)? {
+            let p = e?.path();
+            let name = p
+                .file_name()
+                .map(|n| n.to_string_lossy().into_owned())
+                .unwrap_or_default();
+            if name.ends_with("-opt.bpk") || name.ends_with("-target.bpk") {
+                std::fs::remove_file(&p).with_context(|| p.display().to_string())?;
+            }
+        }
+    }
+    Ok(())
+}
+
+fn write_json<T: Serialize>(path: &Path, v: &T) -> Result<()> {
+    let text = serde_json::to_string_pretty(v).expect("serialises");
+    anneal_datasets::atomic_write(path, text.as_bytes()).with_context(|| path.display().to_string())
+}
+
+fn tau_of(phase: Phase) -> Option<f64> {
+    match phase {
+        Phase::BehaviorCloning => None,
+        Phase::Regularised { tau, .. } => Some(tau),
+    }
+}
+
+/// Trains `cfg` with `opts.algo` on `ds` into `opts.out`. Returns the selection.
+pub fn train(
+    cfg: &DiscreteConfig,
+    ds: &FrameDataset,
+    opts: &TrainOptions,
+    on_progress: &mut dyn FnMut(&Progress),
+) -> Result<Selection> {
+    cfg.validate().map_err(|e| anyhow::anyhow!("{e}"))?;
+    anyhow::ensure!(!ds.is_empty(), "the dataset has no transitions");
+    let out = &opts.out;
+    let ckpt_root = out.join("checkpoints");
+    let cfg_path = out.join("config.toml");
+    let info = RunInfo {
+        algo: opts.algo,
+        seed: opts.seed,
+        dataset: opts.dataset_path.as_ref().map(|p| p.display().to_string()),
+        env_id: ds.meta.env_id.clone(),
+        n_actions: ds.n_actions,
+        config_hash: cfg.hash(),
+    };
+    if opts.resume {
+        let saved = DiscreteConfig::load(&cfg_path).map_err(|e| {
+            anyhow::anyhow!(
+                "{}: cannot resume, no usable config.toml: {e}",
+                out.display()
+            )
+        })?;
+        if saved != *cfg {
+            bail!(
+                "{}: cannot resume with a different config than the run's config.toml",
+                out.display()
+            );
+        }
+        let old = RunInfo::load(out)?;
+        if old.algo != opts.algo || old.seed != opts.seed || old.n_actions != ds.n_actions {
+            bail!(
+                "{}: cannot resume: the run was {} with seed {} on data with {} actions",
+                out.display(),
+                old.algo,
+                old.seed,
+                old.n_actions
+            );
+        }
+    } else {
+        if out.join("run.json").exists() || ckpt_root.exists() {
+            bail!(
+                "{}: already holds a run: pass --resume to continue it, or choose another --out",
+                out.display()
+            );
+        }
+        std::fs::create_dir_all(out).with_context(|| out.display().to_string())?;
+        anneal_datasets::atomic_write(&cfg_path, cfg.to_toml().as_bytes())?;
+        write_json(&out.join("run.json"), &info)?;
+    }
+
+    let mut learner = DiscreteLearner::new(
+        cfg,
+        opts.algo,
+        ds.n_actions as usize,
+        opts.seed,
+        &opts.device,
+    );
+    let schedule = learner.schedule();
+    let uses_tau = matches!(
+        opts.algo,
+        DiscreteAlgo::Continuation | DiscreteAlgo::Constant
+    );
+    let mut sampler = FrameSampler::new(ds, opts.seed);
+    let mut batch = FrameBatch::new(cfg.batch_size);
+    let mut monitor = VarianceMonitor::new(cfg.var_window, cfg.var_threshold);
+    let mut start = 0u64;
+    let metrics_path = out.join("metrics.csv");
+    if opts.resume {
+        if let Some((dir, st)) = checkpoints(out)?.into_iter().last() {
+            learner
+                .load(&dir)
+                .map_err(|e| anyhow::anyhow!("{}: {e}", dir.display()))?;
+            start = st.update;
+            monitor = st.monitor;
+            for _ in 0..start {
+                sampler.sample_into(ds, &mut batch);
+            }
+            tracing::info!(update = start, dir = %dir.display(), "resuming");
+        }
+        anneal_learners::run::truncate_csv(&metrics_path, start, METRICS_HEADER)
+            .map_err(|e| anyhow::anyhow!("{e}"))?;
+    }
+    if !metrics_path.exists() || start == 0 {
+        anneal_datasets::atomic_write(&metrics_path, format!("{METRICS_HEADER}\n").as_bytes())?;
+    }
+    let mut metrics = std::fs::OpenOptions::new()
+        .append(true)
+        .open(&metrics_path)
+        .with_context(|| metrics_path.display().to_string())?;
+
+    let save = |learner: &DiscreteLearner,
+                update: u64,
+                kind: &str,
+                monitor: &VarianceMonitor|
+     -> Result<()> {
+        std::fs::create_dir_all(&ckpt_root)?;
+        let name = dir_name(update);
+        let tmp = ckpt_root.join(format!(".{name}.tmp"));
+        let dst = ckpt_root.join(&name);
+        if tmp.exists() {
+            std::fs::remove_dir_all(&tmp)?;
+        }
+        std::fs::create_dir_all(&tmp)?;
+        learner
+            .save(&tmp)
+            .map_err(|e| anyhow::anyhow!("{}: {e}", tmp.display()))?;
+        let st = CheckpointState {
+            update,
+            kind: kind.into(),
+            tau_trained: if update == 0 || !uses_tau {
+                None
+            } else {
+                tau_of(schedule.phase(update - 1))
+            },
+            var_ratio: monitor.ratio(),
+            monitor: monitor.clone(),
+        };
+        write_json(&tmp.join("state.json"), &st)?;
+        if dst.exists() {
+            std::fs::remove_dir_all(&dst)?;
+        }
+        std::fs::rename(&tmp, &dst).with_context(|| dst.display().to_string())?;
+        prune(out)?;
+        Ok(())
+    };
+
+    let mut window_t = Instant::now();
+    let mut window_n = 0u64;
+    let mut rate = 0.0;
+    let mut end = cfg.total_updates;
+    let stop_now = opts.algo == DiscreteAlgo::Continuation
+        && cfg.stop_at_trigger
+        && monitor.decision.is_some();
+    if stop_now {
+        end = start;
+    }
+    for j in start..end {
+        if j > start || j == 0 {
+            if uses_tau && schedule.is_stage_start(j) {
+                save(&learner, j, "tau-change", &monitor)?;
+            } else if j > 0 && j % cfg.checkpoint_every == 0 {
+                save(&learner, j, "periodic", &monitor)?;
+            }
+        }
+        sampler.sample_into(ds, &mut batch);
+        let phase = schedule.phase(j);
+        let stats = learner.update(j, &batch);
+        for (name, v) in [
+            ("behavior loss", stats.bc_loss),
+            ("critic loss", stats.critic_loss),
+            ("actor loss", stats.actor_loss),
+            ("Q", stats.q_mean),
+        ] {
+            if !v.is_finite() || v.abs() > cfg.max_abs_loss {
+                bail!("training diverged at update {j}: {name} = {v}");
+            }
+        }
+        let fired = if uses_tau {
+            monitor.record(j, phase, &schedule, stats.var_q)
+        } else {
+            None
+        };
+        window_n += 1;
+        let el = window_t.elapsed().as_secs_f64();
+        if el >= 2.0 {
+            rate = window_n as f64 / el;
+            window_t = Instant::now();
+            window_n = 0;
+        }
+        if (j + 1) % cfg.log_every == 0 || j + 1 == end {
+            let tau = match phase {
+                _ if !uses_tau => "-".to_string(),
+                Phase::BehaviorCloning => "inf".to_string(),
+                Phase::Regularised { tau, .. } => format!("{tau}"),
+            };
+            let ph = match (opts.algo, phase) {
+                (DiscreteAlgo::Bc, _) => "bc".to_string(),
+                (a, _) if !uses_tau => a.to_string(),
+                (_, Phase::BehaviorCloning) => "behavior-cloning".to_string(),
+                _ => "regularised".to_string(),
+            };
+            let ratio = monitor.ratio().map(|r| format!("{r}")).unwrap_or_default();
+            writeln!(
+                metrics,
+                "{},{ph},{tau},{},{},{},{},{},{},{},{ratio},{:.2}",
+                j + 1,
+                stats.bc_loss,
+                stats.critic_loss,
+                stats.actor_loss,
+                stats.q_mean,
+                stats.kl,
+                stats.var_q,
+                monitor.average(),
+                rate
+            )?;
+            metrics.flush()?;
+        }
+        if (j + 1) % 10 == 0 || j + 1 == end {
+            on_progress(&Progress {
+                update: j + 1,
+                total: end,
+                tau: if uses_tau { tau_of(phase) } else { None },
+                var_ratio: monitor.ratio(),
+                updates_per_s: rate,
+                stats,
+            });
+        }
+        if let Some(d) = fired {
+            tracing::info!(
+                update = j,
+                ratio = d.ratio,
+                tau = d.tau,
+                "stopping rule fired"
+            );
+            if opts.algo == DiscreteAlgo::Continuation && cfg.stop_at_trigger {
+                end = j + 1;
+                break;
+            }
+        }
+    }
+    if end > start {
+        save(&learner, end, "final", &monitor)?;
+    }
+    let (selected_update, reason) = match (&monitor.decision, opts.algo) {
+        (Some(d), DiscreteAlgo::Continuation) => (
+            d.selected_update,
+            format!(
+                "y/x = {:.4} > {} at update {} (τ = {}); the checkpoint from before this τ is the answer",
+                d.ratio, cfg.var_threshold, d.triggered_at, d.tau
+            ),
+        ),
+        (_, DiscreteAlgo::Continuation) => (
+            end,
+            format!("y/x stayed ≤ {} to the end: the final policy is the answer", cfg.var_threshold),
+        ),
+        (_, a) => (end, format!("{a}: the final policy")),
+    };
+    let sel = Selection {
+        selected_update,
+        checkpoint: ckpt_root
+            .join(dir_name(selected_update))
+            .display()
+            .to_string(),
+        reason,
+        stop: monitor.decision.clone(),
+        final_update: end,
+        diverged_at: None,
+    };
+    write_json(&out.join("selection.json"), &sel)?;
+    Ok(sel)
+}

@@ -16,11 +16,10 @@ use anneal_learners::checkpoint::dir_name;
 use anneal_learners::discrete::config::{DiscreteAlgo, DiscreteConfig};
 use anneal_learners::discrete::learner::{DiscreteLearner, DiscreteStats};
 use anneal_learners::monitor::{Phase, VarianceMonitor};
-use anneal_learners::run::Selection;
+use anneal_learners::run::{continuation_answer, write_metrics_row, MetricsRow, Selection};
 use anyhow::{bail, Context, Result};
 use burn::prelude::Device;
 use serde::{Deserialize, Serialize};
-use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
@@ -79,8 +78,8 @@ pub struct Progress {
     pub stats: DiscreteStats,
 }
 
-pub const METRICS_HEADER: &str =
-    "update,phase,tau,bc_loss,critic_loss,actor_loss,q_mean,kl,var_q,var_avg,var_ratio,updates_per_s";
+/// The columns of `metrics.csv`: the MuJoCo loop's ([`anneal_learners::run::METRICS_HEADER`]).
+pub use anneal_learners::run::METRICS_HEADER;
 
 /// The checkpoints of a run, oldest first.
 pub fn checkpoints(run: &Path) -> Result<Vec<(PathBuf, CheckpointState)>> {
@@ -327,21 +326,26 @@ pub fn train(
                 (_, Phase::BehaviorCloning) => "behavior-cloning".to_string(),
                 _ => "regularised".to_string(),
             };
-            let ratio = monitor.ratio().map(|r| format!("{r}")).unwrap_or_default();
-            writeln!(
-                metrics,
-                "{},{ph},{tau},{},{},{},{},{},{},{},{ratio},{:.2}",
-                j + 1,
-                stats.bc_loss,
-                stats.critic_loss,
-                stats.actor_loss,
-                stats.q_mean,
-                stats.kl,
-                stats.var_q,
-                monitor.average(),
-                rate
-            )?;
-            metrics.flush()?;
+            write_metrics_row(
+                &mut metrics,
+                &metrics_path,
+                &MetricsRow {
+                    update: j + 1,
+                    phase: &ph,
+                    tau: &tau,
+                    losses: [
+                        stats.bc_loss,
+                        stats.critic_loss,
+                        stats.actor_loss,
+                        stats.q_mean,
+                        stats.kl,
+                        stats.var_q,
+                    ],
+                    monitor: &monitor,
+                    updates_per_s: rate,
+                },
+            )
+            .map_err(|e| anyhow::anyhow!("{e}"))?;
         }
         if (j + 1) % 10 == 0 || j + 1 == end {
             on_progress(&Progress {
@@ -370,17 +374,7 @@ pub fn train(
         save(&learner, end, "final", &monitor)?;
     }
     let (selected_update, reason) = match (&monitor.decision, opts.algo) {
-        (Some(d), DiscreteAlgo::Continuation) => (
-            d.selected_update,
-            format!(
-                "y/x = {:.4} > {} at update {} (τ = {}); the checkpoint from before this τ is the answer",
-                d.ratio, cfg.var_threshold, d.triggered_at, d.tau
-            ),
-        ),
-        (_, DiscreteAlgo::Continuation) => (
-            end,
-            format!("y/x stayed ≤ {} to the end: the final policy is the answer", cfg.var_threshold),
-        ),
+        (d, DiscreteAlgo::Continuation) => continuation_answer(d.as_ref(), cfg.var_threshold, end),
         (_, a) => (end, format!("{a}: the final policy")),
     };
     let sel = Selection {

@@ -20,6 +20,7 @@
 
 use crate::{atomic_write_with, DatasetError};
 use serde::{Deserialize, Serialize};
+use std::borrow::Cow;
 use std::io::Write;
 use std::path::Path;
 
@@ -96,15 +97,158 @@ pub struct Dataset {
     pub episodes: Vec<EpisodeInfo>,
 }
 
+/// An entry of a file's column table (both file formats: this one and `frames.rs`).
 #[derive(Debug, Clone, Serialize, Deserialize)]
-struct Column {
-    name: String,
-    /// "f32", "f64", "u32", "u8"
-    dtype: String,
-    count: u64,
-    offset: u64,
-    nbytes: u64,
-    crc32: u32,
+pub(crate) struct Column {
+    pub(crate) name: String,
+    /// "f32", "f64", "u32", "u64", "u8"
+    pub(crate) dtype: String,
+    pub(crate) count: u64,
+    pub(crate) offset: u64,
+    pub(crate) nbytes: u64,
+    pub(crate) crc32: u32,
+}
+
+/// A column to write: name, dtype, value count, its bytes.
+pub(crate) type ColumnData<'a> = (&'a str, &'a str, u64, std::borrow::Cow<'a, [u8]>);
+
+/// The column table of `cols` (offsets still 0), each column's CRC-32 by `crc`.
+pub(crate) fn column_table(cols: &[ColumnData<'_>], crc: fn(&[u8]) -> u32) -> Vec<Column> {
+    cols.iter()
+        .map(|(name, dtype, count, bytes)| Column {
+            name: name.to_string(),
+            dtype: dtype.to_string(),
+            count: *count,
+            offset: 0,
+            nbytes: bytes.len() as u64,
+            crc32: crc(bytes),
+        })
+        .collect()
+}
+
+/// Writes a file of the layout in this module's doc, atomically: `magic`, `version`, the
+/// header (whose column table, reached through `table`, gets its 64-byte aligned offsets
+/// here), then the columns' bytes in table order.
+pub(crate) fn write_file<H: Serialize>(
+    path: &Path,
+    magic: &[u8; 8],
+    version: u32,
+    header: &mut H,
+    table: fn(&mut H) -> &mut Vec<Column>,
+    cols: &[ColumnData<'_>],
+) -> Result<(), DatasetError> {
+    // The header's size depends on the offsets it holds; offsets are fixed-width in bincode,
+    // so lay out with placeholder offsets, measure, then fill in.
+    let hlen = bincode::serialize(&*header)
+        .expect("header serialises")
+        .len();
+    let mut at = align(PREAMBLE + hlen);
+    for c in table(header).iter_mut() {
+        c.offset = at as u64;
+        at = align(at + c.nbytes as usize);
+    }
+    let hbytes = bincode::serialize(&*header).expect("header serialises");
+    debug_assert_eq!(hbytes.len(), hlen);
+    let offsets: Vec<usize> = table(header).iter().map(|c| c.offset as usize).collect();
+    atomic_write_with(path, |w| {
+        w.write_all(magic)?;
+        w.write_all(&version.to_le_bytes())?;
+        w.write_all(&0u32.to_le_bytes())?;
+        w.write_all(&(hbytes.len() as u64).to_le_bytes())?;
+        w.write_all(&crc32fast::hash(&hbytes).to_le_bytes())?;
+        w.write_all(&0u32.to_le_bytes())?;
+        w.write_all(&hbytes)?;
+        let mut pos = PREAMBLE + hbytes.len();
+        for (off, (_, _, _, bytes)) in offsets.iter().zip(cols) {
+            w.write_all(&[0u8; ALIGN][..off - pos])?;
+            w.write_all(bytes)?;
+            pos = off + bytes.len();
+        }
+        Ok(())
+    })
+}
+
+/// Checks the preamble `pre` (the file's first bytes, up to `PREAMBLE`) of a file of `len`
+/// bytes: magic, version, header bounds. Returns the header's length and stored CRC-32.
+pub(crate) fn check_preamble(
+    pre: &[u8],
+    len: u64,
+    magic: &[u8; 8],
+    version: u32,
+    path: &str,
+) -> Result<(u64, u32), FormatError> {
+    let p = || path.to_string();
+    if pre.len() < 8 || &pre[..8] != magic {
+        return Err(FormatError::NotADataset {
+            path: p(),
+            found: pre[..pre.len().min(8)].to_vec(),
+        });
+    }
+    if pre.len() < PREAMBLE {
+        return Err(FormatError::Truncated {
+            path: p(),
+            what: "the preamble".into(),
+            needed: PREAMBLE as u64,
+            len,
+        });
+    }
+    let found = u32::from_le_bytes(pre[8..12].try_into().unwrap());
+    if found != version {
+        return Err(FormatError::Version {
+            path: p(),
+            found,
+            expected: version,
+        });
+    }
+    let hlen = u64::from_le_bytes(pre[16..24].try_into().unwrap());
+    let hcrc = u32::from_le_bytes(pre[24..28].try_into().unwrap());
+    let hend = (PREAMBLE as u64).saturating_add(hlen);
+    if hend > len {
+        return Err(FormatError::Truncated {
+            path: p(),
+            what: "the header".into(),
+            needed: hend,
+            len,
+        });
+    }
+    Ok((hlen, hcrc))
+}
+
+/// Checks the header bytes against their stored CRC-32 and decodes them.
+pub(crate) fn decode_header<H: serde::de::DeserializeOwned>(
+    hbytes: &[u8],
+    hcrc: u32,
+    path: &str,
+) -> Result<H, FormatError> {
+    let computed = crc32fast::hash(hbytes);
+    if computed != hcrc {
+        return Err(FormatError::Corrupted {
+            path: path.to_string(),
+            what: "the header".into(),
+            stored: hcrc,
+            computed,
+        });
+    }
+    bincode::deserialize(hbytes).map_err(|e| FormatError::Inconsistent {
+        path: path.to_string(),
+        msg: format!("header does not decode: {e}"),
+    })
+}
+
+/// Every column of the table lies inside a file of `len` bytes (else: truncated).
+pub(crate) fn check_bounds(columns: &[Column], len: u64, path: &str) -> Result<(), FormatError> {
+    for c in columns {
+        let end = c.offset.saturating_add(c.nbytes);
+        if end > len {
+            return Err(FormatError::Truncated {
+                path: path.to_string(),
+                what: format!("column {}", c.name),
+                needed: end,
+                len,
+            });
+        }
+    }
+    Ok(())
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize)]
@@ -224,9 +368,11 @@ impl Dataset {
     /// Writes the dataset atomically (temporary file, fsync, rename).
     pub fn save(&self, path: &Path) -> Result<(), DatasetError> {
         self.check_consistent().map_err(DatasetError::Data)?;
-        let bools = |v: &[bool]| -> Vec<u8> { v.iter().map(|&b| b as u8).collect() };
-        let f32b = |v: &[f32]| -> Vec<u8> { v.iter().flat_map(|x| x.to_le_bytes()).collect() };
-        let mut cols: Vec<(&str, &str, u64, Vec<u8>)> = vec![
+        let bools = |v: &[bool]| -> Cow<'_, [u8]> { v.iter().map(|&b| b as u8).collect() };
+        let f32b =
+            |v: &[f32]| -> Cow<'_, [u8]> { v.iter().flat_map(|x| x.to_le_bytes()).collect() };
+        let le = |v: Vec<u8>| -> Cow<'_, [u8]> { Cow::Owned(v) };
+        let mut cols: Vec<ColumnData<'_>> = vec![
             ("obs", "f32", self.obs.len() as u64, f32b(&self.obs)),
             (
                 "actions",
@@ -238,7 +384,7 @@ impl Dataset {
                 "rewards",
                 "f64",
                 self.rewards.len() as u64,
-                self.rewards.iter().flat_map(|x| x.to_le_bytes()).collect(),
+                le(self.rewards.iter().flat_map(|x| x.to_le_bytes()).collect()),
             ),
             (
                 "next_obs",
@@ -257,13 +403,13 @@ impl Dataset {
                 "episode",
                 "u32",
                 self.len() as u64,
-                self.episode.iter().flat_map(|x| x.to_le_bytes()).collect(),
+                le(self.episode.iter().flat_map(|x| x.to_le_bytes()).collect()),
             ),
             (
                 "step",
                 "u32",
                 self.len() as u64,
-                self.step.iter().flat_map(|x| x.to_le_bytes()).collect(),
+                le(self.step.iter().flat_map(|x| x.to_le_bytes()).collect()),
             ),
         ];
         if let Some(m) = &self.behavior_mean {
@@ -272,53 +418,22 @@ impl Dataset {
         if let Some(s) = &self.behavior_log_std {
             cols.push(("behavior_log_std", "f32", s.len() as u64, f32b(s)));
         }
-        // The header's size depends on the offsets it holds; offsets are fixed-width in
-        // bincode, so lay out with placeholder offsets, measure, then fill in.
         let mut header = FileHeader {
             meta: self.meta.clone(),
             rows: self.len() as u64,
             obs_dim: self.obs_dim as u64,
             act_dim: self.act_dim as u64,
             episodes: self.episodes.clone(),
-            columns: cols
-                .iter()
-                .map(|(name, dtype, count, bytes)| Column {
-                    name: name.to_string(),
-                    dtype: dtype.to_string(),
-                    count: *count,
-                    offset: 0,
-                    nbytes: bytes.len() as u64,
-                    crc32: crc32fast::hash(bytes),
-                })
-                .collect(),
+            columns: column_table(&cols, crc32fast::hash),
         };
-        let hlen = bincode::serialize(&header)
-            .expect("header serialises")
-            .len();
-        let mut at = align(PREAMBLE + hlen);
-        for c in &mut header.columns {
-            c.offset = at as u64;
-            at = align(at + c.nbytes as usize);
-        }
-        let hbytes = bincode::serialize(&header).expect("header serialises");
-        debug_assert_eq!(hbytes.len(), hlen);
-        atomic_write_with(path, |w| {
-            w.write_all(MAGIC)?;
-            w.write_all(&FORMAT_VERSION.to_le_bytes())?;
-            w.write_all(&0u32.to_le_bytes())?;
-            w.write_all(&(hbytes.len() as u64).to_le_bytes())?;
-            w.write_all(&crc32fast::hash(&hbytes).to_le_bytes())?;
-            w.write_all(&0u32.to_le_bytes())?;
-            w.write_all(&hbytes)?;
-            let mut pos = PREAMBLE + hbytes.len();
-            for (c, (_, _, _, bytes)) in header.columns.iter().zip(&cols) {
-                let pad = c.offset as usize - pos;
-                w.write_all(&vec![0u8; pad])?;
-                w.write_all(bytes)?;
-                pos = c.offset as usize + bytes.len();
-            }
-            Ok(())
-        })
+        write_file(
+            path,
+            MAGIC,
+            FORMAT_VERSION,
+            &mut header,
+            |h| &mut h.columns,
+            &cols,
+        )
     }
 
     /// Reads and checks a dataset file.
@@ -330,66 +445,18 @@ impl Dataset {
     fn from_bytes(b: &[u8], path: &str) -> Result<Dataset, FormatError> {
         let p = || path.to_string();
         let len = b.len() as u64;
-        if b.len() < 8 || &b[..8] != MAGIC {
-            return Err(FormatError::NotADataset {
-                path: p(),
-                found: b[..b.len().min(8)].to_vec(),
-            });
-        }
-        if b.len() < PREAMBLE {
-            return Err(FormatError::Truncated {
-                path: p(),
-                what: "the preamble".into(),
-                needed: PREAMBLE as u64,
-                len,
-            });
-        }
-        let version = u32::from_le_bytes(b[8..12].try_into().unwrap());
-        if version != FORMAT_VERSION {
-            return Err(FormatError::Version {
-                path: p(),
-                found: version,
-                expected: FORMAT_VERSION,
-            });
-        }
-        let hlen = u64::from_le_bytes(b[16..24].try_into().unwrap());
-        let hcrc = u32::from_le_bytes(b[24..28].try_into().unwrap());
-        let hend = PREAMBLE as u64 + hlen;
-        if hend > len {
-            return Err(FormatError::Truncated {
-                path: p(),
-                what: "the header".into(),
-                needed: hend,
-                len,
-            });
-        }
-        let hbytes = &b[PREAMBLE..hend as usize];
-        let computed = crc32fast::hash(hbytes);
-        if computed != hcrc {
-            return Err(FormatError::Corrupted {
-                path: p(),
-                what: "the header".into(),
-                stored: hcrc,
-                computed,
-            });
-        }
-        let header: FileHeader =
-            bincode::deserialize(hbytes).map_err(|e| FormatError::Inconsistent {
-                path: p(),
-                msg: format!("header does not decode: {e}"),
-            })?;
+        let (hlen, hcrc) = check_preamble(
+            &b[..b.len().min(PREAMBLE)],
+            len,
+            MAGIC,
+            FORMAT_VERSION,
+            path,
+        )?;
+        let header: FileHeader = decode_header(&b[PREAMBLE..PREAMBLE + hlen as usize], hcrc, path)?;
+        check_bounds(&header.columns, len, path)?;
         let mut cols = std::collections::HashMap::new();
         for c in &header.columns {
-            let end = c.offset.saturating_add(c.nbytes);
-            if end > len {
-                return Err(FormatError::Truncated {
-                    path: p(),
-                    what: format!("column {}", c.name),
-                    needed: end,
-                    len,
-                });
-            }
-            let data = &b[c.offset as usize..end as usize];
+            let data = &b[c.offset as usize..(c.offset + c.nbytes) as usize];
             let computed = crc32fast::hash(data);
             if computed != c.crc32 {
                 return Err(FormatError::Corrupted {

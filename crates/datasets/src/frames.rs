@@ -49,13 +49,16 @@
 //! checksums ([`FormatError::Corrupted`]) or structure ([`FormatError::Inconsistent`]) is
 //! wrong.
 
-use crate::format::Metadata;
-use crate::{atomic_write_with, DatasetError, FormatError};
+use crate::format::{
+    check_bounds, check_preamble, column_table, decode_header, write_file, Column, ColumnData,
+    Metadata,
+};
+use crate::{DatasetError, FormatError};
 use rand::seq::SliceRandom;
 use rand::{Rng, SeedableRng};
 use serde::{Deserialize, Serialize};
 use std::borrow::Cow;
-use std::io::{Read, Seek, SeekFrom, Write};
+use std::io::{Read, Seek, SeekFrom};
 use std::path::Path;
 
 /// Side of a preprocessed frame (84 × 84 grayscale).
@@ -72,7 +75,6 @@ pub const FRAMES_MAGIC: &[u8; 8] = b"ANNEALFR";
 /// Version of the frame dataset file format this code reads and writes.
 pub const FRAMES_VERSION: u32 = 1;
 const PREAMBLE: usize = 32;
-const ALIGN: usize = 64;
 
 /// A mini-batch of stacked frames, allocated once and refilled by the sampler.
 #[derive(Debug, Clone)]
@@ -142,17 +144,6 @@ pub struct FrameDataset {
     pub episode: Vec<u32>,
     pub step: Vec<u32>,
     pub episodes: Vec<FrameEpisode>,
-}
-
-#[derive(Debug, Clone, Serialize, Deserialize)]
-struct Column {
-    name: String,
-    /// "u8", "u32", "u64", "f32"
-    dtype: String,
-    count: u64,
-    offset: u64,
-    nbytes: u64,
-    crc32: u32,
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize)]
@@ -333,7 +324,7 @@ impl FrameDataset {
         let n = self.len() as u64;
         let le32 = |v: &[u32]| -> Vec<u8> { v.iter().flat_map(|x| x.to_le_bytes()).collect() };
         let bools = |v: &[bool]| -> Vec<u8> { v.iter().map(|&b| b as u8).collect() };
-        let cols: Vec<(&str, &str, u64, Cow<'_, [u8]>)> = vec![
+        let cols: Vec<ColumnData<'_>> = vec![
             ("actions", "u32", n, Cow::Owned(le32(&self.actions))),
             (
                 "rewards",
@@ -367,45 +358,16 @@ impl FrameDataset {
             side: SIDE as u32,
             stack: STACK as u32,
             episodes: self.episodes.clone(),
-            columns: cols
-                .iter()
-                .map(|(name, dtype, count, bytes)| Column {
-                    name: name.to_string(),
-                    dtype: dtype.to_string(),
-                    count: *count,
-                    offset: 0,
-                    nbytes: bytes.len() as u64,
-                    crc32: crc32(bytes),
-                })
-                .collect(),
+            columns: column_table(&cols, crc32),
         };
-        let hlen = bincode::serialize(&header)
-            .expect("header serialises")
-            .len();
-        let mut at = align(PREAMBLE + hlen);
-        for c in &mut header.columns {
-            c.offset = at as u64;
-            at = align(at + c.nbytes as usize);
-        }
-        let hbytes = bincode::serialize(&header).expect("header serialises");
-        debug_assert_eq!(hbytes.len(), hlen);
-        atomic_write_with(path, |w| {
-            w.write_all(FRAMES_MAGIC)?;
-            w.write_all(&FRAMES_VERSION.to_le_bytes())?;
-            w.write_all(&0u32.to_le_bytes())?;
-            w.write_all(&(hbytes.len() as u64).to_le_bytes())?;
-            w.write_all(&crc32fast::hash(&hbytes).to_le_bytes())?;
-            w.write_all(&0u32.to_le_bytes())?;
-            w.write_all(&hbytes)?;
-            let mut pos = PREAMBLE + hbytes.len();
-            for (c, (_, _, _, bytes)) in header.columns.iter().zip(&cols) {
-                let pad = c.offset as usize - pos;
-                w.write_all(&[0u8; ALIGN][..pad])?;
-                w.write_all(bytes)?;
-                pos = c.offset as usize + bytes.len();
-            }
-            Ok(())
-        })
+        write_file(
+            path,
+            FRAMES_MAGIC,
+            FRAMES_VERSION,
+            &mut header,
+            |h| &mut h.columns,
+            &cols,
+        )
     }
 
     /// Refuses truncated, corrupted and version-mismatched files, each with its own error.
@@ -417,66 +379,19 @@ impl FrameDataset {
         let mut pre = [0u8; PREAMBLE];
         let got = read_up_to(&mut f, &mut pre).map_err(io)?;
         let pre = &pre[..got];
-        if pre.len() < 8 || &pre[..8] != FRAMES_MAGIC {
-            if pre.len() >= 8 && &pre[..8] == crate::format::MAGIC {
-                return Err(DatasetError::Unsupported(format!(
-                    "{}: an anneal vector dataset (magic ANNEALDS), not an Atari frame \
-                     dataset (ANNEALFR); read it with Dataset::load",
-                    p()
-                )));
-            }
-            return Err(FormatError::NotADataset {
-                path: p(),
-                found: pre[..pre.len().min(8)].to_vec(),
-            }
-            .into());
+        if pre.len() >= 8 && &pre[..8] == crate::format::MAGIC {
+            return Err(DatasetError::Unsupported(format!(
+                "{}: an anneal vector dataset (magic ANNEALDS), not an Atari frame \
+                 dataset (ANNEALFR); read it with Dataset::load",
+                p()
+            )));
         }
-        if pre.len() < PREAMBLE {
-            return Err(FormatError::Truncated {
-                path: p(),
-                what: "the preamble".into(),
-                needed: PREAMBLE as u64,
-                len,
-            }
-            .into());
-        }
-        let version = u32::from_le_bytes(pre[8..12].try_into().unwrap());
-        if version != FRAMES_VERSION {
-            return Err(FormatError::Version {
-                path: p(),
-                found: version,
-                expected: FRAMES_VERSION,
-            }
-            .into());
-        }
-        let hlen = u64::from_le_bytes(pre[16..24].try_into().unwrap());
-        let hcrc = u32::from_le_bytes(pre[24..28].try_into().unwrap());
-        let hend = (PREAMBLE as u64).saturating_add(hlen);
-        if hend > len {
-            return Err(FormatError::Truncated {
-                path: p(),
-                what: "the header".into(),
-                needed: hend,
-                len,
-            }
-            .into());
-        }
+        let (hlen, hcrc) = check_preamble(pre, len, FRAMES_MAGIC, FRAMES_VERSION, &p())?;
         let mut hbytes = vec![0u8; hlen as usize];
         f.read_exact(&mut hbytes).map_err(io)?;
-        let computed = crc32fast::hash(&hbytes);
-        if computed != hcrc {
-            return Err(FormatError::Corrupted {
-                path: p(),
-                what: "the header".into(),
-                stored: hcrc,
-                computed,
-            }
-            .into());
-        }
+        let header: FrameFileHeader = decode_header(&hbytes, hcrc, &p())?;
         let bad =
             |msg: String| -> DatasetError { FormatError::Inconsistent { path: p(), msg }.into() };
-        let header: FrameFileHeader = bincode::deserialize(&hbytes)
-            .map_err(|e| bad(format!("header does not decode: {e}")))?;
         if header.side as usize != SIDE || header.stack as usize != STACK {
             return Err(bad(format!(
                 "frames are {0}×{0} in stacks of {1}, this anneal uses {SIDE}×{SIDE} in \
@@ -485,18 +400,7 @@ impl FrameDataset {
             )));
         }
         // Every bound first (cheap), then read and check each column.
-        for c in &header.columns {
-            let end = c.offset.saturating_add(c.nbytes);
-            if end > len {
-                return Err(FormatError::Truncated {
-                    path: p(),
-                    what: format!("column {}", c.name),
-                    needed: end,
-                    len,
-                }
-                .into());
-            }
-        }
+        check_bounds(&header.columns, len, &p())?;
         let mut take = |name: &str, dtype: &str, count: u64| -> Result<Vec<u8>, DatasetError> {
             let c = header
                 .columns
@@ -629,10 +533,6 @@ fn crc32(bytes: &[u8]) -> u32 {
         total.combine(&h);
     }
     total.finalize()
-}
-
-fn align(n: usize) -> usize {
-    n.div_ceil(ALIGN) * ALIGN
 }
 
 /// The episode being built.

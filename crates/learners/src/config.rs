@@ -345,21 +345,41 @@ impl Default for TrainConfig {
     }
 }
 
+/// A config from TOML (unknown keys are refused by the type's serde attributes, naming the
+/// key). Shared by [`TrainConfig`] and the Atari `DiscreteConfig`.
+pub(crate) fn parse_toml<T: serde::de::DeserializeOwned>(text: &str) -> Result<T, LearnerError> {
+    toml::from_str(text).map_err(|e| LearnerError::Config(e.message().to_string()))
+}
+
+/// `parse(file's text)`, its configuration errors prefixed with the file's path.
+pub(crate) fn load_toml<T>(
+    path: &Path,
+    parse: impl FnOnce(&str) -> Result<T, LearnerError>,
+) -> Result<T, LearnerError> {
+    let text = std::fs::read_to_string(path).map_err(|e| LearnerError::io(path, e))?;
+    parse(&text).map_err(|e| match e {
+        LearnerError::Config(m) => LearnerError::Config(format!("{}: {m}", path.display())),
+        o => o,
+    })
+}
+
+/// SHA-256 of a config's canonical TOML, hex (first 16 digits).
+pub(crate) fn toml_hash(canonical: &str) -> String {
+    use sha2::{Digest, Sha256};
+    let d = Sha256::digest(canonical.as_bytes());
+    d.iter().take(8).map(|b| format!("{b:02x}")).collect()
+}
+
 impl TrainConfig {
     /// Parses TOML; unknown keys are refused, naming the key.
     pub fn from_toml(text: &str) -> Result<Self, LearnerError> {
-        let cfg: TrainConfig =
-            toml::from_str(text).map_err(|e| LearnerError::Config(e.message().to_string()))?;
+        let cfg: TrainConfig = parse_toml(text)?;
         cfg.validate()?;
         Ok(cfg)
     }
 
     pub fn load(path: &Path) -> Result<Self, LearnerError> {
-        let text = std::fs::read_to_string(path).map_err(|e| LearnerError::io(path, e))?;
-        Self::from_toml(&text).map_err(|e| match e {
-            LearnerError::Config(m) => LearnerError::Config(format!("{}: {m}", path.display())),
-            o => o,
-        })
+        load_toml(path, Self::from_toml)
     }
 
     pub fn to_toml(&self) -> String {
@@ -368,9 +388,7 @@ impl TrainConfig {
 
     /// SHA-256 of the canonical TOML, hex (first 16 digits). Recorded in every manifest.
     pub fn hash(&self) -> String {
-        use sha2::{Digest, Sha256};
-        let d = Sha256::digest(self.to_toml().as_bytes());
-        d.iter().take(8).map(|b| format!("{b:02x}")).collect()
+        toml_hash(&self.to_toml())
     }
 
     pub fn validate(&self) -> Result<(), LearnerError> {

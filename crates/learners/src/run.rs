@@ -366,24 +366,25 @@ pub fn train(
                 (_, Phase::BehaviorCloning) => "behavior-cloning".to_string(),
                 _ => "regularised".to_string(),
             };
-            let ratio = monitor.ratio().map(|r| format!("{r}")).unwrap_or_default();
-            writeln!(
-                metrics,
-                "{},{ph},{tau},{},{},{},{},{},{},{},{ratio},{:.1}",
-                j + 1,
-                stats.bc_loss,
-                stats.critic_loss,
-                stats.actor_loss,
-                stats.q_mean,
-                stats.kl,
-                stats.var_q,
-                monitor.average(),
-                rate
-            )
-            .map_err(|e| LearnerError::io(&metrics_path, e))?;
-            metrics
-                .flush()
-                .map_err(|e| LearnerError::io(&metrics_path, e))?;
+            write_metrics_row(
+                &mut metrics,
+                &metrics_path,
+                &MetricsRow {
+                    update: j + 1,
+                    phase: &ph,
+                    tau: &tau,
+                    losses: [
+                        stats.bc_loss,
+                        stats.critic_loss,
+                        stats.actor_loss,
+                        stats.q_mean,
+                        stats.kl,
+                        stats.var_q,
+                    ],
+                    monitor: &monitor,
+                    updates_per_s: rate,
+                },
+            )?;
         }
         let snapshot = opts
             .snapshot_every
@@ -426,14 +427,7 @@ pub fn train(
     // The answer: the checkpoint before the current τ if the rule fired (continuation), else
     // the final policy.
     let (selected_update, reason) = match (&monitor.decision, opts.algo) {
-        (Some(d), Algo::Continuation) => (
-            d.selected_update,
-            format!(
-                "y/x = {:.4} > {} at update {} (τ = {}); the checkpoint from before this τ is the answer",
-                d.ratio, cfg.var_threshold, d.triggered_at, d.tau
-            ),
-        ),
-        (_, Algo::Continuation) => (end, format!("y/x stayed ≤ {} to the end: the final policy is the answer", cfg.var_threshold)),
+        (d, Algo::Continuation) => continuation_answer(d.as_ref(), cfg.var_threshold, end),
         (_, Algo::Constant) => (end, "constant τ: the final policy is the answer (the stopping rule is the continuation method's)".into()),
         (_, Algo::Bc) => (end, "behavior cloning: the final policy".into()),
         (_, a) => (end, format!("{}: the final policy (the paper reports the baselines' final policies)", a.name().to_uppercase())),
@@ -450,6 +444,67 @@ pub fn train(
     };
     write(&out.join("selection.json"), &sel)?;
     Ok(sel)
+}
+
+/// One row of `metrics.csv` ([`METRICS_HEADER`]), shared by every training loop (this one
+/// and the Atari one).
+pub struct MetricsRow<'a> {
+    /// Updates done.
+    pub update: u64,
+    pub phase: &'a str,
+    pub tau: &'a str,
+    /// bc_loss, critic_loss, actor_loss, q_mean, kl, var_q.
+    pub losses: [f64; 6],
+    pub monitor: &'a VarianceMonitor,
+    pub updates_per_s: f64,
+}
+
+/// Appends `row` to the metrics file `w` (at `path`, for errors) and flushes it.
+pub fn write_metrics_row(
+    w: &mut impl Write,
+    path: &Path,
+    row: &MetricsRow,
+) -> Result<(), LearnerError> {
+    let ratio = row
+        .monitor
+        .ratio()
+        .map(|r| format!("{r}"))
+        .unwrap_or_default();
+    let [bc, critic, actor, q, kl, var_q] = row.losses;
+    writeln!(
+        w,
+        "{},{},{},{bc},{critic},{actor},{q},{kl},{var_q},{},{ratio},{:.2}",
+        row.update,
+        row.phase,
+        row.tau,
+        row.monitor.average(),
+        row.updates_per_s
+    )
+    .and_then(|_| w.flush())
+    .map_err(|e| LearnerError::io(path, e))
+}
+
+/// The continuation method's answer after `end` updates (section 3.3): the checkpoint from
+/// before the τ in force when the stopping rule fired, else the final policy; and why.
+/// Shared by every training loop.
+pub fn continuation_answer(
+    decision: Option<&StopDecision>,
+    threshold: f64,
+    end: u64,
+) -> (u64, String) {
+    match decision {
+        Some(d) => (
+            d.selected_update,
+            format!(
+                "y/x = {:.4} > {threshold} at update {} (τ = {}); the checkpoint from before this τ is the answer",
+                d.ratio, d.triggered_at, d.tau
+            ),
+        ),
+        None => (
+            end,
+            format!("y/x stayed ≤ {threshold} to the end: the final policy is the answer"),
+        ),
+    }
 }
 
 /// `policy.json`: π of the checkpoint `dir`, loaded on its own (no second learner with

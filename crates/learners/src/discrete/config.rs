@@ -184,18 +184,13 @@ impl Default for DiscreteConfig {
 impl DiscreteConfig {
     /// Parses TOML and validates it; unknown keys are refused, naming the key.
     pub fn from_toml_str(text: &str) -> Result<Self, LearnerError> {
-        let cfg: DiscreteConfig =
-            toml::from_str(text).map_err(|e| LearnerError::Config(e.message().to_string()))?;
+        let cfg: DiscreteConfig = crate::config::parse_toml(text)?;
         cfg.validate()?;
         Ok(cfg)
     }
 
     pub fn load(path: &Path) -> Result<Self, LearnerError> {
-        let text = std::fs::read_to_string(path).map_err(|e| LearnerError::io(path, e))?;
-        Self::from_toml_str(&text).map_err(|e| match e {
-            LearnerError::Config(m) => LearnerError::Config(format!("{}: {m}", path.display())),
-            o => o,
-        })
+        crate::config::load_toml(path, Self::from_toml_str)
     }
 
     pub fn to_toml(&self) -> String {
@@ -204,9 +199,7 @@ impl DiscreteConfig {
 
     /// SHA-256 of the canonical TOML, hex (first 16 digits), as `TrainConfig::hash`.
     pub fn hash(&self) -> String {
-        use sha2::{Digest, Sha256};
-        let d = Sha256::digest(self.to_toml().as_bytes());
-        d.iter().take(8).map(|b| format!("{b:02x}")).collect()
+        crate::config::toml_hash(&self.to_toml())
     }
 
     /// The τ schedule of `algo` (`crate::monitor::TauSchedule`): Continuation's J, τ0, λ, I;

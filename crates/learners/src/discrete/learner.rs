@@ -106,6 +106,51 @@ pub struct WithTarget<M> {
     pub opt: ModuleOptimizer,
 }
 
+/// Loads an Adam state where the file exists (else the optimiser keeps its fresh state).
+fn load_opt(opt: &mut ModuleOptimizer, path: PathBuf, dir: &Path) -> Result<(), LearnerError> {
+    if path.exists() {
+        let fresh = std::mem::replace(opt, AdamConfig::new().init());
+        *opt = fresh.load(&path).map_err(|e| LearnerError::ckpt(dir, e))?;
+    }
+    Ok(())
+}
+
+impl<M: Module> WithTarget<M> {
+    /// `STEM.bpk`, `STEM-target.bpk` and `STEM-opt.bpk` in `dir`.
+    fn save_files(&self, dir: &Path, stem: &str) -> Result<(), LearnerError> {
+        let err = |e: burn::store::RecordError| LearnerError::ckpt(dir, e);
+        self.online
+            .clone()
+            .save_file(dir.join(format!("{stem}.bpk")))
+            .map_err(err)?;
+        self.target
+            .clone()
+            .save_file(dir.join(format!("{stem}-target.bpk")))
+            .map_err(err)?;
+        self.opt
+            .save(dir.join(format!("{stem}-opt.bpk")))
+            .map_err(err)
+    }
+
+    /// What [`WithTarget::save_files`] wrote; the target and the Adam state are optional (an
+    /// older, pruned checkpoint is for evaluation only: its target becomes the online network).
+    fn load_files(&mut self, dir: &Path, stem: &str) -> Result<(), LearnerError> {
+        let err = |e: burn::store::RecordError| LearnerError::ckpt(dir, e);
+        self.online = self
+            .online
+            .clone()
+            .try_load_file(dir.join(format!("{stem}.bpk")))
+            .map_err(err)?;
+        let tp = dir.join(format!("{stem}-target.bpk"));
+        self.target = if tp.exists() {
+            self.target.clone().try_load_file(tp).map_err(err)?
+        } else {
+            self.online.valid()
+        };
+        load_opt(&mut self.opt, dir.join(format!("{stem}-opt.bpk")), dir)
+    }
+}
+
 /// The networks of each algorithm.
 #[allow(clippy::large_enum_variant)] // one per learner: boxing would buy nothing
 pub enum Nets {
@@ -711,33 +756,11 @@ impl DiscreteLearner {
                     o.save(tmp.join("behavior-opt.bpk")).map_err(err)?;
                 }
                 if let Some(c) = critics {
-                    c.online
-                        .clone()
-                        .save_file(tmp.join("critics.bpk"))
-                        .map_err(err)?;
-                    c.target
-                        .clone()
-                        .save_file(tmp.join("critics-target.bpk"))
-                        .map_err(err)?;
-                    c.opt.save(tmp.join("critics-opt.bpk")).map_err(err)?;
+                    c.save_files(&tmp, "critics")?;
                 }
             }
-            Nets::Bcq(n) => {
-                n.online.clone().save_file(tmp.join("q.bpk")).map_err(err)?;
-                n.target
-                    .clone()
-                    .save_file(tmp.join("q-target.bpk"))
-                    .map_err(err)?;
-                n.opt.save(tmp.join("q-opt.bpk")).map_err(err)?;
-            }
-            Nets::Q(n) => {
-                n.online.clone().save_file(tmp.join("q.bpk")).map_err(err)?;
-                n.target
-                    .clone()
-                    .save_file(tmp.join("q-target.bpk"))
-                    .map_err(err)?;
-                n.opt.save(tmp.join("q-opt.bpk")).map_err(err)?;
-            }
+            Nets::Bcq(n) => n.save_files(&tmp, "q")?,
+            Nets::Q(n) => n.save_files(&tmp, "q")?,
         }
         let text = serde_json::to_string_pretty(&self.meta()).expect("serialises");
         let mp = tmp.join(META);
@@ -806,17 +829,6 @@ impl DiscreteLearner {
             ));
         }
         let err = |e: burn::store::RecordError| LearnerError::ckpt(dir, e);
-        fn load_opt(
-            opt: &mut ModuleOptimizer,
-            path: PathBuf,
-            dir: &Path,
-        ) -> Result<(), LearnerError> {
-            if path.exists() {
-                let fresh = std::mem::replace(opt, AdamConfig::new().init());
-                *opt = fresh.load(&path).map_err(|e| LearnerError::ckpt(dir, e))?;
-            }
-            Ok(())
-        }
         match &mut self.nets {
             Nets::Policy {
                 actor,
@@ -837,51 +849,11 @@ impl DiscreteLearner {
                     load_opt(o, dir.join("behavior-opt.bpk"), dir)?;
                 }
                 if let Some(c) = critics {
-                    c.online = c
-                        .online
-                        .clone()
-                        .try_load_file(dir.join("critics.bpk"))
-                        .map_err(err)?;
-                    let tp = dir.join("critics-target.bpk");
-                    c.target = if tp.exists() {
-                        c.target.clone().try_load_file(tp).map_err(err)?
-                    } else {
-                        // An older, pruned checkpoint (evaluation only): no target saved.
-                        c.online.valid()
-                    };
-                    load_opt(&mut c.opt, dir.join("critics-opt.bpk"), dir)?;
+                    c.load_files(dir, "critics")?;
                 }
             }
-            Nets::Bcq(n) => {
-                n.online = n
-                    .online
-                    .clone()
-                    .try_load_file(dir.join("q.bpk"))
-                    .map_err(err)?;
-                let tp = dir.join("q-target.bpk");
-                n.target = if tp.exists() {
-                    n.target.clone().try_load_file(tp).map_err(err)?
-                } else {
-                    // An older, pruned checkpoint (evaluation only): no target saved.
-                    n.online.valid()
-                };
-                load_opt(&mut n.opt, dir.join("q-opt.bpk"), dir)?;
-            }
-            Nets::Q(n) => {
-                n.online = n
-                    .online
-                    .clone()
-                    .try_load_file(dir.join("q.bpk"))
-                    .map_err(err)?;
-                let tp = dir.join("q-target.bpk");
-                n.target = if tp.exists() {
-                    n.target.clone().try_load_file(tp).map_err(err)?
-                } else {
-                    // An older, pruned checkpoint (evaluation only): no target saved.
-                    n.online.valid()
-                };
-                load_opt(&mut n.opt, dir.join("q-opt.bpk"), dir)?;
-            }
+            Nets::Bcq(n) => n.load_files(dir, "q")?,
+            Nets::Q(n) => n.load_files(dir, "q")?,
         }
         Ok(())
     }

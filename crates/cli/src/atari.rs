@@ -714,31 +714,32 @@ fn run_table(a: TableArgs) -> Result<()> {
         let mut ch = LineChart::new(g.clone())
             .x_label("update")
             .y_label("return");
-        if let Some(ms) = cells.get(g) {
-            for (m, c) in ms {
-                if a.best && best_of.get(&(g.clone(), family(m).to_string())) != Some(m) {
-                    continue;
-                }
-                let n = c.curves.iter().map(|v| v.len()).min().unwrap_or(0);
-                let pts: Vec<(f64, f64)> = (0..n)
-                    .map(|i| {
-                        let ys: Vec<f64> = c.curves.iter().map(|v| v[i].1).collect();
-                        (c.curves[0][i].0, mean_std(&ys).0)
-                    })
-                    .collect();
-                let s = Series::line(m.clone(), pts);
-                ch.push(if m == "ours" { s.width(3) } else { s });
+        let empty = BTreeMap::new();
+        let ms = cells.get(g).unwrap_or(&empty);
+        for (m, c) in ms {
+            if a.best && best_of.get(&(g.clone(), family(m).to_string())) != Some(m) {
+                continue;
             }
-            let xmax = ms
-                .values()
-                .flat_map(|c| c.curves.iter().flatten().map(|p| p.0))
-                .fold(1.0, f64::max);
-            if let Some((b, _)) = behavior.get(g) {
-                ch.push(Series::dashed("behavior", vec![(0.0, *b), (xmax, *b)]));
-            }
-            if let Some(o) = online.get(g) {
-                ch.push(Series::dashed("online DQN", vec![(0.0, *o), (xmax, *o)]));
-            }
+            let n = c.curves.iter().map(|v| v.len()).min().unwrap_or(0);
+            let pts: Vec<(f64, f64)> = (0..n)
+                .map(|i| {
+                    let ys: Vec<f64> = c.curves.iter().map(|v| v[i].1).collect();
+                    (c.curves[0][i].0, mean_std(&ys).0)
+                })
+                .collect();
+            let s = Series::line(m.clone(), pts);
+            ch.push(if m == "ours" { s.width(3) } else { s });
+        }
+        // The reference lines are drawn even for a game with no evaluated run yet.
+        let xmax = ms
+            .values()
+            .flat_map(|c| c.curves.iter().flatten().map(|p| p.0))
+            .fold(1.0, f64::max);
+        if let Some((b, _)) = behavior.get(g) {
+            ch.push(Series::dashed("behavior", vec![(0.0, *b), (xmax, *b)]));
+        }
+        if let Some(o) = online.get(g) {
+            ch.push(Series::dashed("online DQN", vec![(0.0, *o), (xmax, *o)]));
         }
         fig = fig.panel(ch);
     }

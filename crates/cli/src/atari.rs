@@ -79,6 +79,10 @@ pub struct DqnArgs {
     /// Extra `gymnasium.make` kwargs (JSON object), e.g. '{"max_episode_steps": 20000}'.
     #[arg(long)]
     pub env_kwargs: Option<String>,
+    /// Compute backend of the Q-network: flex (default) or ndarray on the CPU; wgpu or cuda
+    /// with those features.
+    #[arg(long, default_value = "flex")]
+    pub backend: Backend,
     #[arg(long)]
     pub quiet: bool,
 }
@@ -222,8 +226,21 @@ fn run_dqn(a: DqnArgs) -> Result<()> {
                 .unwrap_or_else(|| "-".into()),
         ));
     };
-    let s = dqn::train_dqn(&cfg, &a.env, kwargs.as_ref(), a.seed, &a.out, &mut on)
-        .with_context(|| format!("training the DQN on {} into {}", a.env, a.out.display()))?;
+    anyhow::ensure!(
+        !a.backend.fused(),
+        "the fused engine runs the MuJoCo critics only: use --backend flex (or ndarray, wgpu, cuda)"
+    );
+    let device = a.backend.device().context("choosing the backend")?;
+    let (s, _) = dqn::train_dqn_agent(
+        &cfg,
+        &a.env,
+        kwargs.as_ref(),
+        a.seed,
+        &a.out,
+        &device,
+        &mut on,
+    )
+    .with_context(|| format!("training the DQN on {} into {}", a.env, a.out.display()))?;
     b.finish_and_clear();
     println!(
         "{}: {} env steps, {} updates, {} episodes in {:.0} s ({:.0} steps/s); mean return of the last 100 episodes {}",

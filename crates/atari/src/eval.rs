@@ -149,16 +149,14 @@ pub fn evaluate(
         .into_iter()
         .map(|r| r.expect("every episode ran"))
         .unzip();
-    let n = returns.len() as f64;
-    let mean = returns.iter().sum::<f64>() / n;
-    let std = (returns.iter().map(|r| (r - mean).powi(2)).sum::<f64>() / n).sqrt();
+    let (mean, std, min, max) = anneal_datasets::rollout::summarize(&returns);
     Ok(EvalReport {
         env_id: spec.env_id.clone(),
         episodes: cfg.episodes,
         seed: cfg.seed,
         epsilon: cfg.epsilon,
-        min: returns.iter().cloned().fold(f64::INFINITY, f64::min),
-        max: returns.iter().cloned().fold(f64::NEG_INFINITY, f64::max),
+        min,
+        max,
         returns,
         lengths,
         mean,

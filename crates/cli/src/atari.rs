@@ -6,6 +6,7 @@ use anneal_atari::dqn::{self, DqnConfig, DqnProgress};
 use anneal_atari::eval::{self as aeval, EvalConfig};
 use anneal_atari::run::{self as arun, Progress, TrainOptions};
 use anneal_datasets::frames::FrameDataset;
+use anneal_datasets::rollout::summarize;
 use anneal_learners::discrete::config::{DiscreteAlgo, DiscreteConfig};
 use anneal_learners::discrete::learner::DiscreteLearner;
 use anneal_learners::Backend;
@@ -540,12 +541,8 @@ fn plot_curve(run: &Path, rows: &[EvalRow], selected: u64, info: &arun::RunInfo)
 
 /// Mean and (population) std.
 fn mean_std(v: &[f64]) -> (f64, f64) {
-    let n = v.len() as f64;
-    let m = v.iter().sum::<f64>() / n;
-    (
-        m,
-        (v.iter().map(|x| (x - m).powi(2)).sum::<f64>() / n).sqrt(),
-    )
+    let (m, sd, _, _) = summarize(v);
+    (m, sd)
 }
 
 /// One method on one game: the seeds' selected-checkpoint scores and their curves.
@@ -592,9 +589,11 @@ fn run_table(a: TableArgs) -> Result<()> {
         games.push(game.clone());
         let data = gdir.join("data.frames");
         if data.exists() {
-            let ds = FrameDataset::load(&data)?;
-            let st = anneal_datasets::frames::frame_return_stats(&ds);
-            behavior.insert(game.clone(), (st.mean, st.std));
+            // The episode table is in the header: no frames are read.
+            let (_, eps) = anneal_datasets::frames::read_episodes(&data)?;
+            let rets: Vec<f64> = eps.iter().filter(|e| e.complete).map(|e| e.ret).collect();
+            let (m, sd, _, _) = summarize(&rets);
+            behavior.insert(game.clone(), (m, sd));
         }
         if let Ok(f) = dqn::DqnFile::read(&gdir.join("dqn")) {
             if let Some(r) = f.summary.mean_return_last_100 {

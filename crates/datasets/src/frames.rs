@@ -374,22 +374,7 @@ impl FrameDataset {
     pub fn load(path: &Path) -> Result<FrameDataset, DatasetError> {
         let io = |e| DatasetError::io(path, e);
         let p = || path.display().to_string();
-        let mut f = std::fs::File::open(path).map_err(io)?;
-        let len = f.metadata().map_err(io)?.len();
-        let mut pre = [0u8; PREAMBLE];
-        let got = read_up_to(&mut f, &mut pre).map_err(io)?;
-        let pre = &pre[..got];
-        if pre.len() >= 8 && &pre[..8] == crate::format::MAGIC {
-            return Err(DatasetError::Unsupported(format!(
-                "{}: an anneal vector dataset (magic ANNEALDS), not an Atari frame \
-                 dataset (ANNEALFR); read it with Dataset::load",
-                p()
-            )));
-        }
-        let (hlen, hcrc) = check_preamble(pre, len, FRAMES_MAGIC, FRAMES_VERSION, &p())?;
-        let mut hbytes = vec![0u8; hlen as usize];
-        f.read_exact(&mut hbytes).map_err(io)?;
-        let header: FrameFileHeader = decode_header(&hbytes, hcrc, &p())?;
+        let (mut f, len, header) = open_header(path)?;
         let bad =
             |msg: String| -> DatasetError { FormatError::Inconsistent { path: p(), msg }.into() };
         if header.side as usize != SIDE || header.stack as usize != STACK {
@@ -488,6 +473,37 @@ impl FrameDataset {
         ds.check_consistent().map_err(bad)?;
         Ok(ds)
     }
+}
+
+/// Opens a frame dataset file and reads its checked header (magic, version, header CRC),
+/// leaving the file positioned after it; also returns the file's length.
+fn open_header(path: &Path) -> Result<(std::fs::File, u64, FrameFileHeader), DatasetError> {
+    let io = |e| DatasetError::io(path, e);
+    let p = || path.display().to_string();
+    let mut f = std::fs::File::open(path).map_err(io)?;
+    let len = f.metadata().map_err(io)?.len();
+    let mut pre = [0u8; PREAMBLE];
+    let got = read_up_to(&mut f, &mut pre).map_err(io)?;
+    let pre = &pre[..got];
+    if pre.len() >= 8 && &pre[..8] == crate::format::MAGIC {
+        return Err(DatasetError::Unsupported(format!(
+            "{}: an anneal vector dataset (magic ANNEALDS), not an Atari frame \
+             dataset (ANNEALFR); read it with Dataset::load",
+            p()
+        )));
+    }
+    let (hlen, hcrc) = check_preamble(pre, len, FRAMES_MAGIC, FRAMES_VERSION, &p())?;
+    let mut hbytes = vec![0u8; hlen as usize];
+    f.read_exact(&mut hbytes).map_err(io)?;
+    let header: FrameFileHeader = decode_header(&hbytes, hcrc, &p())?;
+    Ok((f, len, header))
+}
+
+/// The metadata and the episode table of a frame dataset file, from its checked header alone
+/// (no frames read: what a summary of many large files needs).
+pub fn read_episodes(path: &Path) -> Result<(Metadata, Vec<FrameEpisode>), DatasetError> {
+    let (_, _, header) = open_header(path)?;
+    Ok((header.meta, header.episodes))
 }
 
 /// Reads until `buf` is full or the file ends; returns the number of bytes read.
@@ -808,21 +824,9 @@ pub fn split_by_episode(ds: &FrameDataset, val_fraction: f64, seed: u64) -> (Vec
 /// Return statistics over the complete episodes, as `sample::return_stats` gives them for a
 /// vector dataset.
 pub fn frame_return_stats(ds: &FrameDataset) -> crate::sample::ReturnStats {
-    let complete: Vec<_> = ds.episodes.iter().filter(|e| e.complete).collect();
-    let rets: Vec<f64> = complete.iter().map(|e| e.ret).collect();
-    let (mean, std, min, max) = crate::rollout::summarize(&rets);
-    let above = rets.iter().filter(|&&r| r > mean + std).count();
-    crate::sample::ReturnStats {
-        episodes: complete.len(),
-        incomplete: ds.episodes.len() - complete.len(),
-        mean,
-        std,
-        min,
-        max,
-        mean_length: complete.iter().map(|e| e.len as f64).sum::<f64>()
-            / complete.len().max(1) as f64,
-        frac_above_1sigma: above as f64 / rets.len().max(1) as f64,
-        terminations: ds.terminated.iter().filter(|&&t| t).count(),
-        truncations: ds.truncated.iter().filter(|&&t| t).count(),
-    }
+    crate::sample::episode_return_stats(
+        ds.episodes.iter().map(|e| (e.ret, e.len, e.complete)),
+        &ds.terminated,
+        &ds.truncated,
+    )
 }

@@ -107,21 +107,36 @@ pub struct ReturnStats {
 }
 
 pub fn return_stats(ds: &Dataset) -> ReturnStats {
-    let complete: Vec<_> = ds.episodes.iter().filter(|e| e.complete).collect();
-    let rets: Vec<f64> = complete.iter().map(|e| e.ret).collect();
+    episode_return_stats(
+        ds.episodes.iter().map(|e| (e.ret, e.len, e.complete)),
+        &ds.terminated,
+        &ds.truncated,
+    )
+}
+
+/// [`ReturnStats`] of episodes given as (return, length, complete), over the complete ones,
+/// with the dataset's end flags; shared by both dataset kinds.
+pub(crate) fn episode_return_stats(
+    episodes: impl Iterator<Item = (f64, u32, bool)>,
+    terminated: &[bool],
+    truncated: &[bool],
+) -> ReturnStats {
+    let all: Vec<(f64, u32, bool)> = episodes.collect();
+    let complete: Vec<(f64, u32)> = all.iter().filter(|e| e.2).map(|e| (e.0, e.1)).collect();
+    let rets: Vec<f64> = complete.iter().map(|e| e.0).collect();
     let (mean, std, min, max) = crate::rollout::summarize(&rets);
     let above = rets.iter().filter(|&&r| r > mean + std).count();
     ReturnStats {
         episodes: complete.len(),
-        incomplete: ds.episodes.len() - complete.len(),
+        incomplete: all.len() - complete.len(),
         mean,
         std,
         min,
         max,
-        mean_length: complete.iter().map(|e| e.len as f64).sum::<f64>()
+        mean_length: complete.iter().map(|e| e.1 as f64).sum::<f64>()
             / complete.len().max(1) as f64,
         frac_above_1sigma: above as f64 / rets.len().max(1) as f64,
-        terminations: ds.terminated.iter().filter(|&&t| t).count(),
-        truncations: ds.truncated.iter().filter(|&&t| t).count(),
+        terminations: terminated.iter().filter(|&&t| t).count(),
+        truncations: truncated.iter().filter(|&&t| t).count(),
     }
 }

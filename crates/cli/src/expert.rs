@@ -59,6 +59,10 @@ pub struct TrainArgs {
     /// Episodes of the final evaluation (mean action, unchanged env).
     #[arg(long, default_value_t = 50)]
     pub eval_episodes: usize,
+    /// Continue from an earlier expert file of the same env: the search starts at its θ_opt
+    /// (ARS over a residual on top of it), and the new file keeps its θ_0 and records it.
+    #[arg(long)]
+    pub init: Option<PathBuf>,
 }
 
 pub fn run(cmd: ExpertCmd) -> Result<()> {
@@ -90,6 +94,21 @@ fn train(a: TrainArgs) -> Result<()> {
         matches!(a.env.as_str(), "Hopper-v5" | "Walker2d-v5")
             .then(|| r#"{"healthy_reward": 0}"#.to_string())
     });
+    let init = match &a.init {
+        Some(p) => {
+            let f =
+                ExpertFile::load(p).with_context(|| format!("reading --init {}", p.display()))?;
+            anyhow::ensure!(
+                f.env_id == a.env,
+                "--init {} is an expert for {}, not {}",
+                p.display(),
+                f.env_id,
+                a.env
+            );
+            Some((p.clone(), f))
+        }
+        None => None,
+    };
     let mut tcfg = PoolConfig::new(&a.env)
         .workers(a.workers)
         .envs_per_worker(a.envs_per_worker)
@@ -125,7 +144,8 @@ fn train(a: TrainArgs) -> Result<()> {
         .unwrap(),
     );
     let mut csv_err = None;
-    let result = ars::train(&cfg, &mut train_pool, &mut eval_pool, |l| {
+    let base = init.as_ref().map(|(_, f)| &f.theta_opt);
+    let result = ars::train(&cfg, base, &mut train_pool, &mut eval_pool, |l| {
         bar.set_position(l.env_steps);
         bar.set_message(format!(
             "it {} train {:.0} best eval {:.0}",
@@ -164,10 +184,26 @@ fn train(a: TrainArgs) -> Result<()> {
     let (mean, std, min, max) = summarize(&rets);
     let mean_len = ev.iter().map(|r| r.len as f64).sum::<f64>() / ev.len() as f64;
     let last = result.log.last();
+    // θ_0 is the untrained policy of the whole chain of runs: a continued run keeps its
+    // starting file's θ_0, and records that file (its command, training and evaluation).
+    let (theta_0, init_json) = match init {
+        Some((p, f)) => (
+            f.theta_0,
+            serde_json::json!({
+                "file": p.display().to_string(),
+                "theta_opt_sha256": f.theta_opt.hash(),
+                "command": f.command,
+                "seed": f.seed,
+                "training": f.training,
+                "evaluation": f.evaluation,
+            }),
+        ),
+        None => (result.theta_0, serde_json::Value::Null),
+    };
     let expert = ExpertFile {
         env_id: a.env.clone(),
         theta_opt: result.theta_opt,
-        theta_0: result.theta_0,
+        theta_0,
         command,
         seed: a.seed,
         training: serde_json::json!({
@@ -181,6 +217,7 @@ fn train(a: TrainArgs) -> Result<()> {
             "seconds": last.map(|l| l.seconds),
             "best_periodic_eval": result.best_eval,
             "learning_curve": curve.display().to_string(),
+            "init": init_json,
         }),
         evaluation: Evaluation {
             episodes: ev.len(),

@@ -237,3 +237,76 @@ fn collect_refuses_a_missing_expert_and_a_bad_alpha() {
         "{err}"
     );
 }
+
+/// `anneal expert train` on Hopper for a few tiny iterations, then continued from its own file
+/// with `--init`: the continued file keeps the first run's θ_0, records where it started, and
+/// starts from (and so can only improve on, by its periodic evaluation) the first θ_opt.
+/// An expert of another env is refused.
+#[test]
+fn expert_train_then_continue_with_init() {
+    use anneal_datasets::policy::ExpertFile;
+    let dir = tempfile::tempdir().unwrap();
+    let first = dir.path().join("first.json");
+    let small = [
+        "--directions",
+        "2",
+        "--top",
+        "1",
+        "--iterations",
+        "10",
+        "--eval-episodes",
+        "2",
+        "--workers",
+        "1",
+        "--envs-per-worker",
+        "4",
+    ];
+    let run = |extra: &[&str], out: &std::path::Path| {
+        let st = anneal()
+            .args(["expert", "train", "--env", "Hopper-v5", "--seed", "1"])
+            .args(small)
+            .args(extra)
+            .arg("--out")
+            .arg(out)
+            .output()
+            .unwrap();
+        assert!(
+            st.status.success(),
+            "{}",
+            String::from_utf8_lossy(&st.stderr)
+        );
+    };
+    run(&[], &first);
+    let a = ExpertFile::load(&first).unwrap();
+    assert!(a.theta_0.w.iter().chain(&a.theta_0.b).all(|&x| x == 0.0));
+    assert_ne!(a.theta_opt, a.theta_0, "ten iterations moved the policy");
+    let curve = std::fs::read_to_string(first.with_extension("csv")).unwrap();
+    assert_eq!(curve.lines().count(), 11, "{curve}");
+
+    let second = dir.path().join("second.json");
+    run(&["--init", first.to_str().unwrap()], &second);
+    let b = ExpertFile::load(&second).unwrap();
+    assert_eq!(b.theta_0, a.theta_0, "θ_0 is the chain's untrained policy");
+    let init = &b.training["init"];
+    assert_eq!(init["theta_opt_sha256"], a.theta_opt.hash().as_str());
+    assert_eq!(init["command"], a.command.as_str());
+    assert_ne!(b.theta_opt, a.theta_opt);
+    assert!(b.command.contains("--init"), "{}", b.command);
+
+    let wrong = counting_expert(dir.path());
+    let st = anneal()
+        .args(["expert", "train", "--env", "Hopper-v5", "--iterations", "1"])
+        .arg("--init")
+        .arg(&wrong)
+        .arg("--out")
+        .arg(dir.path().join("x.json"))
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&st.stderr);
+    assert!(!st.status.success());
+    assert!(
+        err.contains("is an expert for anneal/Counting-v0, not Hopper-v5"),
+        "{err}"
+    );
+    assert!(!dir.path().join("x.json").exists());
+}

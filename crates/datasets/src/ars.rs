@@ -6,6 +6,10 @@
 //! saved. Rollouts run through the sim bridge, W × N envs at a time. Training may use a
 //! modified reward (e.g. `healthy_reward = 0` for Hopper and Walker2d, as the ARS paper
 //! removes the survival bonus); evaluation always uses the unchanged env.
+//!
+//! A run may start from an earlier policy `a = W₀ s + b₀` (`train` with `base`): the search
+//! then runs over a residual, `a = W₀ s + b₀ + M (s − μ) / σ`, from `M = 0`, so the first
+//! iteration explores around the earlier policy exactly, and the result is again affine.
 
 #![allow(clippy::needless_range_loop)] // index-parallel numeric loops read best with indices
 
@@ -137,13 +141,26 @@ impl ObsStats {
 
 /// `M (s − μ) / σ` folded into `W s + b`.
 pub fn fold(m: &[f64], mean: &[f64], std: &[f64], act_dim: usize) -> LinearPolicy {
+    fold_onto(None, m, mean, std, act_dim)
+}
+
+/// `base(s) + M (s − μ) / σ` folded into `W s + b` (`base` = 0 when `None`).
+pub fn fold_onto(
+    base: Option<&LinearPolicy>,
+    m: &[f64],
+    mean: &[f64],
+    std: &[f64],
+    act_dim: usize,
+) -> LinearPolicy {
     let obs_dim = mean.len();
-    let mut w = vec![0.0; act_dim * obs_dim];
-    let mut b = vec![0.0; act_dim];
+    let (mut w, mut b) = match base {
+        Some(p) => (p.w.clone(), p.b.clone()),
+        None => (vec![0.0; act_dim * obs_dim], vec![0.0; act_dim]),
+    };
     for j in 0..act_dim {
         for i in 0..obs_dim {
             let wij = m[j * obs_dim + i] / std[i];
-            w[j * obs_dim + i] = wij;
+            w[j * obs_dim + i] += wij;
             b[j] -= wij * mean[i];
         }
     }
@@ -186,7 +203,8 @@ pub struct IterLog {
 
 /// What training produced.
 pub struct ArsResult {
-    /// The policy at the start of training, θ_0 (all zeros: ARS starts from M = 0).
+    /// The policy at the start of this run (all zeros when ARS starts from M = 0 with no base;
+    /// the base policy otherwise).
     pub theta_0: LinearPolicy,
     /// The best policy by periodic evaluation, θ_opt.
     pub theta_opt: LinearPolicy,
@@ -195,9 +213,11 @@ pub struct ArsResult {
 }
 
 /// Trains a linear policy with ARS. `train` may be an env with a shaped reward; `eval` must
-/// be the unchanged env. `on_iter` sees every log line (progress bars, CSV).
+/// be the unchanged env. `base`, when given, is the policy the search starts from (see the
+/// module docs). `on_iter` sees every log line (progress bars, CSV).
 pub fn train(
     cfg: &ArsConfig,
+    base: Option<&LinearPolicy>,
     train: &mut VecEnv,
     eval: &mut VecEnv,
     mut on_iter: impl FnMut(&IterLog),
@@ -205,11 +225,14 @@ pub fn train(
     cfg.check()?;
     let obs_dim = train.spec().obs.len();
     let act_dim = train.spec().action.len();
+    if let Some(b) = base {
+        b.check(obs_dim, act_dim)?;
+    }
     let p = obs_dim * act_dim;
     let mut rng = rand::rngs::StdRng::seed_from_u64(cfg.seed);
     let mut m = vec![0.0f64; p];
     let mut stats = ObsStats::new(obs_dim);
-    let theta_0 = fold(&m, &stats.mean(), &stats.std(), act_dim);
+    let theta_0 = fold_onto(base, &m, &stats.mean(), &stats.std(), act_dim);
     let mut theta_opt = theta_0.clone();
     let mut best = f64::NEG_INFINITY;
     let eval_seeds: Vec<u64> = (0..cfg.eval_episodes as u64)
@@ -235,8 +258,13 @@ pub fn train(
                 for i in 0..obs_dim {
                     scratch[i] = (o[i] as f64 - mean[i]) / std[i];
                 }
+                if let Some(b) = base {
+                    b.mean_into(o, out);
+                } else {
+                    out.fill(0.0);
+                }
                 for (j, a) in out.iter_mut().enumerate() {
-                    let mut acc = 0.0;
+                    let mut acc = *a as f64;
                     for i in 0..obs_dim {
                         let idx = j * obs_dim + i;
                         acc += (m[idx] + sign * cfg.noise * deltas[k][idx]) * scratch[i];
@@ -272,7 +300,7 @@ pub fn train(
             || t0.elapsed().as_secs_f64() >= cfg.max_seconds;
         let (mut eval_return, mut eval_std) = (None, None);
         if (it + 1) % cfg.eval_every == 0 || last {
-            let policy = fold(&m, &stats.mean(), &stats.std(), act_dim);
+            let policy = fold_onto(base, &m, &stats.mean(), &stats.std(), act_dim);
             let ev = evaluate(eval, &policy, &eval_seeds)?;
             let (mu, sd, _, _) = summarize(&ev.iter().map(|r| r.ret).collect::<Vec<_>>());
             if mu > best {
@@ -323,6 +351,32 @@ mod tests {
                 .sum();
             assert!((out[j] as f64 - direct).abs() < 1e-5, "{out:?} {direct}");
         }
+    }
+
+    #[test]
+    fn folding_onto_a_base_adds_the_base() {
+        let (mean, std) = (vec![1.0, -2.0, 0.5], vec![2.0, 0.5, 1.0]);
+        let m = vec![0.3, -0.1, 0.7, 1.0, 0.0, -0.4];
+        let base = LinearPolicy {
+            obs_dim: 3,
+            act_dim: 2,
+            w: vec![0.5, -1.0, 2.0, 0.25, 0.0, -3.0],
+            b: vec![0.1, -0.7],
+        };
+        let pol = fold_onto(Some(&base), &m, &mean, &std, 2);
+        let s = [0.2f32, 1.5, -3.0];
+        let (mut out, mut from_base) = ([0.0f32; 2], [0.0f32; 2]);
+        pol.mean_into(&s, &mut out);
+        base.mean_into(&s, &mut from_base);
+        for j in 0..2 {
+            let residual: f64 = (0..3)
+                .map(|i| m[j * 3 + i] * (s[i] as f64 - mean[i]) / std[i])
+                .sum();
+            let want = from_base[j] as f64 + residual;
+            assert!((out[j] as f64 - want).abs() < 1e-5, "{out:?} {want}");
+        }
+        // M = 0 leaves the base unchanged.
+        assert_eq!(fold_onto(Some(&base), &[0.0; 6], &mean, &std, 2), base);
     }
 
     #[test]

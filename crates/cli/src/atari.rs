@@ -12,7 +12,7 @@ use anneal_learners::discrete::learner::DiscreteLearner;
 use anneal_learners::Backend;
 use anyhow::{Context, Result};
 use clap::{Args, Subcommand};
-use indicatif::{ProgressBar, ProgressStyle};
+use indicatif::ProgressBar;
 use sim_bridge::VecEnv;
 use std::io::Write;
 use std::path::{Path, PathBuf};
@@ -34,18 +34,12 @@ pub enum AtariCmd {
 }
 
 fn bar(len: u64, unit: &str, quiet: bool) -> ProgressBar {
-    let b = if quiet {
-        ProgressBar::hidden()
-    } else {
-        ProgressBar::new(len)
-    };
-    b.set_style(
-        ProgressStyle::with_template(&format!(
-            "{{bar:30}} {{pos}}/{{len}} {unit}  {{msg}}  eta {{eta}}"
-        ))
-        .expect("template"),
-    );
-    b
+    crate::progress::bar(
+        len,
+        unit,
+        &format!("{{bar:30}} {{pos}}/{{len}} {unit}  {{msg}}  eta {{eta}}"),
+        quiet,
+    )
 }
 
 fn parse_kwargs(s: &Option<String>) -> Result<Option<serde_json::Value>> {

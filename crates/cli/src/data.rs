@@ -7,7 +7,6 @@ use anneal_datasets::sample::return_stats;
 use anneal_datasets::Dataset;
 use anyhow::{bail, Context, Result};
 use clap::{Args, Subcommand};
-use indicatif::{ProgressBar, ProgressStyle};
 use sim_bridge::{PoolConfig, VecEnv};
 use std::path::PathBuf;
 use std::time::Instant;
@@ -101,12 +100,11 @@ pub fn run_collect(a: CollectArgs) -> Result<()> {
             .seed(a.seed),
     )
     .with_context(|| format!("starting sidecars for {}", a.env))?;
-    let bar = ProgressBar::new(a.samples as u64);
-    bar.set_style(
-        ProgressStyle::with_template(
-            "collect {msg} [{elapsed_precise}] {bar:30} {pos}/{len} transitions ({per_sec}, eta {eta})",
-        )
-        .unwrap(),
+    let bar = crate::progress::bar(
+        a.samples as u64,
+        "transitions",
+        "collect {msg} [{elapsed_precise}] {bar:30} {pos}/{len} transitions ({per_sec}, eta {eta})",
+        false,
     );
     bar.set_message(format!("{} α={}", a.env, a.alpha));
     let t0 = Instant::now();

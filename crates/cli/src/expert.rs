@@ -5,7 +5,6 @@ use anneal_datasets::policy::{Evaluation, ExpertFile};
 use anneal_datasets::rollout::summarize;
 use anyhow::{Context, Result};
 use clap::{Args, Subcommand};
-use indicatif::{ProgressBar, ProgressStyle};
 use sim_bridge::{PoolConfig, VecEnv};
 use std::io::Write;
 use std::path::PathBuf;
@@ -136,12 +135,11 @@ fn train(a: TrainArgs) -> Result<()> {
         csv,
         "iteration,env_steps,seconds,train_return,eval_return,eval_std,best_eval"
     )?;
-    let bar = ProgressBar::new(cfg.max_env_steps);
-    bar.set_style(
-        ProgressStyle::with_template(
-            "{spinner} ARS {msg} [{elapsed_precise}] {bar:30} {pos}/{len} env steps",
-        )
-        .unwrap(),
+    let bar = crate::progress::bar(
+        cfg.max_env_steps,
+        "env steps",
+        "{spinner} ARS {msg} [{elapsed_precise}] {bar:30} {pos}/{len} env steps",
+        false,
     );
     let mut csv_err = None;
     let base = init.as_ref().map(|(_, f)| &f.theta_opt);

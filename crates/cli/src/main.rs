@@ -13,6 +13,7 @@ mod eval;
 mod eval_run;
 mod expert;
 mod gridworld;
+mod progress;
 mod recsys;
 mod sim;
 mod table;

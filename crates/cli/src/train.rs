@@ -5,7 +5,6 @@ use anneal_learners::run::{self, Progress, RunOptions};
 use anneal_learners::{Algo, Backend, TrainConfig};
 use anyhow::{Context, Result};
 use clap::Args;
-use indicatif::{ProgressBar, ProgressStyle};
 use std::path::{Path, PathBuf};
 
 #[derive(Args, Debug)]
@@ -64,14 +63,11 @@ pub fn run(args: TrainArgs) -> Result<()> {
         snapshot_every: args.eval_every,
         dataset_path: Some(args.dataset.clone()),
     };
-    let bar = if args.quiet {
-        ProgressBar::hidden()
-    } else {
-        ProgressBar::new(cfg.total_updates)
-    };
-    bar.set_style(
-        ProgressStyle::with_template("{bar:30} {pos}/{len} updates  {msg}  eta {eta}")
-            .expect("template"),
+    let bar = crate::progress::bar(
+        cfg.total_updates,
+        "updates",
+        "{bar:30} {pos}/{len} updates  {msg}  eta {eta}",
+        args.quiet,
     );
     if opts.algo == anneal_learners::Algo::Bcq && args.eval_every.is_some() {
         anyhow::bail!(

@@ -16,9 +16,12 @@ fn python_env(c: &mut Command) {
     }
 }
 
-fn reproduce(out: &Path) -> String {
+/// Runs the smoke preset into `out`; its (stdout, stderr).
+fn reproduce(out: &Path) -> (String, String) {
     let mut c = Command::new(root().join("scripts/reproduce-atari"));
     c.env("ANNEAL", env!("CARGO_BIN_EXE_anneal"));
+    // stderr is a pipe here, so the stages' progress comes as plain lines, one per 0.2 s.
+    c.env("ANNEAL_PROGRESS_EVERY", "0.2");
     python_env(&mut c);
     let o = c
         .args(["--smoke", "--out", out.to_str().unwrap()])
@@ -40,12 +43,9 @@ fn reproduce(out: &Path) -> String {
         .output()
         .unwrap();
     let text = String::from_utf8_lossy(&o.stdout).into_owned();
-    assert!(
-        o.status.success(),
-        "reproduce-atari failed:\n{text}\n{}",
-        String::from_utf8_lossy(&o.stderr)
-    );
-    text
+    let err = String::from_utf8_lossy(&o.stderr).into_owned();
+    assert!(o.status.success(), "reproduce-atari failed:\n{text}\n{err}");
+    (text, err)
 }
 
 fn stages(out: &Path) -> Vec<String> {
@@ -61,7 +61,15 @@ fn stages(out: &Path) -> Vec<String> {
 fn reproduce_atari_smoke_runs_every_stage_and_reuses_them() {
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("atari");
-    reproduce(&out);
+    let (_, err) = reproduce(&out);
+    // Not a terminal: the DQN's, the collection's and the learners' progress as plain lines.
+    for unit in ["env steps", "transitions", "updates"] {
+        assert!(
+            err.lines()
+                .any(|l| l.starts_with("progress: ") && l.contains(unit)),
+            "no plain progress line in {unit}:\n{err}"
+        );
+    }
     assert_eq!(
         stages(&out),
         [
@@ -141,7 +149,7 @@ fn reproduce_atari_smoke_runs_every_stage_and_reuses_them() {
 
     // A rerun does nothing again.
     let before = stages(&out).len();
-    let text = reproduce(&out);
+    let (text, _) = reproduce(&out);
     assert_eq!(
         stages(&out).len(),
         before,

@@ -1,8 +1,8 @@
 //! `anneal expert train`: a linear expert θ_opt by Augmented Random Search through the bridge.
 
 use anneal_datasets::ars::{self, ArsConfig};
-use anneal_datasets::policy::{Evaluation, ExpertFile};
-use anneal_datasets::rollout::summarize;
+use anneal_datasets::policy::{Evaluation, ExpertFile, LinearPolicy};
+use anneal_datasets::rollout::{summarize, EpisodeStats};
 use anyhow::{Context, Result};
 use clap::{Args, Subcommand};
 use sim_bridge::{PoolConfig, VecEnv};
@@ -141,68 +141,32 @@ fn train(a: TrainArgs) -> Result<()> {
         "{spinner} ARS {msg} [{elapsed_precise}] {bar:30} {pos}/{len} env steps",
         false,
     );
-    let mut csv_err = None;
-    let base = init.as_ref().map(|(_, f)| &f.theta_opt);
-    let result = ars::train(&cfg, base, &mut train_pool, &mut eval_pool, |l| {
-        bar.set_position(l.env_steps);
-        bar.set_message(format!(
-            "it {} train {:.0} best eval {:.0}",
-            l.iteration, l.train_return, l.best_eval
-        ));
-        let opt = |x: Option<f64>| x.map(|v| format!("{v:.3}")).unwrap_or_default();
-        let r = writeln!(
-            csv,
-            "{},{},{:.2},{:.3},{},{},{:.3}",
-            l.iteration,
-            l.env_steps,
-            l.seconds,
-            l.train_return,
-            opt(l.eval_return),
-            opt(l.eval_std),
-            l.best_eval
-        )
-        .and_then(|_| csv.flush());
-        if let Err(e) = r {
-            csv_err.get_or_insert(e);
-        }
-    })?;
-    bar.finish();
-    if let Some(e) = csv_err {
-        return Err(e).context("writing the learning curve");
-    }
-    drop(train_pool);
-
-    println!(
-        "evaluating θ_opt over {} episodes (mean action, unchanged env) ...",
-        a.eval_episodes
-    );
-    let seeds: Vec<u64> = (0..a.eval_episodes as u64).collect();
-    let ev = ars::evaluate(&mut eval_pool, &result.theta_opt, &seeds)?;
-    let rets: Vec<f64> = ev.iter().map(|r| r.ret).collect();
-    let (mean, std, min, max) = summarize(&rets);
-    let mean_len = ev.iter().map(|r| r.len as f64).sum::<f64>() / ev.len() as f64;
-    let last = result.log.last();
     // θ_0 is the untrained policy of the whole chain of runs: a continued run keeps its
     // starting file's θ_0, and records that file (its command, training and evaluation).
-    let (theta_0, init_json) = match init {
-        Some((p, f)) => (
-            f.theta_0,
-            serde_json::json!({
-                "file": p.display().to_string(),
-                "theta_opt_sha256": f.theta_opt.hash(),
-                "command": f.command,
-                "seed": f.seed,
-                "training": f.training,
-                "evaluation": f.evaluation,
-            }),
-        ),
-        None => (result.theta_0, serde_json::Value::Null),
+    let (obs_dim, act_dim) = (train_pool.spec().obs.len(), train_pool.spec().action.len());
+    let init_json = match &init {
+        Some((p, f)) => serde_json::json!({
+            "file": p.display().to_string(),
+            "theta_opt_sha256": f.theta_opt.hash(),
+            "command": f.command,
+            "seed": f.seed,
+            "training": f.training,
+            "evaluation": f.evaluation,
+        }),
+        None => serde_json::Value::Null,
     };
-    let expert = ExpertFile {
+    let theta_0 = match &init {
+        Some((_, f)) => f.theta_0.clone(),
+        None => LinearPolicy::zeros(obs_dim, act_dim),
+    };
+    let expert_file = |theta_opt: LinearPolicy,
+                       last: Option<&ars::IterLog>,
+                       best_eval: f64,
+                       evaluation: Evaluation| ExpertFile {
         env_id: a.env.clone(),
-        theta_opt: result.theta_opt,
-        theta_0,
-        command,
+        theta_opt,
+        theta_0: theta_0.clone(),
+        command: command.clone(),
         seed: a.seed,
         training: serde_json::json!({
             "method": "ARS V2-t (Mania et al. 2018), observation normalisation folded into W s + b",
@@ -213,28 +177,96 @@ fn train(a: TrainArgs) -> Result<()> {
             "iterations": last.map(|l| l.iteration),
             "env_steps": last.map(|l| l.env_steps),
             "seconds": last.map(|l| l.seconds),
-            "best_periodic_eval": result.best_eval,
+            "best_periodic_eval": best_eval,
             "learning_curve": curve.display().to_string(),
             "init": init_json,
         }),
-        evaluation: Evaluation {
+        evaluation,
+        anneal_version: env!("CARGO_PKG_VERSION").into(),
+    };
+    let evaluation = |ev: &[EpisodeStats], seed: u64| {
+        let rets: Vec<f64> = ev.iter().map(|r| r.ret).collect();
+        let (mean, std, min, max) = summarize(&rets);
+        Evaluation {
             episodes: ev.len(),
             mean,
             std,
             min,
             max,
-            mean_length: mean_len,
+            mean_length: ev.iter().map(|r| r.len as f64).sum::<f64>() / ev.len().max(1) as f64,
             actions: "mean action".into(),
-            seed: 0,
-        },
-        anneal_version: env!("CARGO_PKG_VERSION").into(),
+            seed,
+        }
     };
+
+    // The best policy so far is kept on disk (atomically) as each periodic evaluation beats
+    // the earlier ones, so a killed or crashed run loses nothing but the final evaluation.
+    let best_path = a.out.with_extension("best.json");
+    let mut csv_err = None;
+    let mut best_err = None;
+    let base = init.as_ref().map(|(_, f)| &f.theta_opt);
+    let result = ars::train(
+        &cfg,
+        base,
+        &mut train_pool,
+        &mut eval_pool,
+        |l, new_best| {
+            bar.set_position(l.env_steps);
+            bar.set_message(format!(
+                "it {} train {:.0} best eval {:.0}",
+                l.iteration, l.train_return, l.best_eval
+            ));
+            let opt = |x: Option<f64>| x.map(|v| format!("{v:.3}")).unwrap_or_default();
+            let r = writeln!(
+                csv,
+                "{},{},{:.2},{:.3},{},{},{:.3}",
+                l.iteration,
+                l.env_steps,
+                l.seconds,
+                l.train_return,
+                opt(l.eval_return),
+                opt(l.eval_std),
+                l.best_eval
+            )
+            .and_then(|_| csv.flush());
+            if let Err(e) = r {
+                csv_err.get_or_insert(e);
+            }
+            if let Some(nb) = new_best {
+                let ev = evaluation(nb.episodes, 1_000_000 + 1000 * a.seed);
+                let file = expert_file(nb.policy.clone(), Some(l), l.best_eval, ev);
+                if let Err(e) = file.save(&best_path) {
+                    best_err.get_or_insert(e);
+                }
+            }
+        },
+    )?;
+    bar.finish();
+    if let Some(e) = csv_err {
+        return Err(e).context("writing the learning curve");
+    }
+    if let Some(e) = best_err {
+        return Err(e).with_context(|| format!("writing {}", best_path.display()));
+    }
+    drop(train_pool);
+
+    println!(
+        "evaluating θ_opt over {} episodes (mean action, unchanged env) ...",
+        a.eval_episodes
+    );
+    let seeds: Vec<u64> = (0..a.eval_episodes as u64).collect();
+    let ev = ars::evaluate(&mut eval_pool, &result.theta_opt, &seeds)?;
+    let ev = evaluation(&ev, 0);
+    let (mean, std, min, max, mean_len) = (ev.mean, ev.std, ev.min, ev.max, ev.mean_length);
+    let expert = expert_file(result.theta_opt, result.log.last(), result.best_eval, ev);
     expert.save(&a.out)?;
+    // The final file supersedes the best-so-far one.
+    std::fs::remove_file(&best_path).ok();
     println!(
         "{}: θ_opt returns {mean:.1} ± {std:.1} (min {min:.1}, max {max:.1}, mean length {mean_len:.0}) \
          over {} episodes\nwrote {} and {}",
         a.env,
-        ev.len(),
+        a.eval_episodes,
         a.out.display(),
         curve.display()
     );

@@ -252,8 +252,6 @@ fn expert_train_then_continue_with_init() {
         "2",
         "--top",
         "1",
-        "--iterations",
-        "10",
         "--eval-episodes",
         "2",
         "--workers",
@@ -265,6 +263,7 @@ fn expert_train_then_continue_with_init() {
         let st = anneal()
             .args(["expert", "train", "--env", "Hopper-v5", "--seed", "1"])
             .args(small)
+            .args(["--iterations", "10"])
             .args(extra)
             .arg("--out")
             .arg(out)
@@ -282,6 +281,53 @@ fn expert_train_then_continue_with_init() {
     assert_ne!(a.theta_opt, a.theta_0, "ten iterations moved the policy");
     let curve = std::fs::read_to_string(first.with_extension("csv")).unwrap();
     assert_eq!(curve.lines().count(), 11, "{curve}");
+    assert!(
+        !first.with_extension("best.json").exists(),
+        "the final file supersedes the best-so-far one"
+    );
+
+    // A run killed midway keeps its best policy so far, as a loadable expert file whose
+    // evaluation is the periodic one (5 episodes, seeds from 1_000_000 + 1000 seed).
+    let killed = dir.path().join("killed.json");
+    let mut child = anneal()
+        .args(["expert", "train", "--env", "Hopper-v5", "--seed", "1"])
+        .args(small)
+        .args(["--iterations", "1000000"])
+        .arg("--out")
+        .arg(&killed)
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .unwrap();
+    let best = killed.with_extension("best.json");
+    let t0 = std::time::Instant::now();
+    while !best.exists() && t0.elapsed().as_secs() < 120 {
+        assert!(child.try_wait().unwrap().is_none(), "the run ended early");
+        std::thread::sleep(std::time::Duration::from_millis(50));
+    }
+    child.kill().unwrap();
+    child.wait().unwrap();
+    let k = ExpertFile::load(&best).expect("a killed run keeps its best policy");
+    assert!(!killed.exists());
+    assert_eq!(k.env_id, "Hopper-v5");
+    assert_eq!((k.evaluation.episodes, k.evaluation.seed), (5, 1_001_000));
+    let it = k.training["iterations"].as_u64().unwrap();
+    assert_eq!(
+        it % 10,
+        0,
+        "written at a periodic evaluation, iteration {it}"
+    );
+    let curve = std::fs::read_to_string(killed.with_extension("csv")).unwrap();
+    let row = curve
+        .lines()
+        .find(|l| l.starts_with(&format!("{it},")))
+        .unwrap_or_else(|| panic!("no row {it} in {curve}"));
+    let best_eval: f64 = row.rsplit(',').next().unwrap().parse().unwrap();
+    assert!(
+        (best_eval - k.evaluation.mean).abs() < 1e-3,
+        "{row} vs {:?}",
+        k.evaluation
+    );
 
     let second = dir.path().join("second.json");
     run(&["--init", first.to_str().unwrap()], &second);

@@ -212,15 +212,23 @@ pub struct ArsResult {
     pub log: Vec<IterLog>,
 }
 
+/// A periodic evaluation that beat every earlier one: the policy (the θ_opt so far) and its
+/// episodes (unchanged env, mean action, the periodic seeds `1_000_000 + 1000 seed + i`).
+pub struct NewBest<'a> {
+    pub policy: &'a LinearPolicy,
+    pub episodes: &'a [crate::rollout::EpisodeStats],
+}
+
 /// Trains a linear policy with ARS. `train` may be an env with a shaped reward; `eval` must
 /// be the unchanged env. `base`, when given, is the policy the search starts from (see the
-/// module docs). `on_iter` sees every log line (progress bars, CSV).
+/// module docs). `on_iter` sees every log line (progress bars, CSV), with the new best
+/// policy when this iteration's evaluation found one (so a caller can keep it on disk).
 pub fn train(
     cfg: &ArsConfig,
     base: Option<&LinearPolicy>,
     train: &mut VecEnv,
     eval: &mut VecEnv,
-    mut on_iter: impl FnMut(&IterLog),
+    mut on_iter: impl FnMut(&IterLog, Option<NewBest<'_>>),
 ) -> Result<ArsResult, DatasetError> {
     cfg.check()?;
     let obs_dim = train.spec().obs.len();
@@ -299,6 +307,7 @@ pub fn train(
             || env_steps >= cfg.max_env_steps
             || t0.elapsed().as_secs_f64() >= cfg.max_seconds;
         let (mut eval_return, mut eval_std) = (None, None);
+        let mut new_best = None;
         if (it + 1) % cfg.eval_every == 0 || last {
             let policy = fold_onto(base, &m, &stats.mean(), &stats.std(), act_dim);
             let ev = evaluate(eval, &policy, &eval_seeds)?;
@@ -306,6 +315,7 @@ pub fn train(
             if mu > best {
                 best = mu;
                 theta_opt = policy;
+                new_best = Some(ev);
             }
             eval_return = Some(mu);
             eval_std = Some(sd);
@@ -319,7 +329,13 @@ pub fn train(
             eval_std,
             best_eval: best,
         };
-        on_iter(&line);
+        on_iter(
+            &line,
+            new_best.as_deref().map(|episodes| NewBest {
+                policy: &theta_opt,
+                episodes,
+            }),
+        );
         log.push(line);
         if last {
             break;

@@ -59,8 +59,11 @@ fn line(b: &ProgressBar, unit: &str) -> String {
         ),
         _ => format!("progress: {pos} {unit}, {} elapsed", human(b.elapsed())),
     };
-    if pos > 0 && b.length().is_some_and(|l| pos < l) {
-        s += &format!(", eta {}", human(b.eta()));
+    // The mean rate so far: indicatif's own estimate swings wildly when a bar moves in a few
+    // big steps (checkpoints evaluated, say).
+    if let Some(len) = b.length().filter(|&l| pos > 0 && pos < l) {
+        let eta = b.elapsed().mul_f64((len - pos) as f64 / pos as f64);
+        s += &format!(", eta {}", human(eta));
     }
     let msg = b.message();
     if !msg.is_empty() {

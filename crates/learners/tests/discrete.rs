@@ -394,6 +394,7 @@ fn config_defaults_names_and_refusals() {
     assert_eq!((c.var_window, c.var_threshold), (1000, 1.5));
     assert_eq!((c.bcq_threshold, c.rem_heads, c.cql_alpha), (0.3, 200, 1.0));
     assert_eq!(c.eval_epsilon, 0.001);
+    assert!(c.clip_rewards);
     assert!(BCQ_THRESHOLD_GRID.contains(&c.bcq_threshold));
     assert!(CQL_ALPHA_GRID.contains(&c.cql_alpha));
     c.validate().unwrap();
@@ -585,6 +586,47 @@ fn train(
         stats.push(s);
     }
     (learner, stats)
+}
+
+/// Every learner's target sees rewards clipped to [−1, 1] (the data keeps raw ones): the
+/// same transitions paying 30 and −4 give the critic exactly the loss of 1 and −1, and
+/// without clipping a larger one.
+#[test]
+fn rewards_are_clipped_in_every_target() {
+    let cfg = small_cfg();
+    let mut batch = FrameBatch::new(cfg.batch_size);
+    fill(
+        &mut batch,
+        &misleading(),
+        &mut rand::rngs::StdRng::seed_from_u64(5),
+    );
+    let with = |paying: f32, other: f32| {
+        let mut b = batch.clone();
+        for r in b.rewards.iter_mut() {
+            *r = if *r > 0.0 { paying } else { other };
+        }
+        b
+    };
+    let (big, unit) = (with(30.0, -4.0), with(1.0, -1.0));
+    for algo in [
+        DiscreteAlgo::Continuation,
+        DiscreteAlgo::Bcq,
+        DiscreteAlgo::Rem,
+        DiscreteAlgo::Cql,
+    ] {
+        let loss = |cfg: &DiscreteConfig, b: &FrameBatch| {
+            DiscreteLearner::new(cfg, algo, N_ACTIONS, 3, &dev())
+                .update(0, b)
+                .critic_loss
+        };
+        assert_eq!(loss(&cfg, &big), loss(&cfg, &unit), "{algo}");
+        let raw = DiscreteConfig {
+            clip_rewards: false,
+            ..cfg.clone()
+        };
+        let (l_big, l_unit) = (loss(&raw, &big), loss(&raw, &unit));
+        assert!(l_big > 2.0 * l_unit, "{algo}: {l_big} vs {l_unit}");
+    }
 }
 
 /// The fraction of fresh states where the greedy action is the paying one.

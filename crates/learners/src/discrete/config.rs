@@ -101,6 +101,10 @@ pub struct DiscreteConfig {
     pub algo: DiscreteAlgo,
     /// Discount γ (official discrete BCQ Atari settings, which C.3.1 keeps: 0.99).
     pub gamma: f64,
+    /// Clip each reward to [−1, 1] in the learners' targets, as every implementation the paper
+    /// runs does: discrete BCQ's Atari wrapper (`reward_clipping`), Dopamine's runner for
+    /// REM and CQL, and the Nature DQN that made the data. Datasets keep raw rewards.
+    pub clip_rewards: bool,
     /// Adam learning rate of every network (official discrete BCQ Atari: 6.25e-5; C.3.4 uses
     /// BCQ's architecture and the paper gives no other value).
     pub lr: f64,
@@ -156,6 +160,7 @@ impl Default for DiscreteConfig {
         DiscreteConfig {
             algo: DiscreteAlgo::Continuation,
             gamma: 0.99,
+            clip_rewards: true,
             lr: 6.25e-5,
             adam_eps: 1.5e-4,
             batch_size: 32,

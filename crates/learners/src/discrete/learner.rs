@@ -367,6 +367,17 @@ impl DiscreteLearner {
         Tensor::from_data(TensorData::new(v.to_vec(), [v.len()]), device)
     }
 
+    /// The batch's rewards as the targets use them: clipped to [−1, 1] when
+    /// `clip_rewards` (the default).
+    fn rewards(batch: &FrameBatch, clip: bool, device: &Device) -> Tensor<1> {
+        let r = Self::vec1(&batch.rewards, device);
+        if clip {
+            r.clamp(-1.0, 1.0)
+        } else {
+            r
+        }
+    }
+
     fn actions(v: &[u32], device: &Device) -> Tensor<1, Int> {
         let a: Vec<i64> = v.iter().map(|&x| x as i64).collect();
         Tensor::from_data(TensorData::new(a, [v.len()]), device)
@@ -412,6 +423,7 @@ impl DiscreteLearner {
         let phase = self.schedule.phase(j);
         let (gamma, lr) = (self.cfg.gamma, self.cfg.lr);
         let (ad, plain) = (self.device.clone(), self.plain.clone());
+        let clip = self.cfg.clip_rewards;
         let Nets::Policy {
             actor,
             actor_opt,
@@ -455,7 +467,7 @@ impl DiscreteLearner {
             let logp_pi2 = l::log_softmax(actor.valid().forward(s2.clone()));
             let logp_beta2 = (tau != 0.0).then(|| l::log_softmax(beta.valid().forward(s2.clone())));
             let q2 = l::ensemble_mean(critics.target.forward(s2));
-            let r = Self::vec1(&batch.rewards, &plain);
+            let r = Self::rewards(batch, clip, &plain);
             let d = Self::vec1(&batch.terminal, &plain);
             Self::constant(l::soft_target(q2, logp_pi2, logp_beta2, r, d, gamma, tau))
         };
@@ -512,6 +524,7 @@ impl DiscreteLearner {
     fn update_bcq(&mut self, batch: &FrameBatch) -> DiscreteStats {
         let (gamma, lr, thr) = (self.cfg.gamma, self.cfg.lr, self.cfg.bcq_threshold);
         let (ad, plain) = (self.device.clone(), self.plain.clone());
+        let clip = self.cfg.clip_rewards;
         let Nets::Bcq(n) = &mut self.nets else {
             unreachable!("bcq nets")
         };
@@ -521,7 +534,7 @@ impl DiscreteLearner {
             let (q2, logits2) = n.online.valid().forward(s2.clone());
             let a2 = l::bcq_action(q2, l::log_softmax(logits2), thr);
             let qt = n.target.forward_q(s2);
-            let r = Self::vec1(&batch.rewards, &plain);
+            let r = Self::rewards(batch, clip, &plain);
             let d = Self::vec1(&batch.terminal, &plain);
             Self::constant(l::bcq_target(qt, a2, r, d, gamma))
         };
@@ -573,6 +586,7 @@ impl DiscreteLearner {
         let (gamma, lr) = (self.cfg.gamma, self.cfg.lr);
         let (ad, plain) = (self.device.clone(), self.plain.clone());
         let alpha = self.rem_alpha(j);
+        let clip = self.cfg.clip_rewards;
         let (s2, s) = (
             frames_tensor(&batch.next_obs, &plain),
             frames_tensor(&batch.obs, &ad),
@@ -582,7 +596,7 @@ impl DiscreteLearner {
         };
         let qt2 = self.heads(n.target.forward(s2));
         let y = {
-            let r = Self::vec1(&batch.rewards, &plain);
+            let r = Self::rewards(batch, clip, &plain);
             let d = Self::vec1(&batch.terminal, &plain);
             Self::constant(l::rem_target(qt2, Self::vec1(&alpha, &plain), r, d, gamma))
         };
@@ -621,12 +635,13 @@ impl DiscreteLearner {
     fn update_cql(&mut self, batch: &FrameBatch) -> DiscreteStats {
         let (gamma, lr, alpha) = (self.cfg.gamma, self.cfg.lr, self.cfg.cql_alpha);
         let (ad, plain) = (self.device.clone(), self.plain.clone());
+        let clip = self.cfg.clip_rewards;
         let Nets::Q(n) = &mut self.nets else {
             unreachable!("q nets")
         };
         let y = {
             let s2 = frames_tensor(&batch.next_obs, &plain);
-            let r = Self::vec1(&batch.rewards, &plain);
+            let r = Self::rewards(batch, clip, &plain);
             let d = Self::vec1(&batch.terminal, &plain);
             Self::constant(l::dqn_target(n.target.forward(s2), r, d, gamma))
         };

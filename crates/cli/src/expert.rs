@@ -233,7 +233,7 @@ fn train(a: TrainArgs) -> Result<()> {
                 csv_err.get_or_insert(e);
             }
             if let Some(nb) = new_best {
-                let ev = evaluation(nb.episodes, 1_000_000 + 1000 * a.seed);
+                let ev = evaluation(nb.episodes, ars::periodic_eval_seed(a.seed));
                 let file = expert_file(nb.policy.clone(), Some(l), l.best_eval, ev);
                 if let Err(e) = file.save(&best_path) {
                     best_err.get_or_insert(e);
@@ -257,16 +257,21 @@ fn train(a: TrainArgs) -> Result<()> {
     let seeds: Vec<u64> = (0..a.eval_episodes as u64).collect();
     let ev = ars::evaluate(&mut eval_pool, &result.theta_opt, &seeds)?;
     let ev = evaluation(&ev, 0);
-    let (mean, std, min, max, mean_len) = (ev.mean, ev.std, ev.min, ev.max, ev.mean_length);
     let expert = expert_file(result.theta_opt, result.log.last(), result.best_eval, ev);
     expert.save(&a.out)?;
     // The final file supersedes the best-so-far one.
     std::fs::remove_file(&best_path).ok();
+    let e = &expert.evaluation;
     println!(
-        "{}: θ_opt returns {mean:.1} ± {std:.1} (min {min:.1}, max {max:.1}, mean length {mean_len:.0}) \
+        "{}: θ_opt returns {:.1} ± {:.1} (min {:.1}, max {:.1}, mean length {:.0}) \
          over {} episodes\nwrote {} and {}",
         a.env,
-        a.eval_episodes,
+        e.mean,
+        e.std,
+        e.min,
+        e.max,
+        e.mean_length,
+        e.episodes,
         a.out.display(),
         curve.display()
     );

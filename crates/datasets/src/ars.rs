@@ -212,8 +212,14 @@ pub struct ArsResult {
     pub log: Vec<IterLog>,
 }
 
+/// The seed of the periodic evaluation's first episode (episode `i` is this + `i`), apart
+/// from the final evaluation's 0, 1, ….
+pub fn periodic_eval_seed(seed: u64) -> u64 {
+    1_000_000 + 1000 * seed
+}
+
 /// A periodic evaluation that beat every earlier one: the policy (the θ_opt so far) and its
-/// episodes (unchanged env, mean action, the periodic seeds `1_000_000 + 1000 seed + i`).
+/// episodes (unchanged env, mean action, seeds from [`periodic_eval_seed`]).
 pub struct NewBest<'a> {
     pub policy: &'a LinearPolicy,
     pub episodes: &'a [crate::rollout::EpisodeStats],
@@ -244,7 +250,7 @@ pub fn train(
     let mut theta_opt = theta_0.clone();
     let mut best = f64::NEG_INFINITY;
     let eval_seeds: Vec<u64> = (0..cfg.eval_episodes as u64)
-        .map(|i| 1_000_000 + cfg.seed * 1000 + i)
+        .map(|i| periodic_eval_seed(cfg.seed) + i)
         .collect();
     let mut log = Vec::new();
     let mut env_steps = 0u64;

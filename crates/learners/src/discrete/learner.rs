@@ -423,7 +423,6 @@ impl DiscreteLearner {
         let phase = self.schedule.phase(j);
         let (gamma, lr) = (self.cfg.gamma, self.cfg.lr);
         let (ad, plain) = (self.device.clone(), self.plain.clone());
-        let clip = self.cfg.clip_rewards;
         let Nets::Policy {
             actor,
             actor_opt,
@@ -467,7 +466,7 @@ impl DiscreteLearner {
             let logp_pi2 = l::log_softmax(actor.valid().forward(s2.clone()));
             let logp_beta2 = (tau != 0.0).then(|| l::log_softmax(beta.valid().forward(s2.clone())));
             let q2 = l::ensemble_mean(critics.target.forward(s2));
-            let r = Self::rewards(batch, clip, &plain);
+            let r = Self::rewards(batch, self.cfg.clip_rewards, &plain);
             let d = Self::vec1(&batch.terminal, &plain);
             Self::constant(l::soft_target(q2, logp_pi2, logp_beta2, r, d, gamma, tau))
         };
@@ -524,7 +523,6 @@ impl DiscreteLearner {
     fn update_bcq(&mut self, batch: &FrameBatch) -> DiscreteStats {
         let (gamma, lr, thr) = (self.cfg.gamma, self.cfg.lr, self.cfg.bcq_threshold);
         let (ad, plain) = (self.device.clone(), self.plain.clone());
-        let clip = self.cfg.clip_rewards;
         let Nets::Bcq(n) = &mut self.nets else {
             unreachable!("bcq nets")
         };
@@ -534,7 +532,7 @@ impl DiscreteLearner {
             let (q2, logits2) = n.online.valid().forward(s2.clone());
             let a2 = l::bcq_action(q2, l::log_softmax(logits2), thr);
             let qt = n.target.forward_q(s2);
-            let r = Self::rewards(batch, clip, &plain);
+            let r = Self::rewards(batch, self.cfg.clip_rewards, &plain);
             let d = Self::vec1(&batch.terminal, &plain);
             Self::constant(l::bcq_target(qt, a2, r, d, gamma))
         };
@@ -586,7 +584,6 @@ impl DiscreteLearner {
         let (gamma, lr) = (self.cfg.gamma, self.cfg.lr);
         let (ad, plain) = (self.device.clone(), self.plain.clone());
         let alpha = self.rem_alpha(j);
-        let clip = self.cfg.clip_rewards;
         let (s2, s) = (
             frames_tensor(&batch.next_obs, &plain),
             frames_tensor(&batch.obs, &ad),
@@ -596,7 +593,7 @@ impl DiscreteLearner {
         };
         let qt2 = self.heads(n.target.forward(s2));
         let y = {
-            let r = Self::rewards(batch, clip, &plain);
+            let r = Self::rewards(batch, self.cfg.clip_rewards, &plain);
             let d = Self::vec1(&batch.terminal, &plain);
             Self::constant(l::rem_target(qt2, Self::vec1(&alpha, &plain), r, d, gamma))
         };
@@ -635,13 +632,12 @@ impl DiscreteLearner {
     fn update_cql(&mut self, batch: &FrameBatch) -> DiscreteStats {
         let (gamma, lr, alpha) = (self.cfg.gamma, self.cfg.lr, self.cfg.cql_alpha);
         let (ad, plain) = (self.device.clone(), self.plain.clone());
-        let clip = self.cfg.clip_rewards;
         let Nets::Q(n) = &mut self.nets else {
             unreachable!("q nets")
         };
         let y = {
             let s2 = frames_tensor(&batch.next_obs, &plain);
-            let r = Self::rewards(batch, clip, &plain);
+            let r = Self::rewards(batch, self.cfg.clip_rewards, &plain);
             let d = Self::vec1(&batch.terminal, &plain);
             Self::constant(l::dqn_target(n.target.forward(s2), r, d, gamma))
         };

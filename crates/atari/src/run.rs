@@ -203,10 +203,7 @@ pub fn train(
         &opts.device,
     );
     let schedule = learner.schedule();
-    let uses_tau = matches!(
-        opts.algo,
-        DiscreteAlgo::Continuation | DiscreteAlgo::Constant
-    );
+    let uses_tau = opts.algo.uses_tau();
     let mut sampler = FrameSampler::new(ds, opts.seed);
     let mut batch = FrameBatch::new(cfg.batch_size);
     let mut monitor = VarianceMonitor::new(cfg.var_window, cfg.var_threshold);
@@ -249,7 +246,7 @@ pub fn train(
         }
         std::fs::create_dir_all(&tmp)?;
         learner
-            .save(&tmp)
+            .write_files(&tmp)
             .map_err(|e| anyhow::anyhow!("{}: {e}", tmp.display()))?;
         let st = CheckpointState {
             update,

@@ -353,9 +353,10 @@ fn run_train(a: TrainArgs) -> Result<()> {
         b.set_message(format!(
             "{:.2} upd/s  τ {}  KL {:.4}  y/x {}",
             p.updates_per_s,
-            p.tau
-                .map(|t| format!("{t:.4}"))
-                .unwrap_or_else(|| "∞/-".into()),
+            p.tau.map(|t| format!("{t:.4}")).unwrap_or_else(|| {
+                // No τ: behavior cloning of ours (τ = ∞), or a baseline without one.
+                if opts.algo.uses_tau() { "∞" } else { "-" }.into()
+            }),
             p.stats.kl,
             p.var_ratio
                 .map(|r| format!("{r:.3}"))

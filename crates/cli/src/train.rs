@@ -93,10 +93,10 @@ pub fn run(args: TrainArgs) -> Result<()> {
             b.submit(p.update, pol.clone());
         }
         bar.set_position(p.update);
-        let tau = p
-            .tau
-            .map(|t| format!("{t:.4}"))
-            .unwrap_or_else(|| "∞".into());
+        let tau = p.tau.map(|t| format!("{t:.4}")).unwrap_or_else(|| {
+            // No τ: behavior cloning of ours (τ = ∞), or a baseline without one.
+            if opts.algo.uses_tau() { "∞" } else { "-" }.into()
+        });
         let ratio = p
             .var_ratio
             .map(|r| format!("{r:.3}"))

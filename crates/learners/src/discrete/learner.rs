@@ -749,7 +749,22 @@ impl DiscreteLearner {
         let tmp = parent.join(format!(".{name}.tmp-{}", std::process::id()));
         let _ = std::fs::remove_dir_all(&tmp);
         std::fs::create_dir_all(&tmp).map_err(|e| LearnerError::io(&tmp, e))?;
-        let err = |e: burn::store::RecordError| LearnerError::ckpt(&tmp, e);
+        self.write_files(&tmp)?;
+        if dir.exists() {
+            std::fs::remove_dir_all(dir).map_err(|e| LearnerError::io(dir, e))?;
+        }
+        std::fs::rename(&tmp, dir).map_err(|e| LearnerError::io(dir, e))?;
+        if let Ok(d) = std::fs::File::open(&parent) {
+            let _ = d.sync_all();
+        }
+        Ok(())
+    }
+
+    /// Writes the files of [`DiscreteLearner::save`] into the existing directory `dir`,
+    /// not atomically: for a caller that adds files of its own to a temporary directory and
+    /// renames it into place itself (the Atari runner's checkpoints).
+    pub fn write_files(&self, dir: &Path) -> Result<(), LearnerError> {
+        let err = |e: burn::store::RecordError| LearnerError::ckpt(dir, e);
         match &self.nets {
             Nets::Policy {
                 actor,
@@ -759,31 +774,23 @@ impl DiscreteLearner {
             } => {
                 actor
                     .clone()
-                    .save_file(tmp.join("actor.bpk"))
+                    .save_file(dir.join("actor.bpk"))
                     .map_err(err)?;
-                actor_opt.save(tmp.join("actor-opt.bpk")).map_err(err)?;
+                actor_opt.save(dir.join("actor-opt.bpk")).map_err(err)?;
                 if let Some((b, o)) = behavior {
-                    b.clone().save_file(tmp.join("behavior.bpk")).map_err(err)?;
-                    o.save(tmp.join("behavior-opt.bpk")).map_err(err)?;
+                    b.clone().save_file(dir.join("behavior.bpk")).map_err(err)?;
+                    o.save(dir.join("behavior-opt.bpk")).map_err(err)?;
                 }
                 if let Some(c) = critics {
-                    c.save_files(&tmp, "critics")?;
+                    c.save_files(dir, "critics")?;
                 }
             }
-            Nets::Bcq(n) => n.save_files(&tmp, "q")?,
-            Nets::Q(n) => n.save_files(&tmp, "q")?,
+            Nets::Bcq(n) => n.save_files(dir, "q")?,
+            Nets::Q(n) => n.save_files(dir, "q")?,
         }
         let text = serde_json::to_string_pretty(&self.meta()).expect("serialises");
-        let mp = tmp.join(META);
-        std::fs::write(&mp, text).map_err(|e| LearnerError::io(&mp, e))?;
-        if dir.exists() {
-            std::fs::remove_dir_all(dir).map_err(|e| LearnerError::io(dir, e))?;
-        }
-        std::fs::rename(&tmp, dir).map_err(|e| LearnerError::io(dir, e))?;
-        if let Ok(d) = std::fs::File::open(&parent) {
-            let _ = d.sync_all();
-        }
-        Ok(())
+        let mp = dir.join(META);
+        std::fs::write(&mp, text).map_err(|e| LearnerError::io(&mp, e))
     }
 
     /// Reads `discrete.json` of a saved learner.

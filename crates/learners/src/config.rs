@@ -437,7 +437,13 @@ impl TrainConfig {
         if !self.algo.is_baseline() && self.total_updates < self.bc_updates {
             return bad("total_updates must be at least bc_updates".into());
         }
-        if self.cql_samples == 0 || !(self.cql_alpha >= 0.0) || !(self.action_bound > 0.0) {
+        // Written so that NaN fails every check.
+        if self.cql_samples == 0
+            || self.cql_alpha.is_nan()
+            || self.cql_alpha < 0.0
+            || self.action_bound.is_nan()
+            || self.action_bound <= 0.0
+        {
             return bad(
                 "cql_samples must be positive, cql_alpha non-negative, action_bound positive"
                     .into(),
@@ -469,7 +475,7 @@ impl TrainConfig {
                 self.target_lambda
             ));
         }
-        if !(self.brac_alpha >= 0.0) {
+        if self.brac_alpha.is_nan() || self.brac_alpha < 0.0 {
             return bad(format!(
                 "brac_alpha must be non-negative, got {}",
                 self.brac_alpha

@@ -12,7 +12,7 @@
 //! (same sampler stream; see [`TrainOptions::resume`] for what is not restored).
 
 use anneal_datasets::frames::{FrameBatch, FrameDataset, FrameSampler};
-use anneal_learners::checkpoint::dir_name;
+use anneal_learners::checkpoint::{dir_name, write_dir_atomically};
 use anneal_learners::discrete::config::{DiscreteAlgo, DiscreteConfig};
 use anneal_learners::discrete::learner::{DiscreteLearner, DiscreteStats};
 use anneal_learners::monitor::{Phase, VarianceMonitor};
@@ -237,17 +237,6 @@ pub fn train(
                 kind: &str,
                 monitor: &VarianceMonitor|
      -> Result<()> {
-        std::fs::create_dir_all(&ckpt_root)?;
-        let name = dir_name(update);
-        let tmp = ckpt_root.join(format!(".{name}.tmp"));
-        let dst = ckpt_root.join(&name);
-        if tmp.exists() {
-            std::fs::remove_dir_all(&tmp)?;
-        }
-        std::fs::create_dir_all(&tmp)?;
-        learner
-            .write_files(&tmp)
-            .map_err(|e| anyhow::anyhow!("{}: {e}", tmp.display()))?;
         let st = CheckpointState {
             update,
             kind: kind.into(),
@@ -259,11 +248,12 @@ pub fn train(
             var_ratio: monitor.ratio(),
             monitor: monitor.clone(),
         };
-        write_json(&tmp.join("state.json"), &st)?;
-        if dst.exists() {
-            std::fs::remove_dir_all(&dst)?;
-        }
-        std::fs::rename(&tmp, &dst).with_context(|| dst.display().to_string())?;
+        write_dir_atomically(&ckpt_root.join(dir_name(update)), |tmp| -> Result<()> {
+            learner
+                .write_files(tmp)
+                .map_err(|e| anyhow::anyhow!("{}: {e}", tmp.display()))?;
+            write_json(&tmp.join("state.json"), &st)
+        })?;
         prune(out)?;
         Ok(())
     };

@@ -81,6 +81,39 @@ fn write_json<T: Serialize>(path: &Path, v: &T) -> Result<(), LearnerError> {
     anneal_datasets::atomic_write(path, text.as_bytes()).map_err(|e| LearnerError::ckpt(path, e))
 }
 
+/// Writes the directory `dst` atomically: `write` fills a hidden temporary directory beside
+/// it (`.<name>.tmp-<pid>`, under the same parent, whose listings skip names starting with
+/// '.'), which then replaces any `dst` already there by a rename, and the parent is fsynced so
+/// the rename survives a crash. Every checkpoint (continuous, discrete, the Atari runner's)
+/// is written through it.
+pub fn write_dir_atomically<E: From<LearnerError>>(
+    dst: &Path,
+    write: impl FnOnce(&Path) -> Result<(), E>,
+) -> Result<(), E> {
+    let name = dst
+        .file_name()
+        .ok_or_else(|| LearnerError::ckpt(dst, "not a directory name"))?
+        .to_string_lossy()
+        .into_owned();
+    let parent = match dst.parent() {
+        Some(p) if !p.as_os_str().is_empty() => p.to_path_buf(),
+        _ => PathBuf::from("."),
+    };
+    std::fs::create_dir_all(&parent).map_err(|e| LearnerError::io(&parent, e))?;
+    let tmp = parent.join(format!(".{name}.tmp-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&tmp);
+    std::fs::create_dir_all(&tmp).map_err(|e| LearnerError::io(&tmp, e))?;
+    write(&tmp)?;
+    if dst.exists() {
+        std::fs::remove_dir_all(dst).map_err(|e| LearnerError::io(dst, e))?;
+    }
+    std::fs::rename(&tmp, dst).map_err(|e| LearnerError::io(dst, e))?;
+    if let Ok(d) = std::fs::File::open(&parent) {
+        let _ = d.sync_all();
+    }
+    Ok(())
+}
+
 /// Writes a full checkpoint into `root/u<update>/`, atomically; replaces one already there.
 pub fn save(
     root: &Path,
@@ -88,61 +121,50 @@ pub fn save(
     manifest: &Manifest,
     state: &LoopState,
 ) -> Result<PathBuf, LearnerError> {
-    std::fs::create_dir_all(root).map_err(|e| LearnerError::io(root, e))?;
-    let name = dir_name(manifest.update);
-    let tmp = root.join(format!(".{name}.tmp-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&tmp);
-    std::fs::create_dir_all(&tmp).map_err(|e| LearnerError::io(&tmp, e))?;
-    let err = |e: burn::store::RecordError| LearnerError::ckpt(&tmp, e);
-    learner
-        .actor
-        .clone()
-        .save_file(tmp.join("actor.bpk"))
-        .map_err(err)?;
-    learner
-        .behavior
-        .clone()
-        .save_file(tmp.join("behavior.bpk"))
-        .map_err(err)?;
-    let (critic, target) = match &learner.fused {
-        // The fused engine owns the critics: the records are written from its weights, and
-        // its Adam state goes beside them (the burn critic optimiser is then unused).
-        Some(f) => {
-            let p = tmp.join(FUSED_STATE);
-            std::fs::write(&p, f.save_state()).map_err(|e| LearnerError::io(&p, e))?;
-            f.to_modules(&learner.device)
+    let dst = root.join(dir_name(manifest.update));
+    write_dir_atomically(&dst, |tmp| {
+        let err = |e: burn::store::RecordError| LearnerError::ckpt(tmp, e);
+        learner
+            .actor
+            .clone()
+            .save_file(tmp.join("actor.bpk"))
+            .map_err(err)?;
+        learner
+            .behavior
+            .clone()
+            .save_file(tmp.join("behavior.bpk"))
+            .map_err(err)?;
+        let (critic, target) = match &learner.fused {
+            // The fused engine owns the critics: the records are written from its weights, and
+            // its Adam state goes beside them (the burn critic optimiser is then unused).
+            Some(f) => {
+                let p = tmp.join(FUSED_STATE);
+                std::fs::write(&p, f.save_state()).map_err(|e| LearnerError::io(&p, e))?;
+                f.to_modules(&learner.device)
+            }
+            None => (learner.critic.clone(), learner.target.clone()),
+        };
+        critic.save_file(tmp.join("critic.bpk")).map_err(err)?;
+        target.save_file(tmp.join("target.bpk")).map_err(err)?;
+        learner
+            .actor_opt
+            .save(tmp.join("actor-opt.bpk"))
+            .map_err(err)?;
+        learner
+            .behavior_opt
+            .save(tmp.join("behavior-opt.bpk"))
+            .map_err(err)?;
+        learner
+            .critic_opt
+            .save(tmp.join("critic-opt.bpk"))
+            .map_err(err)?;
+        if let Some(c) = &learner.cql {
+            write_json(&tmp.join(CQL_STATE), c)?;
         }
-        None => (learner.critic.clone(), learner.target.clone()),
-    };
-    critic.save_file(tmp.join("critic.bpk")).map_err(err)?;
-    target.save_file(tmp.join("target.bpk")).map_err(err)?;
-    learner
-        .actor_opt
-        .save(tmp.join("actor-opt.bpk"))
-        .map_err(err)?;
-    learner
-        .behavior_opt
-        .save(tmp.join("behavior-opt.bpk"))
-        .map_err(err)?;
-    learner
-        .critic_opt
-        .save(tmp.join("critic-opt.bpk"))
-        .map_err(err)?;
-    if let Some(c) = &learner.cql {
-        write_json(&tmp.join(CQL_STATE), c)?;
-    }
-    learner.extra.save(&tmp)?;
-    write_json(&tmp.join("state.json"), state)?;
-    write_json(&tmp.join("manifest.json"), manifest)?;
-    let dst = root.join(&name);
-    if dst.exists() {
-        std::fs::remove_dir_all(&dst).map_err(|e| LearnerError::io(&dst, e))?;
-    }
-    std::fs::rename(&tmp, &dst).map_err(|e| LearnerError::io(&dst, e))?;
-    // fsync the directory so the rename survives a crash.
-    if let Ok(d) = std::fs::File::open(root) {
-        let _ = d.sync_all();
-    }
+        learner.extra.save(tmp)?;
+        write_json(&tmp.join("state.json"), state)?;
+        write_json(&tmp.join("manifest.json"), manifest)
+    })?;
     Ok(dst)
 }
 

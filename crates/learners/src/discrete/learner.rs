@@ -736,28 +736,7 @@ impl DiscreteLearner {
     /// equal to its online networks and fresh Adam moments: what a pruned, evaluation-only
     /// checkpoint holds).
     pub fn save(&self, dir: &Path) -> Result<(), LearnerError> {
-        let name = dir
-            .file_name()
-            .ok_or_else(|| LearnerError::ckpt(dir, "not a directory name"))?
-            .to_string_lossy()
-            .into_owned();
-        let parent = match dir.parent() {
-            Some(p) if !p.as_os_str().is_empty() => p.to_path_buf(),
-            _ => PathBuf::from("."),
-        };
-        std::fs::create_dir_all(&parent).map_err(|e| LearnerError::io(&parent, e))?;
-        let tmp = parent.join(format!(".{name}.tmp-{}", std::process::id()));
-        let _ = std::fs::remove_dir_all(&tmp);
-        std::fs::create_dir_all(&tmp).map_err(|e| LearnerError::io(&tmp, e))?;
-        self.write_files(&tmp)?;
-        if dir.exists() {
-            std::fs::remove_dir_all(dir).map_err(|e| LearnerError::io(dir, e))?;
-        }
-        std::fs::rename(&tmp, dir).map_err(|e| LearnerError::io(dir, e))?;
-        if let Ok(d) = std::fs::File::open(&parent) {
-            let _ = d.sync_all();
-        }
-        Ok(())
+        crate::checkpoint::write_dir_atomically(dir, |tmp| self.write_files(tmp))
     }
 
     /// Writes the files of [`DiscreteLearner::save`] into the existing directory `dir`,

@@ -157,7 +157,7 @@ fn train(a: TrainArgs) -> Result<()> {
     };
     let theta_0 = match &init {
         Some((_, f)) => f.theta_0.clone(),
-        None => LinearPolicy::zeros(obs_dim, act_dim),
+        None => ars::start_policy(None, obs_dim, act_dim),
     };
     let expert_file = |theta_opt: LinearPolicy,
                        last: Option<&ars::IterLog>,

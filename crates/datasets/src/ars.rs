@@ -212,6 +212,13 @@ pub struct ArsResult {
     pub log: Vec<IterLog>,
 }
 
+/// The policy a search starts from, its θ_0: `base`, or zeros without one. (`fold_onto` of
+/// the zero step with no observations seen yet is this policy.)
+pub fn start_policy(base: Option<&LinearPolicy>, obs_dim: usize, act_dim: usize) -> LinearPolicy {
+    base.cloned()
+        .unwrap_or_else(|| LinearPolicy::zeros(obs_dim, act_dim))
+}
+
 /// The seed of the periodic evaluation's first episode (episode `i` is this + `i`), apart
 /// from the final evaluation's 0, 1, ….
 pub fn periodic_eval_seed(seed: u64) -> u64 {
@@ -246,7 +253,7 @@ pub fn train(
     let mut rng = rand::rngs::StdRng::seed_from_u64(cfg.seed);
     let mut m = vec![0.0f64; p];
     let mut stats = ObsStats::new(obs_dim);
-    let theta_0 = fold_onto(base, &m, &stats.mean(), &stats.std(), act_dim);
+    let theta_0 = start_policy(base, obs_dim, act_dim);
     let mut theta_opt = theta_0.clone();
     let mut best = f64::NEG_INFINITY;
     let eval_seeds: Vec<u64> = (0..cfg.eval_episodes as u64)

@@ -1,4 +1,4 @@
-//! `anneal collect` and `anneal dataset info`.
+//! `anneal collect`, `anneal dataset info|import|export-minari|behavior-table`.
 
 use anneal_datasets::collect::{collect, CollectConfig};
 use anneal_datasets::interchange;
@@ -56,6 +56,11 @@ pub enum DatasetCmd {
         #[arg(long)]
         out: PathBuf,
     },
+    /// What the behavior policy β(α) of an expert scores for each α, before collecting:
+    /// noisy return mean ± std, min / max, mean length, the mean action's return, the share
+    /// of episodes above mean + 1σ and the best 10 %; writes ENV.md, ENV.json and a return
+    /// histogram per α (ENV-histograms.png) into --out.
+    BehaviorTable(BehaviorTableArgs),
     /// Export a dataset as a Minari dataset that `minari.load_dataset(ID)` opens.
     ExportMinari {
         file: PathBuf,
@@ -128,8 +133,199 @@ pub fn run_collect(a: CollectArgs) -> Result<()> {
     Ok(())
 }
 
+#[derive(Args)]
+pub struct BehaviorTableArgs {
+    #[arg(long)]
+    pub env: String,
+    /// Expert file (default assets/experts/ENV.json).
+    #[arg(long)]
+    pub expert: Option<PathBuf>,
+    /// The α of each row, comma-separated.
+    #[arg(long, value_delimiter = ',', default_value = "0,0.2,0.4,0.6,0.8,1")]
+    pub alphas: Vec<f64>,
+    /// Episodes per α (each with β's noise, and again with its mean action).
+    #[arg(long, default_value_t = 100)]
+    pub episodes: usize,
+    /// σ² of β's noise (the paper's 0.5).
+    #[arg(long, default_value_t = 0.5)]
+    pub action_variance: f64,
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    #[arg(long, default_value_t = 2)]
+    pub workers: usize,
+    #[arg(long, default_value_t = 5)]
+    pub envs_per_worker: usize,
+    /// Directory for ENV.md, ENV.json and ENV-histograms.png.
+    #[arg(long)]
+    pub out: PathBuf,
+}
+
+fn behavior_table(a: BehaviorTableArgs) -> Result<()> {
+    use anneal_evaluators::behavior::{self, BehaviorConfig};
+    let expert_path = a
+        .expert
+        .clone()
+        .unwrap_or_else(|| PathBuf::from(format!("assets/experts/{}.json", a.env)));
+    let expert = ExpertFile::load(&expert_path)
+        .with_context(|| format!("loading the expert {}", expert_path.display()))?;
+    if expert.env_id != a.env {
+        bail!(
+            "{} is an expert for {}, not {} (--expert / --env)",
+            expert_path.display(),
+            expert.env_id,
+            a.env
+        );
+    }
+    let cfg = BehaviorConfig {
+        alphas: a.alphas.clone(),
+        episodes: a.episodes,
+        action_variance: a.action_variance,
+        seed: a.seed,
+    };
+    cfg.check()?;
+    std::fs::create_dir_all(&a.out)
+        .with_context(|| format!("creating --out {}", a.out.display()))?;
+    let mut pool = VecEnv::start(
+        PoolConfig::new(&a.env)
+            .workers(a.workers)
+            .envs_per_worker(a.envs_per_worker),
+    )
+    .with_context(|| format!("starting sidecars for {}", a.env))?;
+    let bar = crate::progress::bar(
+        cfg.alphas.len() as u64,
+        "α",
+        "behavior table {msg} [{elapsed_precise}] {bar:30} {pos}/{len} α (eta {eta})",
+        false,
+    );
+    bar.set_message(a.env.clone());
+    let t0 = Instant::now();
+    let rows = behavior::behavior_table(&mut pool, &expert, &cfg, |i, r| {
+        bar.set_position(i as u64 + 1);
+        bar.set_message(format!(
+            "{} α={} {:.0} ± {:.0}",
+            a.env, r.alpha, r.mean, r.std
+        ));
+    })?;
+    bar.finish_and_clear();
+    pool.close().context("closing the sidecars")?;
+    let secs = t0.elapsed().as_secs_f64();
+    let md = format!(
+        "{}\n{} episodes per α and per mode (β with its noise N(mean, {} I), then its mean action), \
+         evaluation seed {}, expert {} (θ_opt sha256 {}), {:.0} s.\n\nMade by: `{}`\n",
+        behavior::markdown(&a.env, &rows),
+        a.episodes,
+        a.action_variance,
+        a.seed,
+        expert_path.display(),
+        &expert.theta_opt.hash()[..16],
+        secs,
+        std::env::args().collect::<Vec<_>>().join(" "),
+    );
+    print!("{md}");
+    let md_path = a.out.join(format!("{}.md", a.env));
+    std::fs::write(&md_path, &md).with_context(|| format!("writing {}", md_path.display()))?;
+    let json_path = a.out.join(format!("{}.json", a.env));
+    let json = serde_json::json!({
+        "env_id": a.env,
+        "expert": expert_path.display().to_string(),
+        "theta_opt_sha256": expert.theta_opt.hash(),
+        "theta_0_sha256": expert.theta_0.hash(),
+        "episodes": a.episodes,
+        "action_variance": a.action_variance,
+        "seed": a.seed,
+        "seconds": secs,
+        "rows": rows,
+    });
+    std::fs::write(&json_path, serde_json::to_string_pretty(&json)? + "\n")
+        .with_context(|| format!("writing {}", json_path.display()))?;
+    let png = a.out.join(format!("{}-histograms.png", a.env));
+    histograms(&a.env, &rows, &png)?;
+    println!(
+        "wrote {}, {} and {}",
+        md_path.display(),
+        json_path.display(),
+        png.display()
+    );
+    Ok(())
+}
+
+/// One panel per α: the noisy returns' histogram (shared bins over all α, so panels compare),
+/// with β's mean, mean + 1σ and its mean action's return marked.
+fn histograms(
+    env: &str,
+    rows: &[anneal_evaluators::behavior::BehaviorRow],
+    path: &std::path::Path,
+) -> Result<()> {
+    use anneal_plot::{Figure, Legend, LineChart, Series};
+    let all = rows.iter().flat_map(|r| r.returns.iter().copied());
+    let lo = all.clone().fold(f64::INFINITY, f64::min);
+    let hi = all
+        .chain(rows.iter().map(|r| r.mean_action_return))
+        .fold(f64::NEG_INFINITY, f64::max);
+    let lo = lo.min(
+        rows.iter()
+            .map(|r| r.mean_action_return)
+            .fold(f64::INFINITY, f64::min),
+    );
+    let (lo, hi) = if hi > lo {
+        (lo, hi)
+    } else {
+        (lo - 1.0, lo + 1.0)
+    };
+    let bins = 25;
+    let width = (hi - lo) / bins as f64;
+    let cols = rows.len().min(3);
+    let mut fig = Figure::new(rows.len().div_ceil(cols), cols)
+        .title(format!("{env}: returns of β(α) with its noise"));
+    for r in rows {
+        let mut counts = vec![0usize; bins];
+        for x in &r.returns {
+            counts[(((x - lo) / width) as usize).min(bins - 1)] += 1;
+        }
+        let share = |c: usize| c as f64 / r.returns.len() as f64;
+        let mut upper = Vec::with_capacity(2 * bins + 2);
+        for (k, &c) in counts.iter().enumerate() {
+            let x0 = lo + k as f64 * width;
+            upper.push((x0, share(c)));
+            upper.push((x0 + width, share(c)));
+        }
+        let lower: Vec<(f64, f64)> = upper.iter().map(|&(x, _)| (x, 0.0)).collect();
+        let top = counts
+            .iter()
+            .map(|&c| share(c))
+            .fold(0.0, f64::max)
+            .max(0.05)
+            * 1.15;
+        let vline = |x: f64| vec![(x, 0.0), (x, top)];
+        let chart = LineChart::new(format!(
+            "α = {}: {:.0} ± {:.0}, best 10 % {:.0}",
+            r.alpha, r.mean, r.std, r.best_10pct_mean
+        ))
+        .x_label("episode return")
+        .y_label("share of episodes")
+        .x_range(lo, hi)
+        .y_range(0.0, top)
+        .legend(Legend::UpperRight)
+        .series(Series::band("episodes", &lower, &upper).colour(anneal_plot::PALETTE[0]))
+        .series(Series::line("mean", vline(r.mean)).colour(anneal_plot::PALETTE[1]))
+        .series(Series::dashed("mean + 1σ", vline(r.mean + r.std)).colour(anneal_plot::PALETTE[1]))
+        .series(
+            Series::dashed("mean action", vline(r.mean_action_return))
+                .colour(anneal_plot::PALETTE[2]),
+        );
+        fig.push(chart);
+    }
+    fig.save_png(
+        path,
+        (420 * cols as u32, 320 * rows.len().div_ceil(cols) as u32),
+    )
+    .with_context(|| format!("writing {}", path.display()))?;
+    Ok(())
+}
+
 pub fn run_dataset(cmd: DatasetCmd) -> Result<()> {
     match cmd {
+        DatasetCmd::BehaviorTable(a) => behavior_table(a),
         DatasetCmd::Info { file } => info(&file),
         DatasetCmd::Import {
             d4rl,

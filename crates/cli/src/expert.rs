@@ -55,9 +55,28 @@ pub struct TrainArgs {
     /// `{"healthy_reward": 0}`, the survival bonus removed as in the ARS paper).
     #[arg(long)]
     pub train_env_kwargs: Option<String>,
-    /// Episodes of the final evaluation (mean action, unchanged env).
+    /// Episodes of the final evaluation (unchanged env; mean action and with the behavior noise).
     #[arg(long, default_value_t = 50)]
     pub eval_episodes: usize,
+    /// Episodes of the periodic evaluation that picks θ_opt (with the behavior noise).
+    #[arg(long, default_value_t = 10)]
+    pub periodic_episodes: usize,
+    /// σ² of the Gaussian noise added to every action of training rollouts and of the periodic
+    /// evaluation: β's 0.5 (section 4.1), so θ_opt is the policy that scores best under β's
+    /// own noise; 0 trains and selects the mean action alone (the earlier experts).
+    #[arg(long, default_value_t = 0.5)]
+    pub behavior_variance: f64,
+    /// Gain of θ_0, the seeded random policy a fresh search starts from (PPO's mean-layer
+    /// init: orthogonal rows × gain, zero bias); 0 starts from all zeros.
+    #[arg(long, default_value_t = ars::RandomInit::PPO_GAIN)]
+    pub theta0_gain: f64,
+    /// Seed of θ_0's draw (default: --seed).
+    #[arg(long)]
+    pub theta0_seed: Option<u64>,
+    /// With --init: record a fresh random θ_0 (--theta0-gain, --theta0-seed) in the new file
+    /// instead of keeping the chain's (e.g. the all-zeros θ_0 of the earlier experts).
+    #[arg(long, requires = "init")]
+    pub fresh_theta0: bool,
     /// Continue from an earlier expert file of the same env: the search starts at its θ_opt
     /// (ARS over a residual on top of it), and the new file keeps its θ_0 and records it.
     #[arg(long)]
@@ -89,6 +108,19 @@ fn train(a: TrainArgs) -> Result<()> {
     if let Some(v) = a.noise {
         cfg.noise = v;
     }
+    cfg.behavior_variance = a.behavior_variance;
+    cfg.eval_episodes = a.periodic_episodes;
+    cfg.check()?;
+    anyhow::ensure!(
+        a.theta0_gain >= 0.0 && a.theta0_gain.is_finite(),
+        "--theta0-gain must be finite and ≥ 0, got {}",
+        a.theta0_gain
+    );
+    anyhow::ensure!(a.eval_episodes >= 1, "--eval-episodes must be at least 1");
+    let theta0_init = ars::RandomInit {
+        gain: a.theta0_gain,
+        seed: a.theta0_seed.unwrap_or(a.seed),
+    };
     let train_kwargs = a.train_env_kwargs.clone().or_else(|| {
         matches!(a.env.as_str(), "Hopper-v5" | "Walker2d-v5")
             .then(|| r#"{"healthy_reward": 0}"#.to_string())
@@ -155,14 +187,23 @@ fn train(a: TrainArgs) -> Result<()> {
         }),
         None => serde_json::Value::Null,
     };
-    let theta_0 = match &init {
-        Some((_, f)) => f.theta_0.clone(),
-        None => ars::start_policy(None, obs_dim, act_dim),
+    // θ_0: a fresh search starts from a seeded random policy (and records how it was drawn);
+    // a continued one keeps its chain's θ_0 unless --fresh-theta0.
+    let (theta_0, theta0_record) = match &init {
+        Some((_, f)) if !a.fresh_theta0 => (
+            f.theta_0.clone(),
+            serde_json::json!({"kind": "kept from the --init file", "sha256": f.theta_0.hash()}),
+        ),
+        _ => (
+            ars::random_init(obs_dim, act_dim, theta0_init),
+            theta0_init.describe(),
+        ),
     };
     let expert_file = |theta_opt: LinearPolicy,
                        last: Option<&ars::IterLog>,
                        best_eval: f64,
-                       evaluation: Evaluation| ExpertFile {
+                       evaluation: Evaluation,
+                       noisy: Option<Evaluation>| ExpertFile {
         env_id: a.env.clone(),
         theta_opt,
         theta_0: theta_0.clone(),
@@ -180,11 +221,21 @@ fn train(a: TrainArgs) -> Result<()> {
             "best_periodic_eval": best_eval,
             "learning_curve": curve.display().to_string(),
             "init": init_json,
+            "theta_0": theta0_record,
+            "starts_from": if init.is_some() { "the --init file's θ_opt" } else { "θ_0" },
+            "final_noisy_evaluation": noisy.clone(),
         }),
         evaluation,
         anneal_version: env!("CARGO_PKG_VERSION").into(),
     };
-    let evaluation = |ev: &[EpisodeStats], seed: u64| {
+    let noise_label = |variance: f64| {
+        if variance > 0.0 {
+            format!("N(mean, {variance} I)")
+        } else {
+            "mean action".to_string()
+        }
+    };
+    let evaluation = |ev: &[EpisodeStats], seed: u64, actions: String| {
         let rets: Vec<f64> = ev.iter().map(|r| r.ret).collect();
         let (mean, std, min, max) = summarize(&rets);
         Evaluation {
@@ -194,7 +245,7 @@ fn train(a: TrainArgs) -> Result<()> {
             min,
             max,
             mean_length: ev.iter().map(|r| r.len as f64).sum::<f64>() / ev.len().max(1) as f64,
-            actions: "mean action".into(),
+            actions,
             seed,
         }
     };
@@ -204,7 +255,7 @@ fn train(a: TrainArgs) -> Result<()> {
     let best_path = a.out.with_extension("best.json");
     let mut csv_err = None;
     let mut best_err = None;
-    let base = init.as_ref().map(|(_, f)| &f.theta_opt);
+    let base = Some(init.as_ref().map_or(&theta_0, |(_, f)| &f.theta_opt));
     let result = ars::train(
         &cfg,
         base,
@@ -212,8 +263,10 @@ fn train(a: TrainArgs) -> Result<()> {
         &mut eval_pool,
         |l, new_best| {
             bar.set_position(l.env_steps);
+            // The bar counts env steps; say when the time limit ends the run first.
+            let left = (cfg.max_seconds - l.seconds).max(0.0) / 60.0;
             bar.set_message(format!(
-                "it {} train {:.0} best eval {:.0}",
+                "it {} train {:.0} best eval {:.0} (time limit in {left:.0} min)",
                 l.iteration, l.train_return, l.best_eval
             ));
             let opt = |x: Option<f64>| x.map(|v| format!("{v:.3}")).unwrap_or_default();
@@ -233,8 +286,12 @@ fn train(a: TrainArgs) -> Result<()> {
                 csv_err.get_or_insert(e);
             }
             if let Some(nb) = new_best {
-                let ev = evaluation(nb.episodes, ars::periodic_eval_seed(a.seed));
-                let file = expert_file(nb.policy.clone(), Some(l), l.best_eval, ev);
+                let ev = evaluation(
+                    nb.episodes,
+                    ars::periodic_eval_seed(a.seed),
+                    noise_label(cfg.behavior_variance),
+                );
+                let file = expert_file(nb.policy.clone(), Some(l), l.best_eval, ev, None);
                 if let Err(e) = file.save(&best_path) {
                     best_err.get_or_insert(e);
                 }
@@ -251,29 +308,40 @@ fn train(a: TrainArgs) -> Result<()> {
     drop(train_pool);
 
     println!(
-        "evaluating θ_opt over {} episodes (mean action, unchanged env) ...",
-        a.eval_episodes
+        "evaluating θ_opt over {} episodes (unchanged env; mean action, then N(mean, {} I)) ...",
+        a.eval_episodes, a.behavior_variance
     );
     let seeds: Vec<u64> = (0..a.eval_episodes as u64).collect();
     let ev = ars::evaluate(&mut eval_pool, &result.theta_opt, &seeds)?;
-    let ev = evaluation(&ev, 0);
-    let expert = expert_file(result.theta_opt, result.log.last(), result.best_eval, ev);
+    let ev = evaluation(&ev, 0, noise_label(0.0));
+    let noisy = if a.behavior_variance > 0.0 {
+        let nv = ars::evaluate_noisy(
+            &mut eval_pool,
+            &result.theta_opt,
+            &seeds,
+            a.behavior_variance,
+        )?;
+        Some(evaluation(&nv, 0, noise_label(a.behavior_variance)))
+    } else {
+        None
+    };
+    let expert = expert_file(
+        result.theta_opt,
+        result.log.last(),
+        result.best_eval,
+        ev,
+        noisy.clone(),
+    );
     expert.save(&a.out)?;
     // The final file supersedes the best-so-far one.
     std::fs::remove_file(&best_path).ok();
-    let e = &expert.evaluation;
-    println!(
-        "{}: θ_opt returns {:.1} ± {:.1} (min {:.1}, max {:.1}, mean length {:.0}) \
-         over {} episodes\nwrote {} and {}",
-        a.env,
-        e.mean,
-        e.std,
-        e.min,
-        e.max,
-        e.mean_length,
-        e.episodes,
-        a.out.display(),
-        curve.display()
-    );
+    for e in std::iter::once(&expert.evaluation).chain(noisy.as_ref()) {
+        println!(
+            "{}: θ_opt ({}) returns {:.1} ± {:.1} (min {:.1}, max {:.1}, mean length {:.0}) \
+             over {} episodes",
+            a.env, e.actions, e.mean, e.std, e.min, e.max, e.mean_length, e.episodes,
+        );
+    }
+    println!("wrote {} and {}", a.out.display(), curve.display());
     Ok(())
 }

@@ -6,6 +6,10 @@ fn anneal() -> Command {
     Command::new(env!("CARGO_BIN_EXE_anneal"))
 }
 
+fn repo() -> std::path::PathBuf {
+    std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../..")
+}
+
 #[test]
 fn sim_check_prints_the_spec_and_steps() {
     let out = anneal()
@@ -254,6 +258,8 @@ fn expert_train_then_continue_with_init() {
         "1",
         "--eval-episodes",
         "2",
+        "--periodic-episodes",
+        "3",
         "--workers",
         "1",
         "--envs-per-worker",
@@ -277,7 +283,35 @@ fn expert_train_then_continue_with_init() {
     };
     run(&[], &first);
     let a = ExpertFile::load(&first).unwrap();
-    assert!(a.theta_0.w.iter().chain(&a.theta_0.b).all(|&x| x == 0.0));
+    // θ_0 is the seeded small-gain random policy the search started from, recorded with how
+    // it was drawn.
+    let want = anneal_datasets::ars::random_init(
+        11,
+        3,
+        anneal_datasets::ars::RandomInit {
+            gain: 0.01,
+            seed: 1,
+        },
+    );
+    // (serde_json's default float parsing may differ from the value written in the last bit)
+    let close = |p: &anneal_datasets::policy::LinearPolicy,
+                 q: &anneal_datasets::policy::LinearPolicy| {
+        p.w.len() == q.w.len()
+            && p.w
+                .iter()
+                .chain(&p.b)
+                .zip(q.w.iter().chain(&q.b))
+                .all(|(x, y)| (x - y).abs() <= 1e-15 * x.abs().max(1e-300))
+    };
+    assert!(close(&a.theta_0, &want), "{:?} vs {want:?}", a.theta_0);
+    assert_eq!(a.training["theta_0"]["gain"], 0.01);
+    assert_eq!(a.training["theta_0"]["seed"], 1);
+    assert_eq!(a.training["config"]["behavior_variance"], 0.5);
+    // The final evaluation has the mean action and β's noise.
+    assert_eq!(a.evaluation.actions, "mean action");
+    let noisy = &a.training["final_noisy_evaluation"];
+    assert_eq!(noisy["actions"], "N(mean, 0.5 I)");
+    assert_eq!(noisy["episodes"], 2);
     assert_ne!(a.theta_opt, a.theta_0, "ten iterations moved the policy");
     let curve = std::fs::read_to_string(first.with_extension("csv")).unwrap();
     assert_eq!(curve.lines().count(), 11, "{curve}");
@@ -287,7 +321,8 @@ fn expert_train_then_continue_with_init() {
     );
 
     // A run killed midway keeps its best policy so far, as a loadable expert file whose
-    // evaluation is the periodic one (5 episodes, seeds from 1_000_000 + 1000 seed).
+    // evaluation is the periodic one (3 episodes with β's noise, seeds from
+    // 1_000_000 + 1000 seed).
     let killed = dir.path().join("killed.json");
     let mut child = anneal()
         .args(["expert", "train", "--env", "Hopper-v5", "--seed", "1"])
@@ -310,7 +345,8 @@ fn expert_train_then_continue_with_init() {
     let k = ExpertFile::load(&best).expect("a killed run keeps its best policy");
     assert!(!killed.exists());
     assert_eq!(k.env_id, "Hopper-v5");
-    assert_eq!((k.evaluation.episodes, k.evaluation.seed), (5, 1_001_000));
+    assert_eq!((k.evaluation.episodes, k.evaluation.seed), (3, 1_001_000));
+    assert_eq!(k.evaluation.actions, "N(mean, 0.5 I)");
     let it = k.training["iterations"].as_u64().unwrap();
     assert_eq!(
         it % 10,
@@ -333,11 +369,40 @@ fn expert_train_then_continue_with_init() {
     run(&["--init", first.to_str().unwrap()], &second);
     let b = ExpertFile::load(&second).unwrap();
     assert_eq!(b.theta_0, a.theta_0, "θ_0 is the chain's untrained policy");
+    assert_eq!(b.training["theta_0"]["sha256"], a.theta_0.hash().as_str());
     let init = &b.training["init"];
     assert_eq!(init["theta_opt_sha256"], a.theta_opt.hash().as_str());
     assert_eq!(init["command"], a.command.as_str());
     assert_ne!(b.theta_opt, a.theta_opt);
     assert!(b.command.contains("--init"), "{}", b.command);
+
+    // --fresh-theta0 replaces the chain's θ_0 with a new seeded draw.
+    let third = dir.path().join("third.json");
+    let st = anneal()
+        .args(["expert", "train", "--env", "Hopper-v5", "--seed", "1"])
+        .args(small)
+        .args(["--iterations", "1", "--fresh-theta0", "--theta0-seed", "7"])
+        .arg("--init")
+        .arg(&second)
+        .arg("--out")
+        .arg(&third)
+        .output()
+        .unwrap();
+    assert!(
+        st.status.success(),
+        "{}",
+        String::from_utf8_lossy(&st.stderr)
+    );
+    let c = ExpertFile::load(&third).unwrap();
+    let fresh = anneal_datasets::ars::RandomInit {
+        gain: 0.01,
+        seed: 7,
+    };
+    assert!(close(
+        &c.theta_0,
+        &anneal_datasets::ars::random_init(11, 3, fresh)
+    ));
+    assert_ne!(c.theta_0, a.theta_0);
 
     let wrong = counting_expert(dir.path());
     let st = anneal()
@@ -355,4 +420,88 @@ fn expert_train_then_continue_with_init() {
         "{err}"
     );
     assert!(!dir.path().join("x.json").exists());
+}
+
+/// `anneal dataset behavior-table` on Hopper: one row per α with its spread, the same noisy
+/// episodes as `anneal eval --policy --alpha --stochastic`, and its files; bad α refused.
+#[test]
+fn behavior_table_matches_eval_and_writes_its_files() {
+    let dir = tempfile::tempdir().unwrap();
+    let expert = repo().join("assets/experts/Hopper-v5.json");
+    let out = dir.path().join("behavior");
+    let st = anneal()
+        .args(["dataset", "behavior-table", "--env", "Hopper-v5"])
+        .args(["--alphas", "0.2,0.6", "--episodes", "6", "--workers", "1"])
+        .arg("--expert")
+        .arg(&expert)
+        .arg("--out")
+        .arg(&out)
+        .output()
+        .unwrap();
+    let stdout = String::from_utf8_lossy(&st.stdout);
+    assert!(
+        st.status.success(),
+        "{}",
+        String::from_utf8_lossy(&st.stderr)
+    );
+    assert!(stdout.contains("| 0.6 |"), "{stdout}");
+    let j: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("Hopper-v5.json")).unwrap())
+            .unwrap();
+    let rows = j["rows"].as_array().unwrap();
+    assert_eq!(rows.len(), 2);
+    let row = &rows[1];
+    assert_eq!(row["alpha"], 0.6);
+    let rets: Vec<f64> = row["returns"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|v| v.as_f64().unwrap())
+        .collect();
+    assert_eq!(rets.len(), 6);
+    let mean = rets.iter().sum::<f64>() / 6.0;
+    assert!((row["mean"].as_f64().unwrap() - mean).abs() < 1e-9);
+    let mut sorted = rets.clone();
+    sorted.sort_by(|a, b| b.total_cmp(a));
+    assert_eq!(row["best_10pct_mean"].as_f64().unwrap(), sorted[0]);
+    assert!(out.join("Hopper-v5.md").exists());
+    let png = std::fs::read(out.join("Hopper-v5-histograms.png")).unwrap();
+    assert_eq!(&png[..4], b"\x89PNG");
+
+    // The same episodes as `anneal eval --policy --alpha 0.6 --stochastic`.
+    let ev = dir.path().join("ev.json");
+    let st = anneal()
+        .args(["eval", "--alpha", "0.6", "--stochastic", "--episodes", "6"])
+        .arg("--policy")
+        .arg(&expert)
+        .arg("--json")
+        .arg(&ev)
+        .output()
+        .unwrap();
+    assert!(
+        st.status.success(),
+        "{}",
+        String::from_utf8_lossy(&st.stderr)
+    );
+    let e: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&ev).unwrap()).unwrap();
+    assert_eq!(e["returns"], row["returns"]);
+
+    let st = anneal()
+        .args([
+            "dataset",
+            "behavior-table",
+            "--env",
+            "Hopper-v5",
+            "--alphas",
+            "0.2,1.4",
+        ])
+        .arg("--expert")
+        .arg(&expert)
+        .arg("--out")
+        .arg(dir.path().join("bad"))
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&st.stderr);
+    assert!(!st.status.success() && err.contains("--alphas"), "{err}");
 }

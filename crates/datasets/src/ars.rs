@@ -9,7 +9,16 @@
 //!
 //! A run may start from an earlier policy `a = W₀ s + b₀` (`train` with `base`): the search
 //! then runs over a residual, `a = W₀ s + b₀ + M (s − μ) / σ`, from `M = 0`, so the first
-//! iteration explores around the earlier policy exactly, and the result is again affine.
+//! iteration explores around the earlier policy exactly, and the result is again affine. A
+//! fresh run starts the same way from a seeded small-gain random policy ([`random_init`]),
+//! which is then the expert file's θ_0, as the paper's θ_0 is its PPO run's first checkpoint.
+//!
+//! Rollouts are scored under the behavior policy's own noise: with `behavior_variance` σ²
+//! (the paper's 0.5), every training rollout and every periodic evaluation acts with
+//! `a + ε`, `ε ~ N(0, σ² I)`, so θ_opt is chosen for what `N(θ_optᵀ s, σ² I)`, i.e. β at
+//! α = 0, scores, not only its mean action (section 4.1's β adds that noise to every action).
+//! Each rollout draws its noise from its own generator, seeded by (seed, iteration, rollout)
+//! or by the evaluation episode's seed, so a run does not depend on how envs are scheduled.
 
 #![allow(clippy::needless_range_loop)] // index-parallel numeric loops read best with indices
 
@@ -41,8 +50,11 @@ pub struct ArsConfig {
     pub max_seconds: f64,
     /// Evaluate the current policy every this many iterations.
     pub eval_every: usize,
-    /// Episodes per periodic evaluation (mean action, fixed seeds).
+    /// Episodes per periodic evaluation (fixed seeds, with the behavior noise below).
     pub eval_episodes: usize,
+    /// σ² of the Gaussian noise added to every action of the training rollouts and of the
+    /// periodic evaluation (β's 0.5 of section 4.1); 0 acts with the mean action.
+    pub behavior_variance: f64,
     pub seed: u64,
 }
 
@@ -59,7 +71,8 @@ impl ArsConfig {
             max_env_steps: 20_000_000,
             max_seconds: 1800.0,
             eval_every: 10,
-            eval_episodes: 5,
+            eval_episodes: 10,
+            behavior_variance: 0.5,
             seed: 0,
         };
         match env_id {
@@ -87,9 +100,23 @@ impl ArsConfig {
                 self.top, self.directions
             )));
         }
-        if !(self.step_size > 0.0 && self.noise > 0.0) {
+        if !(self.step_size > 0.0 && self.noise > 0.0)
+            || !self.step_size.is_finite()
+            || !self.noise.is_finite()
+        {
             return Err(DatasetError::Config(
-                "step size and noise must be positive".into(),
+                "--step-size and --noise must be positive and finite".into(),
+            ));
+        }
+        if !(self.behavior_variance >= 0.0 && self.behavior_variance.is_finite()) {
+            return Err(DatasetError::Config(format!(
+                "--behavior-variance must be finite and ≥ 0, got {}",
+                self.behavior_variance
+            )));
+        }
+        if self.eval_every == 0 || self.eval_episodes == 0 {
+            return Err(DatasetError::Config(
+                "the periodic evaluation needs at least one episode every ≥ 1 iterations".into(),
             ));
         }
         Ok(())
@@ -178,13 +205,116 @@ pub fn evaluate(
     policy: &LinearPolicy,
     seeds: &[u64],
 ) -> Result<Vec<crate::rollout::EpisodeStats>, DatasetError> {
+    evaluate_noisy(pool, policy, seeds, 0.0)
+}
+
+/// Evaluation of `N(W s + b, variance · I)` over episodes with the given seeds (variance 0:
+/// the mean action). Episode `i`'s noise comes from a generator seeded by `seeds[i]`.
+pub fn evaluate_noisy(
+    pool: &mut VecEnv,
+    policy: &LinearPolicy,
+    seeds: &[u64],
+    variance: f64,
+) -> Result<Vec<crate::rollout::EpisodeStats>, DatasetError> {
+    let std = variance.sqrt();
+    let mut rngs: Vec<rand::rngs::StdRng> = seeds
+        .iter()
+        .map(|&s| rand::rngs::StdRng::seed_from_u64(mix_seed(s, 0x4e4f_4953_45, 0)))
+        .collect();
     run_episodes(
         pool,
         seeds.len(),
         Some(seeds),
-        |_, o, out| policy.mean_into(o, out),
+        |ep, o, out| {
+            policy.mean_into(o, out);
+            add_noise(out, std, &mut rngs[ep]);
+        },
         |_| {},
     )
+}
+
+/// `out += std · ε`, `ε ~ N(0, I)` (nothing when `std` is 0).
+fn add_noise(out: &mut [f32], std: f64, rng: &mut rand::rngs::StdRng) {
+    if std > 0.0 {
+        for a in out.iter_mut() {
+            let e: f64 = StandardNormal.sample(rng);
+            *a = (*a as f64 + std * e) as f32;
+        }
+    }
+}
+
+/// SplitMix64 of three words: the seed of one rollout's noise generator.
+fn mix_seed(a: u64, b: u64, c: u64) -> u64 {
+    let mut z = a
+        .wrapping_mul(0x9E37_79B9_7F4A_7C15)
+        .wrapping_add(b.wrapping_mul(0xBF58_476D_1CE4_E5B9))
+        .wrapping_add(c.wrapping_add(1).wrapping_mul(0x94D0_49BB_1331_11EB));
+    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+    z ^ (z >> 31)
+}
+
+/// How θ_0 is drawn when a search starts from scratch: PPO's initialisation of its policy's
+/// mean layer (orthogonal rows scaled by a small gain, zero bias; CleanRL's
+/// `layer_init(std=0.01)`), on raw observations.
+#[derive(Debug, Clone, Copy, Serialize, PartialEq)]
+pub struct RandomInit {
+    pub gain: f64,
+    pub seed: u64,
+}
+
+impl RandomInit {
+    /// PPO's gain for the mean layer.
+    pub const PPO_GAIN: f64 = 0.01;
+
+    /// The record an expert file keeps of how its θ_0 was drawn.
+    pub fn describe(&self) -> serde_json::Value {
+        serde_json::json!({
+            "kind": "orthogonal rows × gain, zero bias (PPO's mean-layer init, CleanRL layer_init(std = gain)), on raw observations",
+            "gain": self.gain,
+            "seed": self.seed,
+            "function": "anneal_datasets::ars::random_init",
+        })
+    }
+}
+
+/// A seeded random affine policy: `W` with orthonormal rows (Gram–Schmidt on a standard
+/// normal matrix; orthonormal columns when there are more actions than observations) times
+/// `gain`, `b = 0`. Gain 0 is the all-zeros policy.
+pub fn random_init(obs_dim: usize, act_dim: usize, init: RandomInit) -> LinearPolicy {
+    let mut rng = rand::rngs::StdRng::seed_from_u64(mix_seed(init.seed, 0x7468_6574_615f_30, 1));
+    let (rows, cols) = if act_dim <= obs_dim {
+        (act_dim, obs_dim)
+    } else {
+        (obs_dim, act_dim)
+    };
+    let mut q: Vec<Vec<f64>> = Vec::with_capacity(rows);
+    while q.len() < rows {
+        let mut v: Vec<f64> = (0..cols).map(|_| StandardNormal.sample(&mut rng)).collect();
+        for u in &q {
+            let d: f64 = v.iter().zip(u).map(|(a, b)| a * b).sum();
+            for (x, y) in v.iter_mut().zip(u) {
+                *x -= d * y;
+            }
+        }
+        let n = v.iter().map(|x| x * x).sum::<f64>().sqrt();
+        if n > 1e-8 {
+            q.push(v.into_iter().map(|x| x / n).collect());
+        }
+    }
+    let mut w = vec![0.0; act_dim * obs_dim];
+    for j in 0..act_dim {
+        for i in 0..obs_dim {
+            let x = if act_dim <= obs_dim { q[j][i] } else { q[i][j] };
+            w[j * obs_dim + i] = init.gain * x;
+        }
+    }
+    LinearPolicy {
+        obs_dim,
+        act_dim,
+        w,
+        b: vec![0.0; act_dim],
+    }
 }
 
 /// One line of the learning curve.
@@ -195,7 +325,7 @@ pub struct IterLog {
     pub seconds: f64,
     /// Mean training-reward return of this iteration's 2N rollouts.
     pub train_return: f64,
-    /// Mean return of the periodic evaluation (unchanged env), when there was one.
+    /// Mean return of the periodic evaluation (unchanged env, behavior noise), when there was one.
     pub eval_return: Option<f64>,
     pub eval_std: Option<f64>,
     pub best_eval: f64,
@@ -263,10 +393,14 @@ pub fn train(
     let mut env_steps = 0u64;
     let t0 = Instant::now();
     let mut visited: Vec<f32> = Vec::new();
+    let noise_std = cfg.behavior_variance.sqrt();
     for it in 0..cfg.iterations {
         let (mean, std) = (stats.mean(), stats.std());
         let deltas: Vec<Vec<f64>> = (0..cfg.directions)
             .map(|_| (0..p).map(|_| StandardNormal.sample(&mut rng)).collect())
+            .collect();
+        let mut rngs: Vec<rand::rngs::StdRng> = (0..2 * cfg.directions as u64)
+            .map(|r| rand::rngs::StdRng::seed_from_u64(mix_seed(cfg.seed, it as u64, r)))
             .collect();
         let mut scratch = vec![0.0f64; obs_dim];
         visited.clear();
@@ -292,6 +426,7 @@ pub fn train(
                     }
                     *a = acc as f32;
                 }
+                add_noise(out, noise_std, &mut rngs[ep]);
             },
             |o| visited.extend_from_slice(o),
         )?;
@@ -323,7 +458,7 @@ pub fn train(
         let mut new_best = None;
         if (it + 1) % cfg.eval_every == 0 || last {
             let policy = fold_onto(base, &m, &stats.mean(), &stats.std(), act_dim);
-            let ev = evaluate(eval, &policy, &eval_seeds)?;
+            let ev = evaluate_noisy(eval, &policy, &eval_seeds, cfg.behavior_variance)?;
             let (mu, sd, _, _) = summarize(&ev.iter().map(|r| r.ret).collect::<Vec<_>>());
             if mu > best {
                 best = mu;
@@ -406,6 +541,52 @@ mod tests {
         }
         // M = 0 leaves the base unchanged.
         assert_eq!(fold_onto(Some(&base), &[0.0; 6], &mean, &std, 2), base);
+    }
+
+    #[test]
+    fn random_init_is_orthogonal_seeded_and_scaled() {
+        let init = RandomInit {
+            gain: 0.01,
+            seed: 3,
+        };
+        let p = random_init(11, 3, init);
+        assert_eq!(p, random_init(11, 3, init), "seeded");
+        assert_ne!(p, random_init(11, 3, RandomInit { seed: 4, ..init }));
+        assert!(p.b.iter().all(|&x| x == 0.0));
+        for j in 0..3 {
+            for k in 0..3 {
+                let d: f64 = (0..11).map(|i| p.w[j * 11 + i] * p.w[k * 11 + i]).sum();
+                let want = if j == k { 1e-4 } else { 0.0 };
+                assert!((d - want).abs() < 1e-12, "rows {j},{k}: {d}");
+            }
+        }
+        // More actions than observations: orthonormal columns instead.
+        let q = random_init(2, 5, RandomInit { gain: 1.0, seed: 0 });
+        for i in 0..2 {
+            let n: f64 = (0..5).map(|j| q.w[j * 2 + i].powi(2)).sum();
+            assert!((n - 1.0).abs() < 1e-12);
+        }
+        assert_eq!(
+            random_init(4, 2, RandomInit { gain: 0.0, seed: 9 }),
+            LinearPolicy::zeros(4, 2)
+        );
+    }
+
+    #[test]
+    fn noise_is_added_only_with_a_positive_std() {
+        let mut rng = rand::rngs::StdRng::seed_from_u64(0);
+        let mut out = [1.0f32, -1.0];
+        add_noise(&mut out, 0.0, &mut rng);
+        assert_eq!(out, [1.0, -1.0]);
+        // σ = √0.5: the sample variance of many draws is 0.5.
+        let n = 20_000;
+        let mut acc = 0.0;
+        for _ in 0..n {
+            let mut z = [0.0f32];
+            add_noise(&mut z, 0.5f64.sqrt(), &mut rng);
+            acc += (z[0] as f64).powi(2);
+        }
+        assert!((acc / n as f64 - 0.5).abs() < 0.02, "{}", acc / n as f64);
     }
 
     #[test]

@@ -10,6 +10,8 @@
 //! A sidecar that dies mid-evaluation fails the evaluation with the bridge's error (naming the
 //! worker and its last stderr lines); a partial average is never reported.
 
+pub mod behavior;
+
 use anneal_datasets::collect::episode_seed;
 use anneal_datasets::policy::LinearPolicy;
 use anneal_datasets::rollout::{run_episodes_batched, summarize};

@@ -38,9 +38,10 @@ pub struct BehaviorRow {
 }
 
 impl BehaviorRow {
-    /// The best 10 % over the mean (∞-free: NaN when the mean is 0).
-    pub fn best_10pct_ratio(&self) -> f64 {
-        self.best_10pct_mean / self.mean
+    /// The best 10 % over the mean; `None` when the mean is not positive (a ratio to a
+    /// negative mean, as on HalfCheetah, says nothing about the spread).
+    pub fn best_10pct_ratio(&self) -> Option<f64> {
+        (self.mean > 0.0).then(|| self.best_10pct_mean / self.mean)
     }
 }
 
@@ -146,8 +147,11 @@ pub fn markdown(env_id: &str, rows: &[BehaviorRow]) -> String {
         "| {env_id} α | β return (noisy), mean ± std | min / max | mean length | mean action's return | > mean + 1σ | best 10 % mean (× mean) |\n|---|---|---|---|---|---|---|\n"
     );
     for r in rows {
+        let ratio = r
+            .best_10pct_ratio()
+            .map_or("mean ≤ 0".to_string(), |x| format!("{x:.2}×"));
         s += &format!(
-            "| {} | {:.1} ± {:.1} | {:.1} / {:.1} | {:.1} | {:.1} | {:.1} % | {:.1} ({:.2}×) |\n",
+            "| {} | {:.1} ± {:.1} | {:.1} / {:.1} | {:.1} | {:.1} | {:.1} % | {:.1} ({ratio}) |\n",
             r.alpha,
             r.mean,
             r.std,
@@ -157,7 +161,6 @@ pub fn markdown(env_id: &str, rows: &[BehaviorRow]) -> String {
             r.mean_action_return,
             100.0 * r.frac_above_1sigma,
             r.best_10pct_mean,
-            r.best_10pct_ratio()
         );
     }
     s
@@ -180,6 +183,33 @@ mod tests {
         // Eleven episodes: the best ⌈1.1⌉ = 2.
         let ys: Vec<f64> = (0..11).map(f64::from).collect();
         assert!((spread(&ys).3 - 9.5).abs() < 1e-12);
+    }
+
+    #[test]
+    fn the_ratio_is_left_out_for_a_mean_that_is_not_positive() {
+        let row = |returns: Vec<f64>| {
+            let (mean, std, above, best) = spread(&returns);
+            BehaviorRow {
+                alpha: 0.5,
+                episodes: returns.len(),
+                mean,
+                std,
+                min: 0.0,
+                max: 0.0,
+                mean_length: 1.0,
+                mean_action_return: 0.0,
+                mean_action_length: 1.0,
+                frac_above_1sigma: above,
+                best_10pct_mean: best,
+                returns,
+            }
+        };
+        let pos = row(vec![1.0, 2.0, 3.0, 10.0]);
+        assert_eq!(pos.best_10pct_ratio(), Some(10.0 / 4.0));
+        let neg = row(vec![-5.0, -1.0, 2.0]);
+        assert_eq!(neg.best_10pct_ratio(), None);
+        let md = markdown("E", &[pos, neg]);
+        assert!(md.contains("(2.50×)") && md.contains("(mean ≤ 0)"), "{md}");
     }
 
     #[test]

@@ -257,16 +257,13 @@ fn histograms(
     path: &std::path::Path,
 ) -> Result<()> {
     use anneal_plot::{Figure, Legend, LineChart, Series};
-    let all = rows.iter().flat_map(|r| r.returns.iter().copied());
-    let lo = all.clone().fold(f64::INFINITY, f64::min);
-    let hi = all
-        .chain(rows.iter().map(|r| r.mean_action_return))
-        .fold(f64::NEG_INFINITY, f64::max);
-    let lo = lo.min(
-        rows.iter()
-            .map(|r| r.mean_action_return)
-            .fold(f64::INFINITY, f64::min),
-    );
+    // One range for every panel: all returns and every mean action's return.
+    let values = rows
+        .iter()
+        .flat_map(|r| r.returns.iter().copied().chain([r.mean_action_return]));
+    let (lo, hi) = values.fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), x| {
+        (lo.min(x), hi.max(x))
+    });
     let (lo, hi) = if hi > lo {
         (lo, hi)
     } else {

@@ -223,7 +223,7 @@ fn train(a: TrainArgs) -> Result<()> {
             "init": init_json,
             "theta_0": theta0_record,
             "starts_from": if init.is_some() { "the --init file's θ_opt" } else { "θ_0" },
-            "final_noisy_evaluation": noisy.clone(),
+            "final_noisy_evaluation": noisy,
         }),
         evaluation,
         anneal_version: env!("CARGO_PKG_VERSION").into(),

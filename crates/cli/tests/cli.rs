@@ -6,6 +6,15 @@ fn anneal() -> Command {
     Command::new(env!("CARGO_BIN_EXE_anneal"))
 }
 
+/// Fails the test with the command's stderr unless it succeeded.
+fn ok(out: &std::process::Output) {
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+}
+
 fn repo() -> std::path::PathBuf {
     std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../..")
 }
@@ -138,11 +147,7 @@ fn collect_then_dataset_info() {
         .arg(&out)
         .output()
         .unwrap();
-    assert!(
-        st.status.success(),
-        "{}",
-        String::from_utf8_lossy(&st.stderr)
-    );
+    ok(&st);
     let info = anneal()
         .args(["dataset", "info"])
         .arg(&out)
@@ -275,11 +280,7 @@ fn expert_train_then_continue_with_init() {
             .arg(out)
             .output()
             .unwrap();
-        assert!(
-            st.status.success(),
-            "{}",
-            String::from_utf8_lossy(&st.stderr)
-        );
+        ok(&st);
     };
     run(&[], &first);
     let a = ExpertFile::load(&first).unwrap();
@@ -388,11 +389,7 @@ fn expert_train_then_continue_with_init() {
         .arg(&third)
         .output()
         .unwrap();
-    assert!(
-        st.status.success(),
-        "{}",
-        String::from_utf8_lossy(&st.stderr)
-    );
+    ok(&st);
     let c = ExpertFile::load(&third).unwrap();
     let fresh = anneal_datasets::ars::RandomInit {
         gain: 0.01,
@@ -439,11 +436,7 @@ fn behavior_table_matches_eval_and_writes_its_files() {
         .output()
         .unwrap();
     let stdout = String::from_utf8_lossy(&st.stdout);
-    assert!(
-        st.status.success(),
-        "{}",
-        String::from_utf8_lossy(&st.stderr)
-    );
+    ok(&st);
     assert!(stdout.contains("| 0.6 |"), "{stdout}");
     let j: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(out.join("Hopper-v5.json")).unwrap())
@@ -478,11 +471,7 @@ fn behavior_table_matches_eval_and_writes_its_files() {
         .arg(&ev)
         .output()
         .unwrap();
-    assert!(
-        st.status.success(),
-        "{}",
-        String::from_utf8_lossy(&st.stderr)
-    );
+    ok(&st);
     let e: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(&ev).unwrap()).unwrap();
     assert_eq!(e["returns"], row["returns"]);

@@ -245,13 +245,11 @@ fn add_noise(out: &mut [f32], std: f64, rng: &mut rand::rngs::StdRng) {
 
 /// SplitMix64 of three words: the seed of one rollout's noise generator.
 fn mix_seed(a: u64, b: u64, c: u64) -> u64 {
-    let mut z = a
-        .wrapping_mul(0x9E37_79B9_7F4A_7C15)
-        .wrapping_add(b.wrapping_mul(0xBF58_476D_1CE4_E5B9))
-        .wrapping_add(c.wrapping_add(1).wrapping_mul(0x94D0_49BB_1331_11EB));
-    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-    z ^ (z >> 31)
+    crate::collect::splitmix64_finish(
+        a.wrapping_mul(0x9E37_79B9_7F4A_7C15)
+            .wrapping_add(b.wrapping_mul(0xBF58_476D_1CE4_E5B9))
+            .wrapping_add(c.wrapping_add(1).wrapping_mul(0x94D0_49BB_1331_11EB)),
+    )
 }
 
 /// How θ_0 is drawn when a search starts from scratch: PPO's initialisation of its policy's
@@ -570,6 +568,41 @@ mod tests {
             random_init(4, 2, RandomInit { gain: 0.0, seed: 9 }),
             LinearPolicy::zeros(4, 2)
         );
+    }
+
+    /// The shipped experts' θ_0 is `random_init` with the seed and gain their files record.
+    #[test]
+    fn shipped_experts_theta_0_is_their_recorded_draw() {
+        let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../assets/experts");
+        for env in ["Hopper-v5", "HalfCheetah-v5", "Walker2d-v5"] {
+            let f = crate::policy::ExpertFile::load(&dir.join(format!("{env}.json"))).unwrap();
+            // Walker2d-v5's stage 2 keeps stage 1's draw; the record is in stage 1's file.
+            let stage1 = dir.join(format!("{env}-stages/1.json"));
+            let rec = match f.training["theta_0"].get("seed") {
+                Some(_) => f.training["theta_0"].clone(),
+                None => {
+                    crate::policy::ExpertFile::load(&stage1).unwrap().training["theta_0"].clone()
+                }
+            };
+            let init = RandomInit {
+                gain: rec["gain"].as_f64().unwrap(),
+                seed: rec["seed"].as_u64().unwrap(),
+            };
+            let want = random_init(f.theta_0.obs_dim, f.theta_0.act_dim, init);
+            // (JSON may round the last bit of an f64)
+            for (x, y) in f
+                .theta_0
+                .w
+                .iter()
+                .chain(&f.theta_0.b)
+                .zip(want.w.iter().chain(&want.b))
+            {
+                assert!(
+                    (x - y).abs() <= 1e-15 * y.abs().max(1e-300),
+                    "{env}: {x} vs {y}"
+                );
+            }
+        }
     }
 
     #[test]

@@ -33,12 +33,18 @@ pub struct CollectConfig {
 
 /// The seed episode `k` of a collection with seed `seed` is reset with (SplitMix64 mixing).
 pub fn episode_seed(seed: u64, k: u64) -> u64 {
-    let mut z = seed
+    let z = seed
         .wrapping_mul(0x9E37_79B9_7F4A_7C15)
         .wrapping_add(k.wrapping_add(1).wrapping_mul(0xBF58_476D_1CE4_E5B9));
+    splitmix64_finish(z) & 0x7FFF_FFFF_FFFF_FFFF
+}
+
+/// SplitMix64's output mixing of a word (the seed derivations here combine their inputs into
+/// one word, then mix it with this).
+pub(crate) fn splitmix64_finish(mut z: u64) -> u64 {
     z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
     z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-    (z ^ (z >> 31)) & 0x7FFF_FFFF_FFFF_FFFF
+    z ^ (z >> 31)
 }
 
 /// One episode being collected on one env.

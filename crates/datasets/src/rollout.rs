@@ -31,6 +31,11 @@ pub fn summarize(xs: &[f64]) -> (f64, f64, f64, f64) {
     (mean, var.sqrt(), min, max)
 }
 
+/// Share of `xs` above `mean + std` (appendix F's "above mean + 1σ"); 0 for no values.
+pub fn share_above_1sigma(xs: &[f64], mean: f64, std: f64) -> f64 {
+    xs.iter().filter(|&&r| r > mean + std).count() as f64 / xs.len().max(1) as f64
+}
+
 pub(crate) fn f32_obs(obs: &ObsBuf) -> Result<&[f32], DatasetError> {
     match obs {
         ObsBuf::F32(v) => Ok(v),

@@ -125,7 +125,6 @@ pub(crate) fn episode_return_stats(
     let complete: Vec<(f64, u32)> = all.iter().filter(|e| e.2).map(|e| (e.0, e.1)).collect();
     let rets: Vec<f64> = complete.iter().map(|e| e.0).collect();
     let (mean, std, min, max) = crate::rollout::summarize(&rets);
-    let above = rets.iter().filter(|&&r| r > mean + std).count();
     ReturnStats {
         episodes: complete.len(),
         incomplete: all.len() - complete.len(),
@@ -135,7 +134,7 @@ pub(crate) fn episode_return_stats(
         max,
         mean_length: complete.iter().map(|e| e.1 as f64).sum::<f64>()
             / complete.len().max(1) as f64,
-        frac_above_1sigma: above as f64 / rets.len().max(1) as f64,
+        frac_above_1sigma: crate::rollout::share_above_1sigma(&rets, mean, std),
         terminations: terminated.iter().filter(|&&t| t).count(),
         truncations: truncated.iter().filter(|&&t| t).count(),
     }

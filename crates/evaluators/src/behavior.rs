@@ -10,7 +10,7 @@
 
 use crate::{evaluate, EvalConfig, EvalError, LinearGaussian};
 use anneal_datasets::policy::ExpertFile;
-use anneal_datasets::rollout::summarize;
+use anneal_datasets::rollout::{share_above_1sigma, summarize};
 use serde::Serialize;
 use sim_bridge::VecEnv;
 
@@ -83,7 +83,7 @@ impl BehaviorConfig {
 /// Statistics of one set of noisy returns (mean, std, share above mean + 1σ, best-10 % mean).
 pub fn spread(returns: &[f64]) -> (f64, f64, f64, f64) {
     let (mean, std, _, _) = summarize(returns);
-    let above = returns.iter().filter(|&&r| r > mean + std).count() as f64 / returns.len() as f64;
+    let above = share_above_1sigma(returns, mean, std);
     let mut sorted = returns.to_vec();
     sorted.sort_by(|a, b| b.total_cmp(a));
     let k = returns.len().div_ceil(10).max(1);

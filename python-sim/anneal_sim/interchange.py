@@ -141,7 +141,7 @@ def minari_to_npy(path: str, out: str) -> int:
     if not h5.exists():
         return _fail(f"{path}: no main_data.hdf5 (expected a local Minari dataset directory)")
     env_id = "unknown"
-    anneal_meta, episode_ids = None, None
+    anneal_meta, episode_ids, cut = None, None, set()
     meta_path = data / "metadata.json"
     if meta_path.exists():
         meta = json.loads(meta_path.read_text())
@@ -150,6 +150,7 @@ def minari_to_npy(path: str, out: str) -> int:
             if isinstance(desc, dict):
                 anneal_meta = desc.get("anneal_meta")
                 episode_ids = desc.get("episode_ids")
+                cut = set(desc.get("cut_episodes") or [])
         except (json.JSONDecodeError, TypeError):
             pass
         spec = meta.get("env_spec")
@@ -183,14 +184,16 @@ def minari_to_npy(path: str, out: str) -> int:
             cols["term"].append(te)
             cols["tout"].append(tr)
             seed = g.attrs.get("seed")
-            ep_id = int(k.split("_")[1])
+            index = int(k.split("_")[1])
+            ep_id = index
             if episode_ids is not None and ep_id < len(episode_ids):
                 ep_id = int(episode_ids[ep_id])
             episodes.append(
                 {
                     "start": start,
                     "len": t,
-                    "complete": bool(t and (te[-1] or tr[-1])),
+                    # cut by the end of collection: ends truncated, but is not complete
+                    "complete": bool(t and (te[-1] or tr[-1])) and index not in cut,
                     "id": ep_id,
                     "seed": None if seed is None else int(seed),
                 }
@@ -283,6 +286,8 @@ def npy_to_minari(indir: str, dataset_id: str, root: str | None) -> int:
                 "source": meta.get("source"),
                 "anneal_meta": meta.get("anneal_meta"),
                 "episode_ids": [ep.get("id", k) for k, ep in enumerate(meta["episodes"])],
+                # indices of the episodes cut off by the end of collection (they end truncated)
+                "cut_episodes": [k for k, ep in enumerate(meta["episodes"]) if not ep.get("complete", True)],
             }
         ),
         data_format="hdf5",

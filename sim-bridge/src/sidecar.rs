@@ -66,9 +66,19 @@ pub fn install_ctrlc_handler() {
     });
 }
 
+/// The source tree this crate was built from (the repository root), where `./scripts/setup`
+/// made `.venv`; an installed binary (`cargo install --path crates/cli`) still finds its
+/// sidecar there while the clone exists.
+pub fn build_root() -> &'static Path {
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+        .parent()
+        .expect("sim-bridge lives inside the repository")
+}
+
 /// The Python interpreter used when `PoolConfig::python` is not set: `$ANNEAL_PYTHON`, else the
 /// first `.venv/bin/python` found walking up from the current directory or from this
-/// executable, else `python3` from `PATH`.
+/// executable, else the `.venv` of the repository it was built from ([`build_root`]), else
+/// `python3` from `PATH`.
 pub fn default_python() -> PathBuf {
     if let Some(p) = std::env::var_os("ANNEAL_PYTHON") {
         return PathBuf::from(p);
@@ -87,6 +97,10 @@ pub fn default_python() -> PathBuf {
         .and_then(|e| e.parent().and_then(find_up))
     {
         return p;
+    }
+    let built = build_root().join(".venv/bin/python");
+    if built.exists() {
+        return built;
     }
     PathBuf::from("python3")
 }

@@ -1032,6 +1032,17 @@ fn save_run(
     let hash = sha256_hex(&bytes);
     anneal_datasets::atomic_write(&dir.join(Q_FILE), &bytes).map_err(|e| anyhow::anyhow!("{e}"))?;
     write_curve(&dir.join(CURVE_CSV), rows)?;
+    // TensorBoard's view of curve.csv (FORMAT.md), rewritten with it: one event per episode
+    // at its env step, tagged dqn/<column>.
+    anneal_tblog::CsvMirror::open(
+        dir,
+        "curve",
+        &dir.join(CURVE_CSV),
+        CURVE_HEADER,
+        "step",
+        "dqn",
+    )
+    .with_context(|| format!("{}: writing the TensorBoard events", dir.display()))?;
     let file = DqnFile {
         format: DQN_FORMAT.into(),
         env_id: env_id.into(),

@@ -16,7 +16,9 @@ use anneal_learners::checkpoint::{dir_name, write_dir_atomically};
 use anneal_learners::discrete::config::{DiscreteAlgo, DiscreteConfig};
 use anneal_learners::discrete::learner::{DiscreteLearner, DiscreteStats};
 use anneal_learners::monitor::{Phase, VarianceMonitor};
-use anneal_learners::run::{continuation_answer, write_metrics_row, MetricsRow, Selection};
+use anneal_learners::run::{
+    continuation_answer, metrics_mirror, rule_event, write_metrics_row, MetricsRow, Selection,
+};
 use anyhow::{bail, Context, Result};
 use burn::prelude::Device;
 use serde::{Deserialize, Serialize};
@@ -231,6 +233,8 @@ pub fn train(
         .append(true)
         .open(&metrics_path)
         .with_context(|| metrics_path.display().to_string())?;
+    let mut tb =
+        metrics_mirror(out, &metrics_path, &monitor).map_err(|e| anyhow::anyhow!("{e}"))?;
 
     let save = |learner: &DiscreteLearner,
                 update: u64,
@@ -316,6 +320,7 @@ pub fn train(
             write_metrics_row(
                 &mut metrics,
                 &metrics_path,
+                &mut tb,
                 &MetricsRow {
                     update: j + 1,
                     phase: &ph,
@@ -351,6 +356,7 @@ pub fn train(
                 tau = d.tau,
                 "stopping rule fired"
             );
+            rule_event(&mut tb, &d).with_context(|| tb.path().display().to_string())?;
             if opts.algo == DiscreteAlgo::Continuation && cfg.stop_at_trigger {
                 end = j + 1;
                 break;

@@ -323,9 +323,12 @@ fn check_episode_flags(ds: &FrameDataset) {
                     i - s
                 );
             } else {
-                assert_eq!(
-                    end, ep.complete,
-                    "episode {}'s last transition vs complete",
+                // Every episode ends with a flag; one cut by the end of collection
+                // (incomplete) ends truncated.
+                assert!(end, "episode {}'s last transition has no end flag", ep.id);
+                assert!(
+                    ep.complete || ds.truncated[i],
+                    "cut episode {} ends terminated",
                     ep.id
                 );
             }

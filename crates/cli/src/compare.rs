@@ -396,7 +396,7 @@ fn curves(
             "return (mean over {} episodes; mean ± std over seeds)",
             runs[0].eval.episodes
         ))
-        .legend(Legend::UpperLeft);
+        .legend(Legend::Outside);
     for b in bands {
         ch.push(b);
     }
@@ -426,6 +426,6 @@ fn curves(
                 .width(1),
         );
     }
-    Figure::new(1, 1).panel(ch).save_png(png, (1100, 650))?;
+    Figure::new(1, 1).panel(ch).save_png(png, (1350, 650))?;
     Ok(())
 }

@@ -23,7 +23,8 @@ pub struct CollectArgs {
     pub samples: usize,
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
-    /// Expert file (default assets/experts/ENV.json).
+    /// Expert file (default assets/experts/ENV.json, in the current directory or else in the
+    /// repository anneal was built from).
     #[arg(long)]
     pub expert: Option<PathBuf>,
     /// σ² of β's noise (the paper's 0.5).
@@ -72,11 +73,23 @@ pub enum DatasetCmd {
     },
 }
 
+/// `assets/experts/ENV.json`: relative to the current directory when it is there (a clone),
+/// else in the repository this binary was built from (an installed `anneal`).
+pub fn shipped_expert(env: &str) -> PathBuf {
+    let rel = PathBuf::from(format!("assets/experts/{env}.json"));
+    if rel.exists() {
+        return rel;
+    }
+    let built = sim_bridge::build_root().join(&rel);
+    if built.exists() {
+        built
+    } else {
+        rel
+    }
+}
+
 pub fn run_collect(a: CollectArgs) -> Result<()> {
-    let expert_path = a
-        .expert
-        .clone()
-        .unwrap_or_else(|| PathBuf::from(format!("assets/experts/{}.json", a.env)));
+    let expert_path = a.expert.clone().unwrap_or_else(|| shipped_expert(&a.env));
     let expert = ExpertFile::load(&expert_path).with_context(|| {
         format!(
             "loading the expert for {} (train one with `anneal expert train`)",
@@ -137,7 +150,8 @@ pub fn run_collect(a: CollectArgs) -> Result<()> {
 pub struct BehaviorTableArgs {
     #[arg(long)]
     pub env: String,
-    /// Expert file (default assets/experts/ENV.json).
+    /// Expert file (default assets/experts/ENV.json, in the current directory or else in the
+    /// repository anneal was built from).
     #[arg(long)]
     pub expert: Option<PathBuf>,
     /// The α of each row, comma-separated.
@@ -162,10 +176,7 @@ pub struct BehaviorTableArgs {
 
 fn behavior_table(a: BehaviorTableArgs) -> Result<()> {
     use anneal_evaluators::behavior::{self, BehaviorConfig};
-    let expert_path = a
-        .expert
-        .clone()
-        .unwrap_or_else(|| PathBuf::from(format!("assets/experts/{}.json", a.env)));
+    let expert_path = a.expert.clone().unwrap_or_else(|| shipped_expert(&a.env));
     let expert = ExpertFile::load(&expert_path)
         .with_context(|| format!("loading the expert {}", expert_path.display()))?;
     if expert.env_id != a.env {

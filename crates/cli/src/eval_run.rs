@@ -311,7 +311,7 @@ pub fn run(a: RunArgs) -> Result<()> {
 
 /// Return against update, τ on the second axis, the selected checkpoint marked.
 fn plot(e: &RunEval, png: &Path) -> Result<()> {
-    use anneal_plot::{Axis, Figure, LineChart, Series};
+    use anneal_plot::{Axis, Figure, Legend, LineChart, Series, PALETTE};
     let pts: Vec<(f64, f64)> = e
         .checkpoints
         .iter()
@@ -327,21 +327,28 @@ fn plot(e: &RunEval, png: &Path) -> Result<()> {
         .iter()
         .map(|c| (c.update as f64, c.mean + c.std))
         .collect();
+    // The spread as a band in the mean's colour under it, τ on a log axis (the stages below
+    // 1 are where the policy moves), the legend beside the plot.
     let mut ch = LineChart::new(format!("{} {} (seed {})", e.env_id, e.algo, e.seed))
         .x_label("update")
         .y_label(format!("return ({} episodes)", e.episodes))
-        .y2_label("τ");
-    ch.push(Series::line("mean return", pts.clone()));
-    ch.push(Series::points("checkpoints", pts));
-    ch.push(Series::dashed("mean − std", lo));
-    ch.push(Series::dashed("mean + std", hi));
+        .y2_label("τ (log)")
+        .y2_log(true)
+        .legend(Legend::Outside);
+    ch.push(Series::band("± std over episodes", &lo, &hi).colour(PALETTE[0]));
+    ch.push(Series::line("mean return", pts.clone()).colour(PALETTE[0]));
+    ch.push(Series::points("checkpoints", pts).colour(PALETTE[0]));
     let taus: Vec<(f64, f64)> = e
         .checkpoints
         .iter()
         .filter_map(|c| Some((c.update as f64, c.tau_trained?)))
         .collect();
     if !taus.is_empty() {
-        ch.push(Series::line("τ trained with", taus).axis(Axis::Right));
+        ch.push(
+            Series::line("τ trained with", taus)
+                .axis(Axis::Right)
+                .colour(PALETTE[1]),
+        );
     }
     if let Some(s) = e.selected() {
         ch.push(
@@ -349,10 +356,11 @@ fn plot(e: &RunEval, png: &Path) -> Result<()> {
                 format!("selected (u{})", s.update),
                 vec![(s.update as f64, s.mean)],
             )
+            .colour(PALETTE[3])
             .width(8),
         );
     }
-    Figure::new(1, 1).panel(ch).save_png(png, (1000, 600))?;
+    Figure::new(1, 1).panel(ch).save_png(png, (1200, 600))?;
     Ok(())
 }
 
@@ -384,8 +392,10 @@ impl Background {
                 deterministic: true,
             };
             let mut n = 0;
+            const HEADER: &str =
+                "update,episodes,mean,std,min,max,mean_length,normalized_mean,seconds";
             // Opened at the first snapshot: by then the trainer has made the run directory.
-            let mut file: Option<std::fs::File> = None;
+            let mut file: Option<(std::fs::File, anneal_tblog::CsvMirror)> = None;
             for (update, pol) in rx {
                 if file.is_none() {
                     let mut f = std::fs::OpenOptions::new()
@@ -394,18 +404,25 @@ impl Background {
                         .open(&csv)
                         .with_context(|| format!("opening {}", csv.display()))?;
                     if !resumed {
-                        writeln!(
-                            f,
-                            "update,episodes,mean,std,min,max,mean_length,normalized_mean,seconds"
-                        )?;
+                        writeln!(f, "{HEADER}")?;
                     }
-                    file = Some(f);
+                    // TensorBoard's view of eval-during.csv (FORMAT.md): eval/<column>.
+                    let dir = csv.parent().unwrap_or(Path::new("."));
+                    let tb = anneal_tblog::CsvMirror::open(
+                        dir,
+                        "eval-during",
+                        &csv,
+                        HEADER,
+                        "update",
+                        "eval",
+                    )
+                    .with_context(|| format!("{}: TensorBoard events", dir.display()))?;
+                    file = Some((f, tb));
                 }
-                let f = file.as_mut().expect("opened above");
+                let (f, tb) = file.as_mut().expect("opened above");
                 let t = Instant::now();
                 let r = evaluate(&mut pool, &mut Exported(pol), &cfg)?;
-                writeln!(
-                    f,
+                let line = format!(
                     "{update},{episodes},{},{},{},{},{},{},{:.3}",
                     r.mean,
                     r.std,
@@ -414,8 +431,10 @@ impl Background {
                     r.mean_length,
                     r.normalized.map(|n| n.0.to_string()).unwrap_or_default(),
                     t.elapsed().as_secs_f64()
-                )?;
+                );
+                writeln!(f, "{line}")?;
                 f.flush()?;
+                tb.line(&line)?;
                 n += 1;
             }
             pool.close()?;

@@ -163,10 +163,16 @@ fn train(a: TrainArgs) -> Result<()> {
     let mut csv = std::io::BufWriter::new(
         std::fs::File::create(&curve).with_context(|| format!("creating {}", curve.display()))?,
     );
-    writeln!(
-        csv,
-        "iteration,env_steps,seconds,train_return,eval_return,eval_std,best_eval"
-    )?;
+    const CURVE_HEADER: &str =
+        "iteration,env_steps,seconds,train_return,eval_return,eval_std,best_eval";
+    writeln!(csv, "{CURVE_HEADER}")?;
+    // TensorBoard's view of the curve (FORMAT.md): `CURVE.tb/`, one event per iteration at
+    // its env step, tagged ars/<column>.
+    let tb_dir = curve.with_extension("tb");
+    std::fs::create_dir_all(&tb_dir).with_context(|| format!("creating {}", tb_dir.display()))?;
+    let mut tb =
+        anneal_tblog::CsvMirror::open(&tb_dir, "curve", &curve, CURVE_HEADER, "env_steps", "ars")
+            .with_context(|| format!("creating the TensorBoard events in {}", tb_dir.display()))?;
     let bar = crate::progress::bar(
         cfg.max_env_steps,
         "env steps",
@@ -270,8 +276,7 @@ fn train(a: TrainArgs) -> Result<()> {
                 l.iteration, l.train_return, l.best_eval
             ));
             let opt = |x: Option<f64>| x.map(|v| format!("{v:.3}")).unwrap_or_default();
-            let r = writeln!(
-                csv,
+            let line = format!(
                 "{},{},{:.2},{:.3},{},{},{:.3}",
                 l.iteration,
                 l.env_steps,
@@ -280,8 +285,10 @@ fn train(a: TrainArgs) -> Result<()> {
                 opt(l.eval_return),
                 opt(l.eval_std),
                 l.best_eval
-            )
-            .and_then(|_| csv.flush());
+            );
+            let r = writeln!(csv, "{line}")
+                .and_then(|_| csv.flush())
+                .and_then(|_| tb.line(&line));
             if let Err(e) = r {
                 csv_err.get_or_insert(e);
             }

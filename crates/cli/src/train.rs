@@ -143,7 +143,7 @@ pub fn run(args: TrainArgs) -> Result<()> {
 
 /// Training curves from metrics.csv: losses and Q on the left, KL and y/x on the right panel.
 pub fn plot_curves(metrics: &Path, png: &Path, selected: u64, var_threshold: f64) -> Result<()> {
-    use anneal_plot::{Axis, Figure, LineChart, Series};
+    use anneal_plot::{Axis, Figure, Legend, LineChart, Series};
     let text = std::fs::read_to_string(metrics)?;
     let mut lines = text.lines();
     let header: Vec<&str> = lines.next().unwrap_or_default().split(',').collect();
@@ -159,13 +159,15 @@ pub fn plot_curves(metrics: &Path, png: &Path, selected: u64, var_threshold: f64
     let mut left = LineChart::new("Critics and actor")
         .x_label("update")
         .y_label("value")
-        .y2_label("critic loss");
+        .y2_label("critic loss")
+        .legend(Legend::Outside);
     left.push(Series::line("Q mean", series("q_mean")));
     left.push(Series::line("critic loss", series("critic_loss")).axis(Axis::Right));
     let mut right = LineChart::new("Regularisation and uncertainty")
         .x_label("update")
         .y_label("KL(π‖β)")
-        .y2_label("y / x");
+        .y2_label("y / x")
+        .legend(Legend::Outside);
     right.push(Series::line("KL", series("kl")));
     let ratio = series("var_ratio");
     let threshold = var_threshold;
@@ -186,6 +188,6 @@ pub fn plot_curves(metrics: &Path, png: &Path, selected: u64, var_threshold: f64
         .title("anneal train")
         .panel(left)
         .panel(right)
-        .save_png(png, (1400, 560))?;
+        .save_png(png, (1700, 560))?;
     Ok(())
 }

@@ -129,6 +129,37 @@ fn reproduce_atari_smoke_runs_every_stage_and_reuses_them() {
     assert!(metrics.contains(",behavior-cloning,inf,"), "{metrics}");
     assert!(metrics.contains(",regularised,1,"), "{metrics}");
     assert!(metrics.contains(",regularised,0.25,"), "{metrics}");
+    // TensorBoard's reader sees one point per row: the DQN's curve (an episode each; the smoke
+    // DQN may finish none) and Ours' metrics.
+    let python = std::env::var_os("ANNEAL_PYTHON")
+        .map(PathBuf::from)
+        .unwrap_or_else(|| root().join(".venv/bin/python"));
+    for (dir, tag, csv) in [
+        (g.join("dqn"), "dqn/return", g.join("dqn/curve.csv")),
+        (
+            g.join("runs/ours-s0"),
+            "train/kl",
+            g.join("runs/ours-s0/metrics.csv"),
+        ),
+    ] {
+        let o = Command::new(&python)
+            .arg("-c")
+            .arg(format!(
+                "from tensorboard.backend.event_processing import event_accumulator as ea\n\
+                 a = ea.EventAccumulator({:?}, size_guidance={{ea.SCALARS: 0}}); a.Reload()\n\
+                 print(len(a.Scalars({tag:?})) if {tag:?} in a.Tags()['scalars'] else 0)",
+                dir.display().to_string()
+            ))
+            .output()
+            .unwrap();
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        let rows = std::fs::read_to_string(&csv).unwrap().lines().count() - 1;
+        assert_eq!(
+            String::from_utf8_lossy(&o.stdout).trim(),
+            rows.to_string(),
+            "{tag}"
+        );
+    }
     let table = std::fs::read_to_string(out.join("table.md")).unwrap();
     for row in [
         "| Online DQN",

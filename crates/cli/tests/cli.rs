@@ -20,6 +20,55 @@ fn repo() -> std::path::PathBuf {
 }
 
 #[test]
+fn an_installed_anneal_outside_the_repository_finds_its_sidecar_and_experts() {
+    // What `cargo install --path crates/cli` makes: the binary copied elsewhere, run from a
+    // directory outside the clone, without ANNEAL_PYTHON.
+    let dir = tempfile::tempdir().unwrap();
+    let bin = dir.path().join("bin");
+    let work = dir.path().join("work");
+    std::fs::create_dir_all(&bin).unwrap();
+    std::fs::create_dir_all(&work).unwrap();
+    let exe = bin.join("anneal");
+    std::fs::copy(env!("CARGO_BIN_EXE_anneal"), &exe).unwrap();
+    let st = Command::new(&exe)
+        .env_remove("ANNEAL_PYTHON")
+        .current_dir(&work)
+        .args([
+            "collect",
+            "--env",
+            "Hopper-v5",
+            "--alpha",
+            "0.6",
+            "--samples",
+            "300",
+        ])
+        .args([
+            "--workers",
+            "1",
+            "--envs-per-worker",
+            "2",
+            "--out",
+            "h.anneal",
+        ])
+        .output()
+        .unwrap();
+    ok(&st);
+    let ds = anneal_datasets::Dataset::load(&work.join("h.anneal")).unwrap();
+    assert_eq!(ds.len(), 300);
+    let expert =
+        anneal_datasets::policy::ExpertFile::load(&repo().join("assets/experts/Hopper-v5.json"))
+            .unwrap();
+    assert!(
+        ds.meta
+            .policy_hashes
+            .iter()
+            .any(|(_, h)| *h == expert.theta_opt.hash()),
+        "collected with the shipped expert: {:?}",
+        ds.meta.policy_hashes
+    );
+}
+
+#[test]
 fn sim_check_prints_the_spec_and_steps() {
     let out = anneal()
         .args([
@@ -316,6 +365,13 @@ fn expert_train_then_continue_with_init() {
     assert_ne!(a.theta_opt, a.theta_0, "ten iterations moved the policy");
     let curve = std::fs::read_to_string(first.with_extension("csv")).unwrap();
     assert_eq!(curve.lines().count(), 11, "{curve}");
+    // TensorBoard's view of the curve, in its own directory: ten events at the env steps.
+    let tb: Vec<_> = std::fs::read_dir(first.with_extension("tb"))
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .collect();
+    assert_eq!(tb.len(), 1, "{tb:?}");
+    assert!(tb[0].starts_with("events.out.tfevents."), "{tb:?}");
     assert!(
         !first.with_extension("best.json").exists(),
         "the final file supersedes the best-so-far one"

@@ -125,6 +125,75 @@ fn ok(o: &std::process::Output) {
     );
 }
 
+fn python(script: &str) -> String {
+    let py = std::env::var_os("ANNEAL_PYTHON")
+        .map(PathBuf::from)
+        .unwrap_or_else(|| root().join(".venv/bin/python"));
+    let o = Command::new(py).args(["-c", script]).output().unwrap();
+    ok(&o);
+    String::from_utf8_lossy(&o.stdout).into_owned()
+}
+
+/// TensorBoard's own reader (EventAccumulator) on `dir`: every scalar tag with its points
+/// (step, value), and the stopping rule's tags.
+fn tensorboard_scalars(dir: &Path) -> serde_json::Map<String, serde_json::Value> {
+    let out = python(&format!(
+        "import json\n\
+         from tensorboard.backend.event_processing import event_accumulator as ea\n\
+         a = ea.EventAccumulator({:?}, size_guidance={{ea.SCALARS: 0}})\n\
+         a.Reload()\n\
+         print(json.dumps({{t: [[s.step, s.value] for s in a.Scalars(t)] for t in a.Tags()['scalars']}}))\n",
+        dir.display().to_string()
+    ));
+    match serde_json::from_str(out.trim()).unwrap() {
+        serde_json::Value::Object(m) => m,
+        v => panic!("{v}"),
+    }
+}
+
+/// Every finite numeric cell of `csv` (except the step column) is a TensorBoard scalar
+/// `prefix/column` at the row's step with the cell's value (as f32), and nothing else is.
+fn assert_tensorboard_mirrors(
+    tb: &serde_json::Map<String, serde_json::Value>,
+    csv: &Path,
+    step: &str,
+    prefix: &str,
+) {
+    let text = std::fs::read_to_string(csv).unwrap();
+    let mut lines = text.lines();
+    let head: Vec<&str> = lines.next().unwrap().split(',').collect();
+    let sc = head.iter().position(|h| *h == step).unwrap();
+    let mut want: std::collections::BTreeMap<String, Vec<(i64, f32)>> = Default::default();
+    for l in lines {
+        let c: Vec<&str> = l.split(',').collect();
+        let s: i64 = c[sc].parse().unwrap();
+        for (i, cell) in c.iter().enumerate() {
+            match cell.parse::<f64>() {
+                Ok(v) if i != sc && v.is_finite() => want
+                    .entry(format!("{prefix}/{}", head[i]))
+                    .or_default()
+                    .push((s, v as f32)),
+                _ => {}
+            }
+        }
+    }
+    assert!(!want.is_empty(), "{}", csv.display());
+    let got: std::collections::BTreeMap<String, Vec<(i64, f32)>> = tb
+        .iter()
+        .filter(|(t, _)| t.starts_with(&format!("{prefix}/")))
+        .map(|(t, pts)| {
+            let pts = pts
+                .as_array()
+                .unwrap()
+                .iter()
+                .map(|p| (p[0].as_i64().unwrap(), p[1].as_f64().unwrap() as f32))
+                .collect();
+            (t.clone(), pts)
+        })
+        .collect();
+    assert_eq!(got, want, "TensorBoard's scalars vs {}", csv.display());
+}
+
 fn actor_of(run: &Path) -> serde_json::Value {
     let v: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(run.join("policy.json")).unwrap()).unwrap();
@@ -212,6 +281,23 @@ fn train_writes_a_run_and_resume_after_a_kill_equals_the_uninterrupted_run() {
             .collect::<Vec<_>>()
     };
     assert_eq!(strip(&ma), strip(&mb), "metrics (without updates/s) differ");
+    // TensorBoard sees metrics.csv in both, the resumed run without stale or repeated points
+    // (its event file was rewritten from the metrics cut back to the checkpoint), and the
+    // stopping rule's event where selection.json says it fired (and none if it did not).
+    for run in [&a, &b] {
+        let tb = tensorboard_scalars(run);
+        assert_tensorboard_mirrors(&tb, &run.join("metrics.csv"), "update", "train");
+        match sel["stop"]["triggered_at"].as_i64() {
+            Some(fired) => {
+                let ratio = sel["stop"]["ratio"].as_f64().unwrap() as f32;
+                let pts = tb["rule/var_ratio"].as_array().unwrap();
+                assert_eq!(pts.len(), 1, "{}: {pts:?}", run.display());
+                assert_eq!(pts[0][0].as_i64(), Some(fired));
+                assert_eq!(pts[0][1].as_f64().unwrap() as f32, ratio);
+            }
+            None => assert!(!tb.contains_key("rule/var_ratio"), "{}", run.display()),
+        }
+    }
 }
 
 #[test]
@@ -305,6 +391,75 @@ fn on_a_collected_hopper_dataset_bc_recovers_beta_and_kl_grows_as_tau_decays() {
         .clone()
         .expect("collected data records β's mean");
 
+    // Every episode ends with a flag, those cut by the end of collection truncated.
+    let cut: Vec<_> = ds.episodes.iter().filter(|e| !e.complete).collect();
+    assert!(
+        !cut.is_empty(),
+        "4000 transitions of 5 envs end inside episodes"
+    );
+    for e in &ds.episodes {
+        let last = (e.start + e.len as u64 - 1) as usize;
+        assert!(
+            ds.terminated[last] != ds.truncated[last],
+            "episode {}",
+            e.id
+        );
+        assert!(e.complete || ds.truncated[last], "cut episode {}", e.id);
+    }
+    // Exported to Minari and split into episodes at the flags, as d3rlpy splits them: no
+    // transition is lost, and each Minari episode is one of ours.
+    let minari = dir.path().join("minari");
+    ok(&anneal()
+        .args(["dataset", "export-minari"])
+        .arg(&ds_path)
+        .args(["--dataset-id", "anneal/hopper-test-v0", "--root"])
+        .arg(&minari)
+        .output()
+        .unwrap());
+    let seen = python(&format!(
+        "import os, json, numpy as np\n\
+         os.environ['MINARI_DATASETS_PATH'] = {:?}\n\
+         import minari\n\
+         d = minari.load_dataset('anneal/hopper-test-v0')\n\
+         eps = list(d.iterate_episodes())\n\
+         ends = [bool(e.terminations[-1] or e.truncations[-1]) for e in eps]\n\
+         inner = sum(int(e.terminations[:-1].sum() + e.truncations[:-1].sum()) for e in eps)\n\
+         term = np.concatenate([e.terminations for e in eps])\n\
+         tout = np.concatenate([e.truncations for e in eps])\n\
+         kept = int(np.flatnonzero(term | tout)[-1] + 1)\n\
+         print(json.dumps([d.total_episodes, d.total_steps, all(ends), inner, kept]))\n",
+        minari.display().to_string()
+    ));
+    let n_eps = ds.episodes.len();
+    assert_eq!(
+        serde_json::from_str::<serde_json::Value>(seen.trim()).unwrap(),
+        serde_json::json!([n_eps, 4000, true, 0, 4000]),
+        "Minari's episodes (count, steps, all flagged, flags inside, rows up to the last flag)"
+    );
+    // The Python reader (anneal_sim.io) reads the same columns as the Rust one.
+    let py = python(&format!(
+        "import json\n\
+         from anneal_sim.io import load_dataset\n\
+         d = load_dataset({:?})\n\
+         print(json.dumps([len(d), d.meta['env_id'], d.meta['alpha'], float(d.rewards.sum()), \
+         float(d.observations.astype('float64').sum()), int(d.truncated.sum()), int(d.terminated.sum()), \
+         float(d.behavior_mean.astype('float64').sum()), len(d.episodes)]))\n",
+        ds_path.display().to_string()
+    ));
+    let v: serde_json::Value = serde_json::from_str(py.trim()).unwrap();
+    let f64sum = |x: &[f32]| x.iter().map(|&v| v as f64).sum::<f64>();
+    let close =
+        |a: &serde_json::Value, b: f64| (a.as_f64().unwrap() - b).abs() <= 1e-9 * b.abs().max(1.0);
+    assert_eq!(v[0], 4000);
+    assert_eq!(v[1], "Hopper-v5");
+    assert_eq!(v[2], 0.6);
+    assert!(close(&v[3], ds.rewards.iter().sum()), "{v}");
+    assert!(close(&v[4], f64sum(&ds.obs)), "{v}");
+    assert_eq!(v[5], ds.truncated.iter().filter(|&&t| t).count());
+    assert_eq!(v[6], ds.terminated.iter().filter(|&&t| t).count());
+    assert!(close(&v[7], f64sum(&bm)), "{v}");
+    assert_eq!(v[8], n_eps);
+
     let bc = dir.path().join("bc");
     ok(&train(&quick(), &ds_path, &bc, &["--algo", "bc"]));
     let v: serde_json::Value =
@@ -342,6 +497,30 @@ fn on_a_collected_hopper_dataset_bc_recovers_beta_and_kl_grows_as_tau_decays() {
         .map(|l| l.split(',').next().unwrap())
         .collect();
     assert_eq!(updates, vec!["700", "1400"], "{during}");
+    let tb = tensorboard_scalars(&cont);
+    assert_tensorboard_mirrors(&tb, &cont.join("metrics.csv"), "update", "train");
+    assert_tensorboard_mirrors(&tb, &cont.join("eval-during.csv"), "update", "eval");
+    let stop: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(cont.join("selection.json")).unwrap())
+            .unwrap();
+    let stop = &stop["stop"];
+    assert!(
+        stop.is_object(),
+        "the rule fires on this data with the quick profile: {stop}"
+    );
+    for (tag, want) in [
+        ("rule/var_ratio", stop["ratio"].as_f64().unwrap()),
+        ("rule/tau", stop["tau"].as_f64().unwrap()),
+        (
+            "rule/selected_update",
+            stop["selected_update"].as_f64().unwrap(),
+        ),
+    ] {
+        let pts = tb[tag].as_array().unwrap();
+        assert_eq!(pts.len(), 1, "{tag}: {pts:?}");
+        assert_eq!(pts[0][0].as_u64(), stop["triggered_at"].as_u64(), "{tag}");
+        assert_eq!(pts[0][1].as_f64().unwrap() as f32, want as f32, "{tag}");
+    }
     let text = std::fs::read_to_string(cont.join("metrics.csv")).unwrap();
     let mut by_tau: Vec<(f64, Vec<f64>)> = Vec::new();
     for l in text.lines().skip(1) {
@@ -399,6 +578,35 @@ fn on_a_collected_hopper_dataset_bc_recovers_beta_and_kl_grows_as_tau_decays() {
         "1×3 and 2×1 envs must agree"
     );
     assert!(cont.join("eval.png").exists() && cont.join("eval.csv").exists());
+    // The run directory in Python (anneal_sim.io.load_run), as plain tables.
+    let py = python(&format!(
+        "import json, math\n\
+         from anneal_sim.io import load_run\n\
+         r = load_run({:?})\n\
+         m = r.metrics\n\
+         print(json.dumps([[int(u) for u in m['update']], sum(math.isinf(t) for t in m['tau']), \
+         r.selection['selected_update'], r.checkpoints, [int(u) for u in r.evaluation['update']], \
+         int(r.evaluation['selected'].sum()), [int(u) for u in r.eval_during['update']], r.run['algo'], \
+         r.config['total_updates']]))\n",
+        cont.display().to_string()
+    ));
+    let v: serde_json::Value = serde_json::from_str(py.trim()).unwrap();
+    let sel: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(cont.join("selection.json")).unwrap())
+            .unwrap();
+    let logged: Vec<u64> = (1..=28).map(|k| 50 * k).collect();
+    assert_eq!(v[0], serde_json::json!(logged));
+    assert_eq!(
+        v[1], 8,
+        "τ = inf in the 8 rows of behavior cloning (J = 400)"
+    );
+    assert_eq!(v[2], sel["selected_update"]);
+    assert_eq!(v[3], serde_json::json!(updates));
+    assert_eq!(v[4], serde_json::json!(updates));
+    assert_eq!(v[5], 1);
+    assert_eq!(v[6], serde_json::json!([700, 1400]));
+    assert_eq!(v[7], "continuation");
+    assert_eq!(v[8], 1400);
 
     // anneal compare: BC has not been evaluated yet, which is a clear error; then a table.
     let o = anneal()

@@ -243,6 +243,12 @@ fn append(ds: &mut Dataset, o: Open, room: usize, log_std: f32, complete: bool) 
     ds.next_obs.extend_from_slice(&o.next_obs[..n * od]);
     ds.terminated.extend_from_slice(&o.terminated[..n]);
     ds.truncated.extend_from_slice(&o.truncated[..n]);
+    // An episode cut by the end of collection ends truncated, as a time limit would end it
+    // (not terminal: its s' is a real state to bootstrap from); `complete` says which it was.
+    let last = ds.len() - 1;
+    if !ds.terminated[last] {
+        ds.truncated[last] = true;
+    }
     ds.episode.extend(std::iter::repeat_n(o.id, n));
     ds.step.extend(0..n as u32);
     if let Some(m) = ds.behavior_mean.as_mut() {

@@ -1,6 +1,7 @@
 //! The in-memory dataset (structure of arrays) and its versioned on-disk format.
 //!
-//! File layout (all little-endian; documented here and nowhere else):
+//! The format is specified in `FORMAT.md` beside this file (which Python's
+//! `anneal_sim.io` also follows); in short, all little-endian:
 //!
 //! ```text
 //! offset  size  field
@@ -40,8 +41,10 @@ pub struct EpisodeInfo {
     pub ret: f64,
     /// The seed the episode was reset with, when known (collected data).
     pub seed: Option<u64>,
-    /// The episode ended (terminated or truncated) inside the dataset; false for the
-    /// episodes cut off when collection reached its sample count.
+    /// The episode ended (terminated, or truncated by the env's time limit) inside the
+    /// dataset; false for the episodes cut off when collection reached its sample count.
+    /// Either way its last transition carries an end flag: a cut episode's is `truncated`
+    /// (files written before anneal 0.1's FORMAT.md may lack it; exports add it).
     pub complete: bool,
 }
 
@@ -338,6 +341,21 @@ impl Dataset {
             return Err(format!("episodes cover {covered} rows of {n}"));
         }
         Ok(())
+    }
+
+    /// `truncated` with every episode's last transition flagged when it has no end flag: the
+    /// episodes cut off by the end of collection in files written before anneal marked them
+    /// (FORMAT.md). What an export writes as timeouts / truncations, so that a reader that
+    /// splits episodes at the flags (Minari, d3rlpy) loses no transition.
+    pub fn end_flagged_truncated(&self) -> Vec<bool> {
+        let mut t = self.truncated.clone();
+        for e in &self.episodes {
+            let last = (e.start + e.len as u64) as usize - 1;
+            if e.len > 0 && !self.terminated[last] {
+                t[last] = true;
+            }
+        }
+        t
     }
 
     /// The first non-finite value in the float columns, as an error naming row and column.

@@ -23,7 +23,8 @@
 //!
 //! # File layout
 //!
-//! All little-endian; the same conventions as `format.rs` with its own magic and version:
+//! Specified in `FORMAT.md` beside this file; in short, all little-endian, the same
+//! conventions as `format.rs` with its own magic and version:
 //!
 //! ```text
 //! offset  size  field
@@ -301,7 +302,9 @@ impl FrameDataset {
                         ep.id
                     ));
                 }
-                if last && ended != ep.complete {
+                // A complete episode ends with a flag; a cut one ends truncated (or, in
+                // files written before cuts were marked, with no flag), never terminated.
+                if last && (ep.complete && !ended || !ep.complete && self.terminated[i]) {
                     return Err(format!(
                         "episode {} is marked complete={} but its last transition has \
                          terminated={} truncated={}",
@@ -564,7 +567,7 @@ struct Open {
 ///
 /// `begin_episode` opens an episode; `push` appends its steps; the step that terminates or
 /// truncates it closes it (complete). Starting an episode while one is open closes the open
-/// one as incomplete, as `finish` does; an open episode without any step is dropped. Wrong
+/// one as incomplete (its last transition marked truncated), as `finish` does; an open episode without any step is dropped. Wrong
 /// frame lengths, actions out of range and steps outside an episode are programming errors and
 /// panic.
 pub struct FrameBuilder {
@@ -674,6 +677,11 @@ impl FrameBuilder {
             d.frames.truncate(open.first_frame as usize * FRAME_LEN);
             return;
         }
+        // Cut before it ended: truncated, as a time limit would end it (see FORMAT.md).
+        if !complete {
+            let last = d.len() - 1;
+            d.truncated[last] = true;
+        }
         d.episodes.push(FrameEpisode {
             id: d.episodes.len() as u32,
             first_frame: open.first_frame,
@@ -692,7 +700,8 @@ impl FrameBuilder {
     pub fn is_empty(&self) -> bool {
         self.ds.is_empty()
     }
-    /// Closes the open episode (marked incomplete if it has not ended) and returns the data.
+    /// Closes the open episode (marked incomplete, its last transition truncated, if it has
+    /// not ended) and returns the data.
     pub fn finish(mut self) -> FrameDataset {
         self.close(false);
         debug_assert_eq!(self.ds.check_consistent(), Ok(()));
@@ -825,7 +834,9 @@ pub fn split_by_episode(ds: &FrameDataset, val_fraction: f64, seed: u64) -> (Vec
 /// vector dataset.
 pub fn frame_return_stats(ds: &FrameDataset) -> crate::sample::ReturnStats {
     crate::sample::episode_return_stats(
-        ds.episodes.iter().map(|e| (e.ret, e.len, e.complete)),
+        ds.episodes
+            .iter()
+            .map(|e| (e.ret, e.start, e.len, e.complete)),
         &ds.terminated,
         &ds.truncated,
     )

@@ -144,7 +144,12 @@ pub fn write_dir(ds: &Dataset, dir: &Path) -> Result<(), DatasetError> {
         &[n],
         &u8s(&ds.terminated),
     )?;
-    npy_write(&dir.join("timeouts.npy"), "|u1", &[n], &u8s(&ds.truncated))?;
+    npy_write(
+        &dir.join("timeouts.npy"),
+        "|u1",
+        &[n],
+        &u8s(&ds.end_flagged_truncated()),
+    )?;
     if let Some(m) = &ds.behavior_mean {
         npy_write(
             &dir.join("behavior_mean.npy"),

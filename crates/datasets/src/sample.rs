@@ -103,26 +103,34 @@ pub struct ReturnStats {
     /// Fraction of complete episodes whose return exceeds mean + 1σ (appendix F).
     pub frac_above_1sigma: f64,
     pub terminations: usize,
+    /// Truncations by the env (time limits), not counting the flags that end the episodes
+    /// cut off by the end of collection.
     pub truncations: usize,
 }
 
 pub fn return_stats(ds: &Dataset) -> ReturnStats {
     episode_return_stats(
-        ds.episodes.iter().map(|e| (e.ret, e.len, e.complete)),
+        ds.episodes
+            .iter()
+            .map(|e| (e.ret, e.start, e.len, e.complete)),
         &ds.terminated,
         &ds.truncated,
     )
 }
 
-/// [`ReturnStats`] of episodes given as (return, length, complete), over the complete ones,
-/// with the dataset's end flags; shared by both dataset kinds.
+/// [`ReturnStats`] of episodes given as (return, first row, length, complete), over the
+/// complete ones, with the dataset's end flags; shared by both dataset kinds.
 pub(crate) fn episode_return_stats(
-    episodes: impl Iterator<Item = (f64, u32, bool)>,
+    episodes: impl Iterator<Item = (f64, u64, u32, bool)>,
     terminated: &[bool],
     truncated: &[bool],
 ) -> ReturnStats {
-    let all: Vec<(f64, u32, bool)> = episodes.collect();
-    let complete: Vec<(f64, u32)> = all.iter().filter(|e| e.2).map(|e| (e.0, e.1)).collect();
+    let all: Vec<(f64, u64, u32, bool)> = episodes.collect();
+    let complete: Vec<(f64, u32)> = all.iter().filter(|e| e.3).map(|e| (e.0, e.2)).collect();
+    let cut_flags = all
+        .iter()
+        .filter(|e| !e.3 && e.2 > 0 && truncated[(e.1 + e.2 as u64 - 1) as usize])
+        .count();
     let rets: Vec<f64> = complete.iter().map(|e| e.0).collect();
     let (mean, std, min, max) = crate::rollout::summarize(&rets);
     ReturnStats {
@@ -136,6 +144,6 @@ pub(crate) fn episode_return_stats(
             / complete.len().max(1) as f64,
         frac_above_1sigma: crate::rollout::share_above_1sigma(&rets, mean, std),
         terminations: terminated.iter().filter(|&&t| t).count(),
-        truncations: truncated.iter().filter(|&&t| t).count(),
+        truncations: truncated.iter().filter(|&&t| t).count() - cut_flags,
     }
 }

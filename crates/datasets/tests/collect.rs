@@ -192,8 +192,9 @@ fn terminations_and_truncations_are_stored_at_episode_ends() {
         for ep in cut {
             let last = (ep.start + ep.len as u64 - 1) as usize;
             assert!(
-                !ds.terminated[last] && !ds.truncated[last],
-                "a cut episode has no end flag"
+                !ds.terminated[last] && ds.truncated[last],
+                "a cut episode ends truncated, episode {}",
+                ep.id
             );
         }
     }

@@ -52,7 +52,7 @@ fn ending(e: usize) -> (bool, bool) {
     match e {
         0 | 2 => (true, false), // terminated
         1 => (false, true),     // truncated (time limit)
-        _ => (false, false),    // cut off by the end of collection
+        _ => (false, false),    // still running: cut off by `finish`
     }
 }
 
@@ -125,9 +125,10 @@ fn builder_fills_episode_table_and_columns() {
             assert_eq!(ds.rewards[i], reward(e, t));
             let last = t + 1 == len;
             let (term, trunc) = ending(e);
+            // The episode cut off by `finish` ends truncated, as a time limit would end it.
             assert_eq!(
                 (ds.terminated[i], ds.truncated[i]),
-                (last && term, last && trunc)
+                (last && term, last && (trunc || e == 3))
             );
         }
         assert_eq!(ds.frame(first as usize), &frame(e, 0)[..]);
@@ -162,6 +163,10 @@ fn builder_edge_cases() {
     assert_eq!(ds.n_frames(), 4);
     assert_eq!(ds.episodes.len(), 2);
     assert!(!ds.episodes[0].complete && ds.episodes[1].complete);
+    assert!(
+        ds.truncated[0] && !ds.terminated[0],
+        "the cut episode ends truncated"
+    );
     assert_eq!(ds.episodes[1].first_frame, 2);
     assert_eq!(decode(ds.frame(0)), vec![(0, 0)]);
 }

@@ -18,6 +18,7 @@ use crate::monitor::{Phase, StopDecision, VarianceMonitor};
 use crate::LearnerError;
 use anneal_datasets::sample::{Batch, Sampler};
 use anneal_datasets::Dataset;
+pub use anneal_tblog::CsvMirror;
 use burn::prelude::Device;
 use serde::{Deserialize, Serialize};
 use std::io::Write;
@@ -269,6 +270,7 @@ pub fn train(
         .append(true)
         .open(&metrics_path)
         .map_err(|e| LearnerError::io(&metrics_path, e))?;
+    let mut tb = metrics_mirror(out, &metrics_path, &monitor)?;
 
     let schedule = learner.schedule;
     let is_cont = opts.algo == Algo::Continuation;
@@ -369,6 +371,7 @@ pub fn train(
             write_metrics_row(
                 &mut metrics,
                 &metrics_path,
+                &mut tb,
                 &MetricsRow {
                     update: j + 1,
                     phase: &ph,
@@ -412,6 +415,7 @@ pub fn train(
                 tau = d.tau,
                 "stopping rule fired"
             );
+            rule_event(&mut tb, &d).map_err(|e| LearnerError::io(tb.path(), e))?;
             if is_cont && cfg.stop_at_trigger {
                 end = j + 1;
                 break;
@@ -459,10 +463,12 @@ pub struct MetricsRow<'a> {
     pub updates_per_s: f64,
 }
 
-/// Appends `row` to the metrics file `w` (at `path`, for errors) and flushes it.
+/// Appends `row` to the metrics file `w` (at `path`, for errors), flushes it, and writes the
+/// same row to the run's TensorBoard events (`tb`).
 pub fn write_metrics_row(
     w: &mut impl Write,
     path: &Path,
+    tb: &mut CsvMirror,
     row: &MetricsRow,
 ) -> Result<(), LearnerError> {
     let ratio = row
@@ -471,17 +477,55 @@ pub fn write_metrics_row(
         .map(|r| format!("{r}"))
         .unwrap_or_default();
     let [bc, critic, actor, q, kl, var_q] = row.losses;
-    writeln!(
-        w,
+    let line = format!(
         "{},{},{},{bc},{critic},{actor},{q},{kl},{var_q},{},{ratio},{:.2}",
         row.update,
         row.phase,
         row.tau,
         row.monitor.average(),
         row.updates_per_s
+    );
+    writeln!(w, "{line}")
+        .and_then(|_| w.flush())
+        .map_err(|e| LearnerError::io(path, e))?;
+    tb.line(&line).map_err(|e| LearnerError::io(tb.path(), e))
+}
+
+/// The TensorBoard mirror of a run's `metrics.csv` (FORMAT.md): scalars tagged
+/// `train/<column>`, replaying the rows the file holds (a resumed run's, cut back to its
+/// checkpoint) and, when the stopping rule has fired, its event. Shared by every training
+/// loop.
+pub fn metrics_mirror(
+    out: &Path,
+    metrics_path: &Path,
+    monitor: &VarianceMonitor,
+) -> Result<CsvMirror, LearnerError> {
+    let mut tb = CsvMirror::open(
+        out,
+        "metrics",
+        metrics_path,
+        METRICS_HEADER,
+        "update",
+        "train",
     )
-    .and_then(|_| w.flush())
-    .map_err(|e| LearnerError::io(path, e))
+    .map_err(|e| LearnerError::io(out, e))?;
+    if let Some(d) = &monitor.decision {
+        rule_event(&mut tb, d).map_err(|e| LearnerError::io(tb.path(), e))?;
+    }
+    Ok(tb)
+}
+
+/// The stopping rule's event in TensorBoard: at the update where y / x first exceeded the
+/// threshold, `rule/var_ratio` (that y / x), `rule/tau` and `rule/selected_update`.
+pub fn rule_event(tb: &mut CsvMirror, d: &StopDecision) -> std::io::Result<()> {
+    tb.scalars(
+        d.triggered_at as i64,
+        &[
+            ("rule/var_ratio", d.ratio),
+            ("rule/tau", d.tau),
+            ("rule/selected_update", d.selected_update as f64),
+        ],
+    )
 }
 
 /// The continuation method's answer after `end` updates (section 3.3): the checkpoint from

@@ -89,6 +89,8 @@ pub enum Legend {
     #[default]
     LowerRight,
     MiddleRight,
+    /// To the right of the plot (and of a second y axis), clear of the data.
+    Outside,
     Hidden,
 }
 
@@ -279,7 +281,30 @@ impl LineChart {
             &mut right.iter().flat_map(|(_, p, _)| p.iter().map(|q| q.1)),
         );
         let e = |e: DrawingAreaErrorKind<_>| e.to_string();
-        let mut b = ChartBuilder::on(area);
+        // Room for a legend outside the plot: the longest name at about 0.55 em per
+        // character, the marker and the box's margins.
+        let outside =
+            self.legend == Legend::Outside && self.series.iter().any(|s| !s.name.is_empty());
+        let legend_w = if outside {
+            let chars = self
+                .series
+                .iter()
+                .map(|s| s.name.chars().count())
+                .max()
+                .unwrap_or(0);
+            chars as i32 * fs * 55 / 100 + 64
+        } else {
+            0
+        };
+        // A legend outside gets its own strip on the right (plotters clamps what a chart
+        // draws to its plotting area, so it cannot go there).
+        let (plot_area, legend_area) = if outside {
+            let (a, b) = area.split_horizontally(w.saturating_sub(legend_w as u32));
+            (a, Some(b))
+        } else {
+            (area.clone(), None)
+        };
+        let mut b = ChartBuilder::on(&plot_area);
         b.caption(&self.title, (FONT, fs + 3))
             .margin(8)
             .margin_right(if right.is_empty() { 16 } else { 8 })
@@ -392,8 +417,55 @@ impl LineChart {
             Legend::LowerLeft => Some(SeriesLabelPosition::LowerLeft),
             Legend::LowerRight => Some(SeriesLabelPosition::LowerRight),
             Legend::MiddleRight => Some(SeriesLabelPosition::MiddleRight),
-            Legend::Hidden => None,
+            Legend::Outside | Legend::Hidden => None,
         };
+        if let Some(la) = &legend_area {
+            // Top aligned with the plot's frame: below the caption and the margin.
+            let mut y = fs + 3 + 8 + fs / 2;
+            let x0 = 4;
+            for (i, s) in self
+                .series
+                .iter()
+                .enumerate()
+                .filter(|(_, s)| !s.name.is_empty())
+            {
+                let c = s.colour.unwrap_or(PALETTE[i % PALETTE.len()]);
+                let c = RGBColor(c.0, c.1, c.2);
+                let ym = y + fs / 2;
+                match s.style {
+                    LineStyle::Solid => la
+                        .draw(&PathElement::new(
+                            vec![(x0, ym), (x0 + 22, ym)],
+                            c.stroke_width(s.width),
+                        ))
+                        .map_err(e)?,
+                    LineStyle::Dashed => la
+                        .draw(&DashedPathElement::new(
+                            vec![(x0, ym), (x0 + 22, ym)],
+                            6,
+                            3,
+                            c.stroke_width(s.width),
+                        ))
+                        .map_err(e)?,
+                    LineStyle::Band => la
+                        .draw(&Rectangle::new(
+                            [(x0, ym - 5), (x0 + 22, ym + 5)],
+                            c.mix(0.18).filled(),
+                        ))
+                        .map_err(e)?,
+                    LineStyle::Points => la
+                        .draw(&Circle::new(
+                            (x0 + 11, ym),
+                            2 + s.width as i32 / 2,
+                            c.filled(),
+                        ))
+                        .map_err(e)?,
+                }
+                la.draw(&Text::new(s.name.clone(), (x0 + 30, y), (FONT, fs)))
+                    .map_err(e)?;
+                y += fs + 7;
+            }
+        }
         if let Some(pos) = pos {
             if self.series.iter().any(|s| !s.name.is_empty()) {
                 chart

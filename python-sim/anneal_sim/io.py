@@ -281,10 +281,14 @@ def _header(b: np.ndarray, hlen: int, hcrc: int, p: str) -> _Bincode:
 
 def _columns(b: np.ndarray, columns: list[dict], p: str, verify: bool) -> dict[str, tuple[dict, np.ndarray]]:
     n = len(b)
+    last = 0
     for c in columns:
         end = c["offset"] + c["nbytes"]
         if end > n:
             raise FormatError(f"{p}: truncated: column {c['name']} needs bytes up to {end}, the file has {n}")
+        last = max(last, end)
+    if columns and n > last:
+        raise FormatError(f"{p}: inconsistent: {n - last} bytes after the last column, which ends at byte {last} (appended to?)")
     out = {}
     for c in columns:
         data = b[c["offset"] : c["offset"] + c["nbytes"]]

@@ -200,7 +200,18 @@ impl VecEnv {
     pub fn start(cfg: PoolConfig) -> Result<VecEnv> {
         if cfg.workers == 0 || cfg.envs_per_worker == 0 {
             return Err(BridgeError::Config(format!(
-                "workers ({}) and envs_per_worker ({}) must be at least 1",
+                "--workers ({}) and --envs-per-worker ({}) must be at least 1",
+                cfg.workers, cfg.envs_per_worker
+            )));
+        }
+        // Each worker is a process and each env a simulator in it: far past these a typo is
+        // more likely than a plan, and the machine would thrash before saying so.
+        const MAX_WORKERS: usize = 256;
+        const MAX_ENVS: usize = 1024;
+        if cfg.workers > MAX_WORKERS || cfg.envs_per_worker > MAX_ENVS {
+            return Err(BridgeError::Config(format!(
+                "--workers {} × --envs-per-worker {} is more than this bridge starts (at most \
+                 {MAX_WORKERS} sidecar processes of at most {MAX_ENVS} envs each); use fewer",
                 cfg.workers, cfg.envs_per_worker
             )));
         }

@@ -162,6 +162,9 @@ pub fn train(
         n_actions: ds.n_actions,
         config_hash: cfg.hash(),
     };
+    // One command per run directory at a time (see anneal_datasets::lock).
+    std::fs::create_dir_all(out).with_context(|| out.display().to_string())?;
+    let _lock = anneal_datasets::lock::lock_run_dir(out)?;
     if opts.resume {
         let saved = DiscreteConfig::load(&cfg_path).map_err(|e| {
             anyhow::anyhow!(
@@ -192,7 +195,6 @@ pub fn train(
                 out.display()
             );
         }
-        std::fs::create_dir_all(out).with_context(|| out.display().to_string())?;
         anneal_datasets::atomic_write(&cfg_path, cfg.to_toml().as_bytes())?;
         write_json(&out.join("run.json"), &info)?;
     }

@@ -111,6 +111,19 @@ pub fn run_collect(a: CollectArgs) -> Result<()> {
         action_variance: a.action_variance,
         command: std::env::args().collect::<Vec<_>>().join(" "),
     };
+    // Before any work: the output must be writable (the lock file beside it proves it) and
+    // no other command may be writing it.
+    if a.out.is_dir() {
+        bail!(
+            "--out {} is a directory; name the dataset file",
+            a.out.display()
+        );
+    }
+    if let Some(d) = a.out.parent().filter(|d| !d.as_os_str().is_empty()) {
+        std::fs::create_dir_all(d).with_context(|| format!("--out: creating {}", d.display()))?;
+    }
+    let _lock = anneal_datasets::lock::lock_output_file(&a.out)
+        .with_context(|| format!("--out {} cannot be written", a.out.display()))?;
     let mut pool = VecEnv::start(
         PoolConfig::new(&a.env)
             .workers(a.workers)
@@ -313,7 +326,7 @@ fn histograms(
         .y_label("share of episodes")
         .x_range(lo, hi)
         .y_range(0.0, top)
-        .legend(Legend::UpperRight)
+        .legend(Legend::Outside)
         .series(Series::band("episodes", &lower, &upper).colour(anneal_plot::PALETTE[0]))
         .series(Series::line("mean", vline(r.mean)).colour(anneal_plot::PALETTE[1]))
         .series(Series::dashed("mean + 1σ", vline(r.mean + r.std)).colour(anneal_plot::PALETTE[1]))
@@ -325,7 +338,7 @@ fn histograms(
     }
     fig.save_png(
         path,
-        (420 * cols as u32, 320 * rows.len().div_ceil(cols) as u32),
+        (560 * cols as u32, 320 * rows.len().div_ceil(cols) as u32),
     )
     .with_context(|| format!("writing {}", path.display()))?;
     Ok(())

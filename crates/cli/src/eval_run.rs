@@ -373,13 +373,32 @@ pub struct Background {
 }
 
 impl Background {
-    pub fn start(env_id: &str, episodes: usize, envs: usize, csv: &Path) -> Result<Self> {
+    /// `dims`: the dataset's (observation, action) sizes, which the env's must equal (a
+    /// dataset whose header names another env is refused here, as `eval --run` refuses it).
+    pub fn start(
+        env_id: &str,
+        dims: (usize, usize),
+        episodes: usize,
+        envs: usize,
+        csv: &Path,
+    ) -> Result<Self> {
         let pool = VecEnv::start(
             PoolConfig::new(env_id)
                 .workers(1)
                 .envs_per_worker(envs.max(1)),
         )
         .with_context(|| format!("starting a sidecar for {env_id}"))?;
+        let spec = pool.spec();
+        if (spec.obs.len(), spec.action.len()) != dims {
+            bail!(
+                "--eval-every: {env_id} (the dataset's env) has {}×{} observations × actions, \
+                 the dataset {}×{}; the dataset's header names the wrong env",
+                spec.obs.len(),
+                spec.action.len(),
+                dims.0,
+                dims.1
+            );
+        }
         let (tx, rx) = std::sync::mpsc::channel::<(u64, PolicyExport)>();
         let csv = csv.to_path_buf();
         let resumed = csv.exists();

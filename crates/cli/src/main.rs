@@ -99,7 +99,28 @@ enum BenchCmd {
     Train(bench_train::BenchTrainArgs),
 }
 
+/// A closed stdout (`anneal dataset info F | head -1`) ends the command quietly, as it ends
+/// `cat`: Rust's `println!` panics on EPIPE, and this hook turns that one panic into a silent
+/// exit. SIGPIPE itself stays ignored, so a write to a dead sidecar's pipe is an error, not
+/// a kill. Every other panic keeps the default report.
+fn quiet_on_closed_stdout() {
+    let default = std::panic::take_hook();
+    std::panic::set_hook(Box::new(move |info| {
+        let msg = info
+            .payload()
+            .downcast_ref::<String>()
+            .map(String::as_str)
+            .or_else(|| info.payload().downcast_ref::<&str>().copied())
+            .unwrap_or("");
+        if msg.contains("failed printing to stdout") && msg.contains("Broken pipe") {
+            std::process::exit(0);
+        }
+        default(info);
+    }));
+}
+
 fn main() {
+    quiet_on_closed_stdout();
     let cli = Cli::parse();
     let filter = cli
         .log

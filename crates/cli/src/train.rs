@@ -59,7 +59,7 @@ pub fn run(args: TrainArgs) -> Result<()> {
         out: args.out.clone(),
         resume: args.resume,
         device,
-        fused: args.backend.fused(),
+        backend: args.backend,
         snapshot_every: args.eval_every,
         dataset_path: Some(args.dataset.clone()),
     };
@@ -80,6 +80,7 @@ pub fn run(args: TrainArgs) -> Result<()> {
         Some(_) => Some(
             crate::eval_run::Background::start(
                 &ds.meta.env_id,
+                (ds.obs_dim, ds.act_dim),
                 args.eval_episodes,
                 args.eval_envs,
                 &args.out.join("eval-during.csv"),

@@ -211,6 +211,77 @@ fn collect_then_dataset_info() {
     assert!(text.contains("transitions:   500"), "{text}");
     assert!(text.contains("alpha:         0.5"), "{text}");
     assert!(text.contains("above mean+1σ"), "{text}");
+
+    // A closed stdout (`anneal dataset info F | head -0`) ends the command quietly.
+    let mut child = anneal()
+        .args(["dataset", "info"])
+        .arg(&out)
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    drop(child.stdout.take());
+    let done = child.wait_with_output().unwrap();
+    let e = String::from_utf8_lossy(&done.stderr);
+    assert!(
+        done.status.success() && e.is_empty(),
+        "{:?}: {e}",
+        done.status
+    );
+}
+
+#[test]
+fn collect_checks_its_output_and_sizes_before_any_work_and_removes_dead_writers_leftovers() {
+    let dir = tempfile::tempdir().unwrap();
+    let expert = counting_expert(dir.path());
+    let collect = |out: &std::path::Path, extra: &[&str]| {
+        anneal()
+            .args(["collect", "--env", "anneal/Counting-v0", "--alpha", "0.5"])
+            .args(["--samples", "200"])
+            .arg("--expert")
+            .arg(&expert)
+            .arg("--out")
+            .arg(out)
+            .args(extra)
+            .output()
+            .unwrap()
+    };
+    let refused = |o: &std::process::Output, what: &str| {
+        let e = String::from_utf8_lossy(&o.stderr).to_string();
+        assert!(!o.status.success(), "accepted, expected {what:?}");
+        assert!(
+            e.contains(what) && !e.contains("panicked"),
+            "expected {what:?} in: {e}"
+        );
+    };
+    // An output under a regular file cannot be written: refused before sidecars start.
+    let file = dir.path().join("plain.txt");
+    std::fs::write(&file, "x").unwrap();
+    let t0 = std::time::Instant::now();
+    refused(&collect(&file.join("d.anneal"), &[]), "--out");
+    assert!(t0.elapsed().as_secs_f64() < 5.0, "refused before any work");
+    // A pool no machine here can start.
+    refused(
+        &collect(
+            &dir.path().join("d.anneal"),
+            &["--envs-per-worker", "100000"],
+        ),
+        "more than this bridge starts",
+    );
+    // A dataset being written by another command: refused, naming it.
+    let out = dir.path().join("d.anneal");
+    let _held = anneal_datasets::lock::lock_output_file(&out).unwrap();
+    refused(&collect(&out, &[]), "in use by another anneal command");
+    drop(_held);
+    // A dead writer's temporary file (pid above Linux's pid_max) goes with the next write.
+    let stale = dir.path().join(".d.anneal.tmp-4194305");
+    std::fs::write(&stale, b"half a dataset").unwrap();
+    ok(&collect(&out, &[]));
+    assert!(!stale.exists(), "the dead writer's leftover is removed");
+    assert!(
+        !dir.path().join(".d.anneal.lock").exists(),
+        "the lock file goes when done"
+    );
 }
 
 #[test]

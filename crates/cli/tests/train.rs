@@ -365,6 +365,97 @@ fn bad_input_is_refused_with_a_clear_error() {
 }
 
 #[test]
+fn runs_cannot_be_mixed_resumed_on_other_inputs_or_sized_beyond_the_machine() {
+    let dir = tempfile::tempdir().unwrap();
+    let ds = dir.path().join("lin.anneal");
+    synthetic(&ds, 3000, false);
+    let refused = |o: &std::process::Output, what: &str| {
+        let e = String::from_utf8_lossy(&o.stderr).to_string();
+        assert!(
+            !o.status.success(),
+            "accepted, expected a refusal naming {what:?}"
+        );
+        assert!(e.contains(what), "expected {what:?} in: {e}");
+        assert!(!e.contains("panicked") && !e.contains("backtrace"), "{e}");
+        assert_eq!(e.trim().lines().count(), 1, "one line: {e}");
+    };
+
+    // Two commands on one run directory: the second is refused, naming the first.
+    let a = dir.path().join("a");
+    let mut first = anneal()
+        .args(["train", "--quiet", "--config"])
+        .arg(quick())
+        .arg("--dataset")
+        .arg(&ds)
+        .arg("--out")
+        .arg(&a)
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    let t0 = std::time::Instant::now();
+    while !a.join("run.json").exists() {
+        assert!(t0.elapsed().as_secs() < 60, "the first run did not start");
+        std::thread::sleep(std::time::Duration::from_millis(10));
+    }
+    let second = train(&quick(), &ds, &a, &["--resume"]);
+    assert!(
+        first.try_wait().unwrap().is_none(),
+        "the first run ended too soon to test"
+    );
+    refused(&second, "in use by another anneal command");
+    assert!(
+        String::from_utf8_lossy(&second.stderr).contains(&format!("pid {}", first.id())),
+        "{}",
+        String::from_utf8_lossy(&second.stderr)
+    );
+    assert!(
+        first.wait().unwrap().success(),
+        "the first run is not disturbed"
+    );
+
+    // Resume with inputs that change the result: another dataset (same shape), backend, seed.
+    let other = dir.path().join("other.anneal");
+    synthetic(&other, 2500, false);
+    refused(
+        &train(&quick(), &other, &a, &["--resume"]),
+        "the dataset's content differs",
+    );
+    refused(
+        &train(&quick(), &ds, &a, &["--resume", "--backend", "flex"]),
+        "--backend was fused, now flex",
+    );
+    refused(
+        &train(&quick(), &ds, &a, &["--resume", "--seed", "9"]),
+        "--seed was 0, now 9",
+    );
+    // The same dataset copied elsewhere is the same data.
+    let copy = dir.path().join("copy.anneal");
+    std::fs::copy(&ds, &copy).unwrap();
+    ok(&train(&quick(), &copy, &a, &["--resume"]));
+
+    // Values no run can use are refused before anything is written.
+    for (i, (line, what)) in [
+        ("actor_lr = nan", "actor_lr must be positive and finite"),
+        ("critic_lr = inf", "critic_lr must be positive and finite"),
+        (
+            "behavior_lr = -0.001",
+            "behavior_lr must be positive and finite",
+        ),
+        ("batch_size = 100000000", "GiB per update"),
+    ]
+    .into_iter()
+    .enumerate()
+    {
+        let cfg = dir.path().join(format!("bad{i}.toml"));
+        std::fs::write(&cfg, format!("{line}\n")).unwrap();
+        let out = dir.path().join(format!("bad{i}"));
+        refused(&train(&cfg, &ds, &out, &[]), what);
+        assert!(!out.exists(), "{line}: no run directory is left");
+    }
+}
+
+#[test]
 fn on_a_collected_hopper_dataset_bc_recovers_beta_and_kl_grows_as_tau_decays() {
     let dir = tempfile::tempdir().unwrap();
     let ds_path = dir.path().join("h.anneal");

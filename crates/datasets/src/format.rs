@@ -238,8 +238,10 @@ pub(crate) fn decode_header<H: serde::de::DeserializeOwned>(
     })
 }
 
-/// Every column of the table lies inside a file of `len` bytes (else: truncated).
+/// Every column of the table lies inside a file of `len` bytes (else: truncated), and the
+/// file ends where its last column does (else: bytes were appended).
 pub(crate) fn check_bounds(columns: &[Column], len: u64, path: &str) -> Result<(), FormatError> {
+    let mut last = 0u64;
     for c in columns {
         let end = c.offset.saturating_add(c.nbytes);
         if end > len {
@@ -250,6 +252,16 @@ pub(crate) fn check_bounds(columns: &[Column], len: u64, path: &str) -> Result<(
                 len,
             });
         }
+        last = last.max(end);
+    }
+    if !columns.is_empty() && len > last {
+        return Err(FormatError::Inconsistent {
+            path: path.to_string(),
+            msg: format!(
+                "{} bytes after the last column, which ends at byte {last} (appended to?)",
+                len - last
+            ),
+        });
     }
     Ok(())
 }
@@ -341,6 +353,37 @@ impl Dataset {
             return Err(format!("episodes cover {covered} rows of {n}"));
         }
         Ok(())
+    }
+
+    /// SHA-256 (hex) of the transitions: every column in a fixed order, little-endian, with
+    /// the sizes; not the metadata (a copy or an import of the same data hashes the same).
+    pub fn content_sha256(&self) -> String {
+        use sha2::{Digest, Sha256};
+        // Values are turned into bytes a block at a time: hashing them one by one costs more
+        // than the hash.
+        fn feed<T: Copy, const N: usize>(h: &mut Sha256, v: &[T], le: fn(T) -> [u8; N]) {
+            let mut buf = Vec::with_capacity(N * 8192);
+            for block in v.chunks(8192) {
+                buf.clear();
+                for &x in block {
+                    buf.extend_from_slice(&le(x));
+                }
+                h.update(&buf);
+            }
+        }
+        let mut h = Sha256::new();
+        for n in [self.len(), self.obs_dim, self.act_dim] {
+            h.update((n as u64).to_le_bytes());
+        }
+        feed(&mut h, &self.obs, f32::to_le_bytes);
+        feed(&mut h, &self.actions, f32::to_le_bytes);
+        feed(&mut h, &self.rewards, f64::to_le_bytes);
+        feed(&mut h, &self.next_obs, f32::to_le_bytes);
+        feed(&mut h, &self.terminated, |b| [b as u8]);
+        feed(&mut h, &self.truncated, |b| [b as u8]);
+        feed(&mut h, &self.episode, u32::to_le_bytes);
+        feed(&mut h, &self.step, u32::to_le_bytes);
+        h.finalize().iter().map(|b| format!("{b:02x}")).collect()
     }
 
     /// `truncated` with every episode's last transition flagged when it has no end flag: the

@@ -13,6 +13,7 @@ pub mod collect;
 pub mod format;
 pub mod frames;
 pub mod interchange;
+pub mod lock;
 pub mod policy;
 pub mod rollout;
 pub mod sample;
@@ -73,6 +74,7 @@ pub fn atomic_write_with(
         _ => PathBuf::from("."),
     };
     std::fs::create_dir_all(&dir).map_err(|e| DatasetError::io(&dir, e))?;
+    lock::remove_stale_temps(&dir);
     let name = path
         .file_name()
         .map(|n| n.to_string_lossy().into_owned())

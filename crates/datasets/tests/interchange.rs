@@ -310,6 +310,9 @@ fn python_reader_reads_what_rust_writes_and_refuses_what_rust_refuses() {
     let mut v = bytes.clone();
     v[8] = 9;
     cases.push(("version 9", v));
+    let mut v = bytes.clone();
+    v.extend_from_slice(b"garbage");
+    cases.push(("7 bytes after the last column", v));
     for (k, (what, b)) in cases.into_iter().enumerate() {
         let p = dir.path().join(format!("bad{k}.anneal"));
         std::fs::write(&p, &b).unwrap();

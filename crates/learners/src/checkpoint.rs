@@ -100,6 +100,7 @@ pub fn write_dir_atomically<E: From<LearnerError>>(
         _ => PathBuf::from("."),
     };
     std::fs::create_dir_all(&parent).map_err(|e| LearnerError::io(&parent, e))?;
+    anneal_datasets::lock::remove_stale_temps(&parent);
     let tmp = parent.join(format!(".{name}.tmp-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&tmp);
     std::fs::create_dir_all(&tmp).map_err(|e| LearnerError::io(&tmp, e))?;

@@ -391,10 +391,52 @@ impl TrainConfig {
         toml_hash(&self.to_toml())
     }
 
+    /// The config keys whose values differ between `self` and `other` (for a refused resume).
+    pub fn differing_keys(&self, other: &TrainConfig) -> Vec<String> {
+        let table =
+            |c: &TrainConfig| -> toml::Table { toml::from_str(&c.to_toml()).unwrap_or_default() };
+        let (a, b) = (table(self), table(other));
+        let mut keys: Vec<String> = a
+            .iter()
+            .filter(|(k, v)| b.get(*k) != Some(*v))
+            .map(|(k, v)| match b.get(k) {
+                Some(w) => format!("{k} = {v} in the run, {w} now"),
+                None => format!("{k}"),
+            })
+            .collect();
+        keys.extend(b.keys().filter(|k| !a.contains_key(*k)).cloned());
+        keys
+    }
+
     pub fn validate(&self) -> Result<(), LearnerError> {
         let bad = |m: String| Err(LearnerError::Config(m));
         if self.batch_size == 0 {
             return bad("batch_size must be positive".into());
+        }
+        // Learning rates and Adam's ε: positive and finite (written so that NaN fails).
+        let rates = [
+            ("actor_lr", self.actor_lr),
+            ("critic_lr", self.critic_lr),
+            ("behavior_lr", self.behavior_lr),
+            ("adam_eps", self.adam_eps),
+            ("max_abs_loss", self.max_abs_loss),
+        ];
+        if let Some((k, v)) = rates.iter().find(|(_, v)| !(*v > 0.0 && v.is_finite())) {
+            return bad(format!("{k} must be positive and finite, got {v}"));
+        }
+        let finite = [
+            ("tau0", self.tau0),
+            ("constant_tau", self.constant_tau),
+            ("init_log_std", self.init_log_std),
+            ("log_std_min", self.log_std_min),
+            ("log_std_max", self.log_std_max),
+            ("var_threshold", self.var_threshold),
+            ("cql_alpha", self.cql_alpha),
+            ("cql_lagrange_threshold", self.cql_lagrange_threshold),
+            ("brac_alpha", self.brac_alpha),
+        ];
+        if let Some((k, v)) = finite.iter().find(|(_, v)| !v.is_finite()) {
+            return bad(format!("{k} must be finite, got {v}"));
         }
         if self.num_critics == 0 {
             return bad("num_critics must be at least 1".into());

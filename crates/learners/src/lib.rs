@@ -72,6 +72,17 @@ impl std::str::FromStr for Backend {
 }
 
 impl Backend {
+    /// The name `--backend` takes.
+    pub fn name(self) -> &'static str {
+        match self {
+            Backend::Fused => "fused",
+            Backend::Flex => "flex",
+            Backend::NdArray => "ndarray",
+            Backend::Wgpu => "wgpu",
+            Backend::Cuda => "cuda",
+        }
+    }
+
     /// Whether the critics run on the fused CPU engine.
     pub fn fused(self) -> bool {
         self == Backend::Fused

@@ -32,8 +32,9 @@ pub struct RunOptions {
     pub resume: bool,
     /// The plain device of the backend chosen at the edge.
     pub device: Device,
-    /// Critics on the fused CPU engine (`crate::fused`).
-    pub fused: bool,
+    /// The backend (`fused`: the critics on the fused CPU engine, `crate::fused`); recorded
+    /// in `run.json`, and a resume must use the same one.
+    pub backend: crate::Backend,
     /// Hand π to the progress callback every this many updates.
     pub snapshot_every: Option<u64>,
     /// Where the dataset came from (recorded in `run.json`).
@@ -78,6 +79,13 @@ pub struct RunInfo {
     pub obs_dim: usize,
     pub act_dim: usize,
     pub config_hash: String,
+    /// SHA-256 of the dataset's columns (`Dataset::content_sha256`): a resume must train on
+    /// the same data, wherever the file now is. Absent in runs made before it was recorded.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub dataset_sha256: Option<String>,
+    /// The compute backend (`--backend`); absent in older runs.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub backend: Option<String>,
 }
 
 impl RunInfo {
@@ -122,6 +130,95 @@ pub struct PolicyFile {
 
 pub const METRICS_HEADER: &str =
     "update,phase,tau,bc_loss,critic_loss,actor_loss,q_mean,kl,var_q,var_avg,var_ratio,updates_per_s";
+
+/// About how many bytes one update's activations take, per the config: for each sample of
+/// the batch, the critic ensemble (online and target, each layer's values, gradients and a
+/// working copy) and the policy, times the action samples a baseline draws per state. An
+/// order of magnitude, to refuse a size no machine here can hold before anything is built.
+pub fn update_bytes(cfg: &TrainConfig, algo: Algo, obs_dim: usize, act_dim: usize) -> u128 {
+    let critic: u128 = cfg.critic_hidden.iter().map(|&h| h as u128).sum::<u128>() + 1;
+    let policy: u128 =
+        cfg.policy_hidden.iter().map(|&h| h as u128).sum::<u128>() + 2 * act_dim as u128;
+    let per_state =
+        cfg.num_critics as u128 * 2 * critic * 3 + policy * 3 + (2 * obs_dim + act_dim) as u128;
+    let samples = match algo {
+        Algo::Cql => 1 + 3 * cfg.cql_samples as u128,
+        Algo::Bcq => 1 + cfg.bcq_samples as u128,
+        Algo::Bear => 1 + cfg.bear_mmd_samples as u128,
+        Algo::Crr => 1 + cfg.crr_samples as u128,
+        Algo::Brac => 1 + cfg.brac_kl_samples as u128,
+        _ => 1,
+    };
+    cfg.batch_size as u128 * per_state * samples * 4
+}
+
+/// `MemAvailable` of `/proc/meminfo`, in bytes (None where it cannot be read).
+pub fn available_memory() -> Option<u128> {
+    let text = std::fs::read_to_string("/proc/meminfo").ok()?;
+    let line = text.lines().find(|l| l.starts_with("MemAvailable:"))?;
+    let kb: u128 = line.split_whitespace().nth(1)?.parse().ok()?;
+    Some(kb * 1024)
+}
+
+/// Refuses a batch (× networks) that would not fit in this machine's memory.
+fn check_memory(cfg: &TrainConfig, algo: Algo, od: usize, ad: usize) -> Result<(), LearnerError> {
+    let need = update_bytes(cfg, algo, od, ad);
+    let gib = |b: u128| b as f64 / (1u64 << 30) as f64;
+    match available_memory() {
+        Some(avail) if need > avail => Err(LearnerError::Config(format!(
+            "batch_size = {} needs about {:.1} GiB per update for {}'s networks; this machine \
+             has {:.1} GiB available: lower batch_size (the paper's is 100)",
+            cfg.batch_size,
+            gib(need),
+            algo,
+            gib(avail)
+        ))),
+        _ => Ok(()),
+    }
+}
+
+/// What a resumed run must share with the run it continues (`old`, from its `run.json`):
+/// everything that determines the result. The message names each difference in the user's
+/// terms.
+pub fn check_resume(old: &RunInfo, now: &RunInfo) -> Result<(), String> {
+    let mut diff = Vec::new();
+    if old.algo != now.algo {
+        diff.push(format!("--algo was {}, now {}", old.algo, now.algo));
+    }
+    if old.seed != now.seed {
+        diff.push(format!("--seed was {}, now {}", old.seed, now.seed));
+    }
+    if (old.obs_dim, old.act_dim) != (now.obs_dim, now.act_dim) {
+        diff.push(format!(
+            "the dataset's observation × action sizes were {}×{}, now {}×{}",
+            old.obs_dim, old.act_dim, now.obs_dim, now.act_dim
+        ));
+    }
+    if let (Some(a), Some(b)) = (&old.dataset_sha256, &now.dataset_sha256) {
+        if a != b {
+            diff.push(format!(
+                "the dataset's content differs (the run trained on {} with content sha256 {}, \
+                 --dataset {} has {})",
+                old.dataset.as_deref().unwrap_or("?"),
+                &a[..16.min(a.len())],
+                now.dataset.as_deref().unwrap_or("?"),
+                &b[..16.min(b.len())]
+            ));
+        }
+    }
+    if let (Some(a), Some(b)) = (&old.backend, &now.backend) {
+        if a != b {
+            diff.push(format!(
+                "--backend was {a}, now {b} (the result would not be the same run's)"
+            ));
+        }
+    }
+    if diff.is_empty() {
+        Ok(())
+    } else {
+        Err(diff.join("; "))
+    }
+}
 
 /// Checks that the dataset fits the config and is usable.
 pub fn check_dataset(cfg: &TrainConfig, ds: &Dataset) -> Result<(), LearnerError> {
@@ -178,6 +275,7 @@ pub fn train(
     }
     .validate()?;
     check_dataset(cfg, ds)?;
+    check_memory(cfg, opts.algo, ds.obs_dim, ds.act_dim)?;
     let out = &opts.out;
     let ckpt_root = out.join("checkpoints");
     let cfg_path = out.join("config.toml");
@@ -193,36 +291,34 @@ pub fn train(
         obs_dim: ds.obs_dim,
         act_dim: ds.act_dim,
         config_hash: cfg.hash(),
+        dataset_sha256: Some(ds.content_sha256()),
+        backend: Some(opts.backend.name().to_string()),
     };
+    // One command per run directory at a time, from before anything in it is read or
+    // written until this function returns (or the process dies).
+    std::fs::create_dir_all(out).map_err(|e| LearnerError::io(out, e))?;
+    let _lock = anneal_datasets::lock::lock_run_dir(out).map_err(|e| run_dir_err(e.to_string()))?;
     if opts.resume {
         let saved = TrainConfig::load(&cfg_path)
             .map_err(|e| run_dir_err(format!("cannot resume, no usable config.toml: {e}")))?;
         if saved != *cfg {
-            return Err(run_dir_err(
-                "cannot resume with a different config than the run's config.toml".into(),
-            ));
+            return Err(run_dir_err(format!(
+                "cannot resume with a different config than the run's config.toml (keys that \
+                 differ: {})",
+                saved.differing_keys(cfg).join(", ")
+            )));
         }
         let text = std::fs::read_to_string(out.join("run.json"))
             .map_err(|e| LearnerError::io(&out.join("run.json"), e))?;
         let old: RunInfo =
             serde_json::from_str(&text).map_err(|e| run_dir_err(format!("run.json: {e}")))?;
-        if old.algo != opts.algo
-            || old.seed != opts.seed
-            || old.obs_dim != ds.obs_dim
-            || old.act_dim != ds.act_dim
-        {
-            return Err(run_dir_err(format!(
-                "cannot resume: the run was {} with seed {} on {}×{} data",
-                old.algo, old.seed, old.obs_dim, old.act_dim
-            )));
-        }
+        check_resume(&old, &info).map_err(|m| run_dir_err(format!("cannot resume: {m}")))?;
     } else {
         if out.join("run.json").exists() || ckpt_root.exists() {
             return Err(run_dir_err(
                 "already holds a run: pass --resume to continue it, or choose another --out".into(),
             ));
         }
-        std::fs::create_dir_all(out).map_err(|e| LearnerError::io(out, e))?;
         anneal_datasets::atomic_write(&cfg_path, cfg.to_toml().as_bytes())
             .map_err(|e| run_dir_err(e.to_string()))?;
         let text = serde_json::to_string_pretty(&info).expect("serialises");
@@ -238,7 +334,7 @@ pub fn train(
         opts.seed,
         &opts.device,
     );
-    if opts.fused {
+    if opts.backend.fused() {
         learner.use_fused();
     }
     let mut sampler = Sampler::new(ds, opts.seed);

@@ -131,9 +131,7 @@ fn reproduce_atari_smoke_runs_every_stage_and_reuses_them() {
     assert!(metrics.contains(",regularised,0.25,"), "{metrics}");
     // TensorBoard's reader sees one point per row: the DQN's curve (an episode each; the smoke
     // DQN may finish none) and Ours' metrics.
-    let python = std::env::var_os("ANNEAL_PYTHON")
-        .map(PathBuf::from)
-        .unwrap_or_else(|| root().join(".venv/bin/python"));
+    let python = sim_bridge::default_python();
     for (dir, tag, csv) in [
         (g.join("dqn"), "dqn/return", g.join("dqn/curve.csv")),
         (

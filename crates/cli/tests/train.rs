@@ -126,10 +126,10 @@ fn ok(o: &std::process::Output) {
 }
 
 fn python(script: &str) -> String {
-    let py = std::env::var_os("ANNEAL_PYTHON")
-        .map(PathBuf::from)
-        .unwrap_or_else(|| root().join(".venv/bin/python"));
-    let o = Command::new(py).args(["-c", script]).output().unwrap();
+    let o = Command::new(sim_bridge::default_python())
+        .args(["-c", script])
+        .output()
+        .unwrap();
     ok(&o);
     String::from_utf8_lossy(&o.stdout).into_owned()
 }

@@ -259,9 +259,7 @@ mod tests {
         std::fs::create_dir_all(&dir).unwrap();
         let csv = dir.join("m.csv");
         std::fs::write(&csv, "update,phase,loss\n50,bc,1.5\n100,bc,\n").unwrap();
-        let a = CsvMirror::open(&dir, "m", &csv, "update,phase,loss", "update", "train").unwrap();
-        let first = a.path().to_path_buf();
-        drop(a);
+        drop(CsvMirror::open(&dir, "m", &csv, "update,phase,loss", "update", "train").unwrap());
         let mut b =
             CsvMirror::open(&dir, "m", &csv, "update,phase,loss", "update", "train").unwrap();
         b.line("150,bc,0.5").unwrap();
@@ -286,7 +284,6 @@ mod tests {
             records += 1;
         }
         assert_eq!(records, 3);
-        let _ = first;
         std::fs::remove_dir_all(&dir).unwrap();
     }
 }

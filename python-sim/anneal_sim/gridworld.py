@@ -1,7 +1,7 @@
 """``anneal/GridWorld-v0``: the 9×9 grid world of the paper's appendix C.1.
 
 The same MDP exists as an exact tabular model in Rust (``crates/gridworld/src/model.rs``);
-``crates/gridworld/tests/bridge.rs`` steps this env through the sim bridge and checks every
+``tests/gridworld.rs`` steps this env through the sim bridge and checks every
 transition against that model. Layout (row 0 at the top; ``S`` the start, ``[r]`` terminals
 with the reward for entering them)::
 

@@ -1,6 +1,6 @@
 """anneal_sim.io on files made here: CSV tables, run directories, and the refusals that need no
 Rust-written file. That the reader matches the Rust reader on real files is checked from the
-Rust side (crates/datasets/tests/interchange.rs, crates/cli/tests/train.rs), which writes them."""
+Rust side (tests/datasets/interchange.rs, tests/cli/train.rs), which writes them."""
 
 import numpy as np
 import pytest

@@ -3,7 +3,7 @@
 //! format round-trips and refuses truncated, corrupted, wrong-version and foreign files; the
 //! sampler's terminal flags, rows, determinism and allocation.
 
-mod common;
+use crate::util::datasets as common;
 
 use anneal_datasets::format::Metadata;
 use anneal_datasets::frames::{
@@ -11,7 +11,6 @@ use anneal_datasets::frames::{
     FrameStacker, FRAMES_VERSION, FRAME_LEN, OBS_LEN, STACK,
 };
 use anneal_datasets::{DatasetError, FormatError};
-use std::path::{Path, PathBuf};
 use std::process::Command;
 
 const N_ACTIONS: u32 = 6;
@@ -496,20 +495,6 @@ fn sampler_flags_rows_determinism_and_no_allocation() {
     }
 }
 
-/// The sidecar venv's Python (`ANNEAL_PYTHON` overrides it).
-fn venv_python() -> PathBuf {
-    if let Some(p) = std::env::var_os("ANNEAL_PYTHON") {
-        return PathBuf::from(p);
-    }
-    let p = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../.venv/bin/python");
-    assert!(
-        p.exists(),
-        "{} is missing: run ./scripts/setup to create the venv (gymnasium, numpy)",
-        p.display()
-    );
-    p
-}
-
 /// A tiny env whose reset shows frame 0 of its episode and whose step `k` shows frame `k`,
 /// terminating after the episode's length, through one `FrameStackObservation` wrapper over
 /// all episodes; writes the frames served and the wrapper's stacks, in order.
@@ -562,7 +547,7 @@ fn stacks_equal_gymnasium_frame_stack_observation() {
     let dir = tempfile::tempdir().unwrap();
     let lengths = [1usize, 2, 3, 7, 5];
     let (frames_path, stacks_path) = (dir.path().join("frames.raw"), dir.path().join("stacks.raw"));
-    let out = Command::new(venv_python())
+    let out = Command::new(sim_bridge::default_python())
         .arg("-c")
         .arg(GYM_SCRIPT)
         .arg(serde_json::to_string(&lengths).unwrap())

@@ -1,7 +1,7 @@
 //! The on-disk format: lossless round trip, and a clear refusal of truncated, corrupted,
 //! wrong-version and foreign files. Sampling and splits on a real file.
 
-mod common;
+use crate::util::datasets as common;
 
 use anneal_datasets::format::{Dataset, FORMAT_VERSION};
 use anneal_datasets::sample::{return_stats, split_by_episode, Batch, Sampler};

@@ -3,26 +3,17 @@
 //! table, the curves and the report; a rerun reuses everything. Then `anneal atari train`
 //! killed midway resumes from its newest checkpoint.
 
-use std::path::{Path, PathBuf};
+use crate::util::{anneal, repo, with_python};
+use std::path::Path;
 use std::process::Command;
-
-fn root() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("../..")
-}
-
-fn python_env(c: &mut Command) {
-    if std::env::var_os("ANNEAL_PYTHON").is_none() {
-        c.env("ANNEAL_PYTHON", root().join(".venv/bin/python"));
-    }
-}
 
 /// Runs the smoke preset into `out`; its (stdout, stderr).
 fn reproduce(out: &Path) -> (String, String) {
-    let mut c = Command::new(root().join("scripts/reproduce-atari"));
+    let mut c = Command::new(repo().join("scripts/reproduce-atari"));
     c.env("ANNEAL", env!("CARGO_BIN_EXE_anneal"));
     // stderr is a pipe here, so the stages' progress comes as plain lines, one per 0.2 s.
     c.env("ANNEAL_PROGRESS_EVERY", "0.2");
-    python_env(&mut c);
+    with_python(&mut c);
     let o = c
         .args(["--smoke", "--out", out.to_str().unwrap()])
         .args([
@@ -202,7 +193,7 @@ fn reproduce_atari_smoke_runs_every_stage_and_reuses_them() {
         let e = e.unwrap();
         std::fs::copy(e.path(), dst.join(e.file_name())).unwrap();
     }
-    let o = Command::new(env!("CARGO_BIN_EXE_anneal"))
+    let o = anneal()
         .args(["atari", "train", "--quiet", "--resume"])
         .arg("--config")
         .arg(run.join("config.toml"))
@@ -221,7 +212,7 @@ fn reproduce_atari_smoke_runs_every_stage_and_reuses_them() {
     let last = m.lines().last().unwrap();
     assert!(last.starts_with("40,"), "{last}");
     // A fresh run into a directory that holds one is refused.
-    let o = Command::new(env!("CARGO_BIN_EXE_anneal"))
+    let o = anneal()
         .args(["atari", "train", "--quiet"])
         .arg("--config")
         .arg(run.join("config.toml"))

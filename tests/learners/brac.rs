@@ -2,7 +2,7 @@
 //! the two phases (β alone, then β frozen), and learning on the small task with a known
 //! optimum a policy clearly better than the data's.
 
-mod common;
+use crate::util::learners as common;
 
 use anneal_learners::algo::{export, Learner, Which};
 use anneal_learners::brac::{alpha_dual_grad, sampled_kl};

@@ -1,7 +1,7 @@
 //! Interchange with the real h5py and minari packages: ours → Minari → ours is lossless, and
 //! D4RL-layout files import with the right counts, terminals and timeouts.
 
-mod common;
+use crate::util::datasets as common;
 
 use anneal_datasets::interchange::{export_minari, import_d4rl, import_minari};
 use std::process::Command;

@@ -7,7 +7,7 @@ use sim_bridge::{PoolConfig, VecEnv};
 use std::path::PathBuf;
 
 fn expert() -> ExpertFile {
-    let p = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../assets/experts/Hopper-v5.json");
+    let p = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("assets/experts/Hopper-v5.json");
     ExpertFile::load(&p).unwrap()
 }
 

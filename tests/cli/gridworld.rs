@@ -1,12 +1,8 @@
 //! `anneal gridworld exact|batch --quick` end to end: the binary runs (the batch command with a
 //! real sidecar), writes every figure and a summary.md with both sections.
 
+use crate::util::anneal;
 use std::path::Path;
-use std::process::Command;
-
-fn anneal() -> Command {
-    Command::new(env!("CARGO_BIN_EXE_anneal"))
-}
 
 fn run(args: &[&str]) -> String {
     let out = anneal().args(args).output().unwrap();

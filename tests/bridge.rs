@@ -1,7 +1,7 @@
 //! The bridge end to end, with real sidecar processes: exact episode boundaries, equality with
 //! gymnasium stepped in-process, failures within a bound, isolation of pools, bad input.
 
-mod common;
+use crate::util::bridge as common;
 
 use common::*;
 use rand::{Rng, SeedableRng};

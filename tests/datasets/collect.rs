@@ -1,16 +1,12 @@
 //! Collection through the real bridge: exact replay of a Hopper dataset, and termination /
 //! truncation stored right at episode ends.
 
+use crate::util::repo;
 use anneal_datasets::collect::{collect, CollectConfig};
 use anneal_datasets::policy::{Evaluation, ExpertFile, LinearPolicy};
 use anneal_datasets::Dataset;
 use sim_bridge::{PoolConfig, VecEnv};
-use std::path::PathBuf;
 use std::process::Command;
-
-fn repo() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../..")
-}
 
 fn cfg(alpha: f64, samples: usize, seed: u64) -> CollectConfig {
     CollectConfig {

@@ -3,24 +3,19 @@
 //! reuses everything, and a run whose end was lost is resumed and evaluated again. Then every
 //! baseline of Table 1 through the same script, and `anneal compare --best` over a grid.
 
+use crate::util::{anneal, repo, with_python};
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
-fn root() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("../..")
-}
-
 fn reproduce(out: &Path) -> String {
-    let quick = root().join("configs/quick.toml");
+    let quick = repo().join("configs/quick.toml");
     reproduce_with(out, "ours,constant1,bc", "600", &quick)
 }
 
 fn reproduce_with(out: &Path, methods: &str, updates: &str, config: &Path) -> String {
-    let mut c = Command::new(root().join("scripts/reproduce-mujoco"));
+    let mut c = Command::new(repo().join("scripts/reproduce-mujoco"));
     c.env("ANNEAL", env!("CARGO_BIN_EXE_anneal"));
-    if std::env::var_os("ANNEAL_PYTHON").is_none() {
-        c.env("ANNEAL_PYTHON", root().join(".venv/bin/python"));
-    }
+    with_python(&mut c);
     let o = c
         .args(["--out", out.to_str().unwrap()])
         .args(["--samples", "3000", "--updates", updates, "--episodes", "3"])
@@ -126,7 +121,7 @@ fn every_baseline_trains_evaluates_and_appears_in_the_table_and_best_keeps_a_fam
     let out = dir.path().join("repro");
     // The quick profile with small VAE / perturbation networks and short warm-ups.
     let cfg = dir.path().join("baselines.toml");
-    let mut text = std::fs::read_to_string(root().join("configs/quick.toml")).unwrap();
+    let mut text = std::fs::read_to_string(repo().join("configs/quick.toml")).unwrap();
     text.push_str(
         "vae_hidden = [64, 64]\nbcq_perturb_hidden = [64, 64]\ncql_bc_warmup = 50\n\
          bear_warmup = 50\nbrac_behavior_updates = 100\ncql_samples = 4\n",
@@ -175,7 +170,7 @@ fn every_baseline_trains_evaluates_and_appears_in_the_table_and_best_keeps_a_fam
         .split(',')
         .map(|m| runs.join(format!("{m}-s0")))
         .collect();
-    let o = Command::new(env!("CARGO_BIN_EXE_anneal"))
+    let o = anneal()
         .arg("compare")
         .args(&run_dirs)
         .arg("--best")

@@ -337,7 +337,7 @@ fn unknown_config_keys_are_refused_by_name() {
         .unwrap_err()
         .to_string();
     assert!(e.contains("var_window"), "{e}");
-    let shipped = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../configs");
+    let shipped = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("configs");
     for f in [
         "quick.toml",
         "paper-hopper.toml",

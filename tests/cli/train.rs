@@ -1,24 +1,13 @@
 //! `anneal train` end to end: a synthetic linear dataset (fast, no sidecar), resume after a
 //! kill, bad input, and a collected Hopper dataset (behavior cloning, KL growth as τ decays).
 
+use crate::util::{anneal, ok, repo};
 use anneal_datasets::{Dataset, EpisodeInfo, Metadata};
 use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
 
-fn anneal() -> Command {
-    let mut c = Command::new(env!("CARGO_BIN_EXE_anneal"));
-    if std::env::var_os("ANNEAL_PYTHON").is_none() {
-        c.env("ANNEAL_PYTHON", root().join(".venv/bin/python"));
-    }
-    c
-}
-
-fn root() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("../..")
-}
-
 fn quick() -> PathBuf {
-    root().join("configs/quick.toml")
+    repo().join("configs/quick.toml")
 }
 
 /// A linear system s' = 0.9 s + 0.1 a, r = −|s|², episodes of 50 steps (truncated), β = N(−0.5 s, 0.5²).
@@ -114,15 +103,6 @@ fn train(cfg: &Path, ds: &Path, out: &Path, extra: &[&str]) -> std::process::Out
         .args(extra)
         .output()
         .unwrap()
-}
-
-fn ok(o: &std::process::Output) {
-    assert!(
-        o.status.success(),
-        "{}\n{}",
-        String::from_utf8_lossy(&o.stdout),
-        String::from_utf8_lossy(&o.stderr)
-    );
 }
 
 fn python(script: &str) -> String {
@@ -470,7 +450,7 @@ fn on_a_collected_hopper_dataset_bc_recovers_beta_and_kl_grows_as_tau_decays() {
             "4000",
             "--expert",
         ])
-        .arg(root().join("assets/experts/Hopper-v5.json"))
+        .arg(repo().join("assets/experts/Hopper-v5.json"))
         .arg("--out")
         .arg(&ds_path)
         .output()

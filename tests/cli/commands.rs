@@ -1,27 +1,11 @@
 //! The `anneal` binary end to end, with real sidecars.
 
+use crate::util::{anneal, ok, repo};
 use std::process::Command;
-
-fn anneal() -> Command {
-    Command::new(env!("CARGO_BIN_EXE_anneal"))
-}
-
-/// Fails the test with the command's stderr unless it succeeded.
-fn ok(out: &std::process::Output) {
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-}
-
-fn repo() -> std::path::PathBuf {
-    std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../..")
-}
 
 #[test]
 fn an_installed_anneal_outside_the_repository_finds_its_sidecar_and_experts() {
-    // What `cargo install --path crates/cli` makes: the binary copied elsewhere, run from a
+    // What `cargo install --path .` makes: the binary copied elsewhere, run from a
     // directory outside the clone, without ANNEAL_PYTHON.
     let dir = tempfile::tempdir().unwrap();
     let bin = dir.path().join("bin");

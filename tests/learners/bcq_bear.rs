@@ -3,7 +3,7 @@
 //! direction, BCQ's policy read back from a checkpoint, and learning on the small continuous
 //! task with a known optimum a policy clearly better than the data's.
 
-mod common;
+use crate::util::learners as common;
 
 use anneal_learners::algo::{Learner, Which};
 use anneal_learners::baselines::{Mlp, Vae};

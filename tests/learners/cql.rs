@@ -2,7 +2,7 @@
 //! Lagrange multiplier's direction, and learning on a small continuous task with a known
 //! optimum a policy clearly better than the data's.
 
-mod common;
+use crate::util::learners as common;
 
 use anneal_learners::algo::{Learner, Which};
 use anneal_learners::cql::{cql_h_regulariser, cql_rho_regulariser, logsumexp3, ScalarAdam};

@@ -2,7 +2,7 @@
 //! computations on tiny fixed batches, the direction of ABM's dual step on η, and learning on
 //! the small continuous task with a known optimum a policy clearly better than the data's.
 
-mod common;
+use crate::util::learners as common;
 
 use anneal_learners::abm::{abm_prior_loss, abm_weights, eta_dual_step, LOG_ETA};
 use anneal_learners::algo::{Learner, Which};

@@ -24,10 +24,20 @@ def _parser() -> argparse.ArgumentParser:
     s.add_argument("--num-envs", type=int, required=True, help="number of envs served")
     s.add_argument("--seed", type=int, required=True, help="env i's first unseeded reset uses seed + i")
     s.add_argument("--env-kwargs", default=None, help="JSON object of kwargs for gymnasium.make")
-    s.add_argument("--import", dest="imports", action="append", default=[], metavar="MODULE",
-                   help="import MODULE first (it registers envs); repeatable")
-    s.add_argument("--spin-us", type=float, default=200.0,
-                   help="poll for a request this long before blocking on the event (default 200)")
+    s.add_argument(
+        "--import",
+        dest="imports",
+        action="append",
+        default=[],
+        metavar="MODULE",
+        help="import MODULE first (it registers envs); repeatable",
+    )
+    s.add_argument(
+        "--spin-us",
+        type=float,
+        default=200.0,
+        help="poll for a request this long before blocking on the event (default 200)",
+    )
     s.add_argument("--allow-nonfinite", action="store_true", help="accept NaN/inf Box actions")
     return p
 
@@ -51,10 +61,14 @@ def main(argv=None) -> int:
 def _missing(e: ImportError) -> int:
     mod = (getattr(e, "name", None) or "").split(".")[0]
     if mod in _PACKAGES:
-        sys.stderr.write(f"error: Python package '{_PACKAGES[mod]}' is missing; install with: pip install -e python-sim\n")
+        sys.stderr.write(
+            f"error: Python package '{_PACKAGES[mod]}' is missing; install with: pip install -e python-sim\n"
+        )
     else:
-        sys.stderr.write(f"error: cannot import a required module ({' '.join(str(e).split())}); "
-                         f"install with: pip install -e python-sim\n")
+        sys.stderr.write(
+            f"error: cannot import a required module ({' '.join(str(e).split())}); "
+            f"install with: pip install -e python-sim\n"
+        )
     return 2
 
 

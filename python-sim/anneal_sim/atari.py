@@ -20,7 +20,7 @@ count too).
 
 from __future__ import annotations
 
-from typing import Any, Optional
+from typing import Any
 
 #: The known values of the ``preprocess`` kwarg.
 KNOWN = ("dqn",)
@@ -43,7 +43,7 @@ class PreprocessError(ValueError):
     """A ``preprocess`` kwarg that cannot be honoured (the sidecar reports it at start-up)."""
 
 
-def split_kwargs(env_id: str, kwargs: dict[str, Any]) -> tuple[Optional[str], dict[str, Any]]:
+def split_kwargs(env_id: str, kwargs: dict[str, Any]) -> tuple[str | None, dict[str, Any]]:
     """Pops ``preprocess`` from (a copy of) ``kwargs``; checks it against ``env_id``.
 
     Returns ``(preprocess or None, remaining kwargs)``. Raises :class:`PreprocessError` for an
@@ -59,9 +59,7 @@ def split_kwargs(env_id: str, kwargs: dict[str, Any]) -> tuple[Optional[str], di
             f"unknown preprocess value {pre!r} in the env kwargs (known: {', '.join(map(repr, KNOWN))})"
         )
     if not is_ale_id(env_id):
-        raise PreprocessError(
-            f"preprocess {pre!r} needs an Atari (ALE) env id such as 'ALE/Pong-v5', got '{env_id}'"
-        )
+        raise PreprocessError(f"preprocess {pre!r} needs an Atari (ALE) env id such as 'ALE/Pong-v5', got '{env_id}'")
     if "frameskip" in rest:
         raise PreprocessError(
             f"preprocess {pre!r} skips frames itself (4 per step, over an env made with frameskip=1); "
@@ -99,10 +97,9 @@ def make(env_id: str, preprocess: str, **make_kwargs: Any):
     """
     if preprocess not in KNOWN:
         raise PreprocessError(f"unknown preprocess value {preprocess!r} (known: {', '.join(map(repr, KNOWN))})")
+    import ale_py
     import gymnasium
     from gymnasium.wrappers import AtariPreprocessing
-
-    import ale_py
 
     gymnasium.register_envs(ale_py)
     env = gymnasium.make(env_id, frameskip=1, **make_kwargs)

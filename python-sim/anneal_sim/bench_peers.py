@@ -206,8 +206,15 @@ def collectloop(policy_file: str, alpha: float, samples: int, seed: int, out: st
         else:
             obs = nxt
     collect_s = time.perf_counter() - t0
-    np.savez(out, observations=obs_a, actions=act_a, rewards=rew_a,
-             next_observations=nxt_a, terminals=term_a, timeouts=trunc_a)
+    np.savez(
+        out,
+        observations=obs_a,
+        actions=act_a,
+        rewards=rew_a,
+        next_observations=nxt_a,
+        terminals=term_a,
+        timeouts=trunc_a,
+    )
     secs = time.perf_counter() - t0
     t1 = time.perf_counter()
     with np.load(out) as z:

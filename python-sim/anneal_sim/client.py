@@ -25,7 +25,7 @@ import sys
 import threading
 import time
 import uuid
-from typing import Optional, Sequence
+from collections.abc import Sequence
 
 import numpy as np
 
@@ -47,6 +47,7 @@ class Sidecar:
         self._t.start()
 
     def _drain(self) -> None:
+        assert self.proc.stderr is not None
         for line in self.proc.stderr:
             self._stderr.append(line)
 
@@ -56,7 +57,7 @@ class Sidecar:
             self._t.join(timeout=0.5)
         return "".join(self._stderr)
 
-    def poll(self) -> Optional[int]:
+    def poll(self) -> int | None:
         return self.proc.poll()
 
     def wait(self, timeout: float) -> int:
@@ -83,25 +84,40 @@ def spawn(
     env_id: str,
     num_envs: int = 1,
     seed: int = 0,
-    env_kwargs: Optional[dict] = None,
+    env_kwargs: dict | None = None,
     extra_args: Sequence[str] = (),
     python: str = sys.executable,
     ready_timeout: float = 60.0,
-    env: Optional[dict] = None,
+    env: dict | None = None,
 ) -> Sidecar:
     """Starts a sidecar and waits for its READY line; raises SidecarError if it exits first.
 
     ``env`` is the child's environment (default: this process's)."""
-    cmd = [python, "-m", "anneal_sim", "serve", "--service", service, "--env", env_id,
-           "--num-envs", str(num_envs), "--seed", str(seed)]
+    cmd = [
+        python,
+        "-m",
+        "anneal_sim",
+        "serve",
+        "--service",
+        service,
+        "--env",
+        env_id,
+        "--num-envs",
+        str(num_envs),
+        "--seed",
+        str(seed),
+    ]
     if env_kwargs:
         cmd += ["--env-kwargs", json.dumps(env_kwargs)]
     cmd += list(extra_args)
-    proc = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+    proc = subprocess.Popen(
+        cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env
+    )
     car = Sidecar(proc)
     ready = threading.Event()
 
     def read_stdout():
+        assert proc.stdout is not None
         for line in proc.stdout:
             if line.strip() == READY_LINE:
                 ready.set()
@@ -118,7 +134,7 @@ def spawn(
 class Client:
     """Opens the four services of a ready sidecar and sends one request at a time."""
 
-    def __init__(self, service: str, proc: Optional[Sidecar] = None, timeout_s: float = 10.0, spin_us: float = 200.0):
+    def __init__(self, service: str, proc: Sidecar | None = None, timeout_s: float = 10.0, spin_us: float = 200.0):
         import iceoryx2 as iox
 
         iox.set_log_level_from_env_or(iox.LogLevel.Warn)
@@ -127,7 +143,7 @@ class Client:
         self.timeout_s = timeout_s
         self.spin_ns = int(spin_us * 1000)
         self.seq = 0
-        self._spec: Optional[P.Spec] = None
+        self._spec: P.Spec | None = None
         node = iox.NodeBuilder.new().signal_handling_mode(iox.SignalHandlingMode.Disabled).create(iox.ServiceType.Ipc)
         self.node = node
 
@@ -173,7 +189,7 @@ class Client:
         s.assume_init().send()
         self.notifier.notify()
 
-    def receive(self, seq: Optional[int]) -> bytes:
+    def receive(self, seq: int | None) -> bytes:
         """Waits for the reply with ``seq`` (any reply if None) and returns its bytes."""
         receive = self.sub.receive
         deadline = time.monotonic() + self.timeout_s
@@ -188,9 +204,7 @@ class Client:
                 sample = receive()
                 if sample is None:
                     if self.proc is not None and self.proc.poll() is not None:
-                        raise SidecarError(
-                            f"sidecar exited with status {self.proc.poll()}: {self.proc.stderr.strip()}"
-                        )
+                        raise SidecarError(f"sidecar exited with status {self.proc.poll()}: {self.proc.stderr.strip()}")
                     if time.monotonic() > deadline:
                         raise SidecarError(f"no reply within {self.timeout_s} s")
                     continue
@@ -210,7 +224,7 @@ class Client:
         self._spec = P.decode_spec_reply(self.request(P.encode_spec_request(self.next_seq())))
         return self._spec
 
-    def reset(self, indices: Sequence[int], seeds: Optional[Sequence[Optional[int]]] = None):
+    def reset(self, indices: Sequence[int], seeds: Sequence[int | None] | None = None):
         spec = self._spec or self.spec()
         if seeds is None:
             seeds = [None] * len(indices)

@@ -6,7 +6,7 @@
 
 from __future__ import annotations
 
-from typing import Any, Optional
+from typing import Any
 
 import gymnasium as gym
 import numpy as np
@@ -25,7 +25,7 @@ class NoopEnv(gym.Env):
     The returned observation is one read-only array shared by every step.
     """
 
-    metadata = {"render_modes": []}
+    metadata: dict = {"render_modes": []}
 
     def __init__(self, obs_shape=(4,), obs_dtype: str = "float32", act_dim: int = 1, act_n: int = 2):
         shape = tuple(int(d) for d in obs_shape)
@@ -45,7 +45,7 @@ class NoopEnv(gym.Env):
         self._obs.flags.writeable = False
         self._info: dict = {}
 
-    def reset(self, *, seed: Optional[int] = None, options: Optional[dict] = None):
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
         super().reset(seed=seed)
         return self._obs, {}
 
@@ -63,7 +63,7 @@ class CountingEnv(gym.Env):
     ``max_episode_steps``; use :func:`make` so that a ``trunc_len`` kwarg also sets it).
     """
 
-    metadata = {"render_modes": []}
+    metadata: dict = {"render_modes": []}
 
     def __init__(self, term_len: int = 5, trunc_len: int = COUNTING_DEFAULT_TRUNC_LEN):
         self.term_len = int(term_len)
@@ -78,7 +78,7 @@ class CountingEnv(gym.Env):
     def _obs(self) -> np.ndarray:
         return np.array([self._seed, self._e, self._t, self._a], dtype=np.float32)
 
-    def reset(self, *, seed: Optional[int] = None, options: Optional[dict] = None):
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
         super().reset(seed=seed)
         if seed is not None:
             self._seed = int(seed)

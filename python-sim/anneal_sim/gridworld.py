@@ -27,8 +27,6 @@ with the reward for entering them)::
 
 from __future__ import annotations
 
-from typing import Optional
-
 import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
@@ -49,12 +47,12 @@ def state_index(row: int, col: int) -> int:
 class GridWorldEnv(gym.Env):
     """The grid world; see the module docstring for the layout and the conventions."""
 
-    metadata = {"render_modes": []}
+    metadata: dict = {"render_modes": []}
 
     def __init__(self):
         self.observation_space = spaces.Box(0.0, float(SIZE * SIZE - 1), (1,), np.float32)
         self.action_space = spaces.Discrete(4)
-        self._pos: Optional[tuple[int, int]] = None
+        self._pos: tuple[int, int] | None = None
 
     def _obs(self) -> np.ndarray:
         assert self._pos is not None
@@ -64,7 +62,7 @@ class GridWorldEnv(gym.Env):
         assert self._pos is not None
         return {"row": self._pos[0], "col": self._pos[1]}
 
-    def reset(self, *, seed: Optional[int] = None, options: Optional[dict] = None):
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
         super().reset(seed=seed)
         self._pos = START
         return self._obs(), self._info()

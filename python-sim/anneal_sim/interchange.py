@@ -44,7 +44,9 @@ def _fail(msg: str) -> int:
     return 2
 
 
-def _write_dir(out: Path, obs, nxt, act, rew, term, tout, episodes, env_id, source, anneal_meta=None, extra=None) -> None:
+def _write_dir(
+    out: Path, obs, nxt, act, rew, term, tout, episodes, env_id, source, anneal_meta=None, extra=None
+) -> None:
     out.mkdir(parents=True, exist_ok=True)
     np.save(out / "observations.npy", np.ascontiguousarray(obs, dtype=np.float32))
     np.save(out / "next_observations.npy", np.ascontiguousarray(nxt, dtype=np.float32))
@@ -92,7 +94,11 @@ def d4rl_to_npy(path: str, out: str, env_id: str | None) -> int:
         s = e + 1
     if s < n:
         spans.append((s, n - 1, False))
-    rows, nxt_rows, flags_term, flags_tout, episodes = [], [], [], [], []
+    rows: list[np.ndarray] = []
+    nxt_rows: list[np.ndarray] = []
+    flags_term: list[np.ndarray] = []
+    flags_tout: list[np.ndarray] = []
+    episodes: list[dict] = []
     dropped = 0
     for s, e, ended in spans:
         idx = np.arange(s, e + 1)
@@ -116,7 +122,13 @@ def d4rl_to_npy(path: str, out: str, env_id: str | None) -> int:
         if len(idx) == 0:
             continue
         episodes.append(
-            {"start": sum(len(r) for r in rows), "len": len(idx), "complete": bool(ended), "id": len(episodes), "seed": None}
+            {
+                "start": sum(len(r) for r in rows),
+                "len": len(idx),
+                "complete": bool(ended),
+                "id": len(episodes),
+                "seed": None,
+            }
         )
         rows.append(idx)
         nxt_rows.append(nx)
@@ -161,8 +173,8 @@ def minari_to_npy(path: str, out: str) -> int:
                 spec = None
         if isinstance(spec, dict):
             env_id = spec.get("id", env_id)
-    cols = {k: [] for k in ("obs", "nxt", "act", "rew", "term", "tout")}
-    extra = {"behavior_mean": [], "behavior_log_std": []}
+    cols: dict[str, list[np.ndarray]] = {k: [] for k in ("obs", "nxt", "act", "rew", "term", "tout")}
+    extra: dict[str, list[np.ndarray] | None] = {"behavior_mean": [], "behavior_log_std": []}
     episodes, start = [], 0
     with h5py.File(h5, "r") as f:
         names = sorted((k for k in f.keys() if k.startswith("episode_")), key=lambda k: int(k.split("_")[1]))
@@ -199,15 +211,29 @@ def minari_to_npy(path: str, out: str) -> int:
                 }
             )
             for name in extra:
-                if extra[name] is not None and "infos" in g and name in g["infos"]:
-                    extra[name].append(np.asarray(g["infos"][name][()], dtype=np.float32).reshape(t, -1))
+                ex = extra[name]
+                if ex is not None and "infos" in g and name in g["infos"]:
+                    ex.append(np.asarray(g["infos"][name][()], dtype=np.float32).reshape(t, -1))
                 else:
                     extra[name] = None
             start += t
     cat = {k: np.concatenate(v) for k, v in cols.items()}
-    extra = {k: np.concatenate(v) for k, v in extra.items() if v}
+    extra_cat = {k: np.concatenate(v) for k, v in extra.items() if v}
     source = (anneal_meta or {}).get("source") or f"minari import {path}"
-    _write_dir(Path(out), cat["obs"], cat["nxt"], cat["act"], cat["rew"], cat["term"], cat["tout"], episodes, env_id, source, anneal_meta, extra)
+    _write_dir(
+        Path(out),
+        cat["obs"],
+        cat["nxt"],
+        cat["act"],
+        cat["rew"],
+        cat["term"],
+        cat["tout"],
+        episodes,
+        env_id,
+        source,
+        anneal_meta,
+        extra_cat,
+    )
     return 0
 
 
@@ -241,8 +267,8 @@ def npy_to_minari(indir: str, dataset_id: str, root: str | None) -> int:
             }
         )
     env_id = meta.get("env_id")
-    obs_space = gym.spaces.Box(-np.inf, np.inf, obs.shape[1:], np.float32)
-    act_space = gym.spaces.Box(-np.inf, np.inf, act.shape[1:], np.float32)
+    obs_space: gym.Space = gym.spaces.Box(-np.inf, np.inf, obs.shape[1:], np.float32)
+    act_space: gym.Space = gym.spaces.Box(-np.inf, np.inf, act.shape[1:], np.float32)
     if "error" in str(env_id) or not env_id:
         env_id = None
     try:
@@ -257,8 +283,8 @@ def npy_to_minari(indir: str, dataset_id: str, root: str | None) -> int:
             made.close()
     except Exception:
         env = None
-    from minari.dataset.episode_data import EpisodeData  # noqa: F401  (import check)
     from minari.data_collector import EpisodeBuffer
+    from minari.dataset.episode_data import EpisodeData  # noqa: F401  (import check)
 
     episode_buffers = [
         EpisodeBuffer(

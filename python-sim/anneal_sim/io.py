@@ -51,7 +51,13 @@ PREAMBLE = 32
 SIDE = 84
 STACK = 4
 
-_DTYPES = {"u8": np.dtype("u1"), "u32": np.dtype("<u4"), "u64": np.dtype("<u8"), "f32": np.dtype("<f4"), "f64": np.dtype("<f8")}
+_DTYPES: dict[str, np.dtype] = {
+    "u8": np.dtype("u1"),
+    "u32": np.dtype("<u4"),
+    "u64": np.dtype("<u8"),
+    "f32": np.dtype("<f4"),
+    "f64": np.dtype("<f8"),
+}
 
 
 class FormatError(ValueError):
@@ -259,7 +265,9 @@ def _preamble(b: np.ndarray, magic: bytes, version: int, p: str) -> tuple[int, i
     n = len(b)
     head = bytes(b[: min(n, PREAMBLE)])
     if len(head) < 8 or head[:8] != magic:
-        raise FormatError(f"{p}: not an anneal {'dataset' if magic == MAGIC else 'frame dataset'} (bad magic {list(head[:8])})")
+        raise FormatError(
+            f"{p}: not an anneal {'dataset' if magic == MAGIC else 'frame dataset'} (bad magic {list(head[:8])})"
+        )
     if len(head) < PREAMBLE:
         raise FormatError(f"{p}: truncated: the preamble needs bytes up to {PREAMBLE}, the file has {n}")
     found = struct.unpack("<I", head[8:12])[0]
@@ -275,7 +283,9 @@ def _header(b: np.ndarray, hlen: int, hcrc: int, p: str) -> _Bincode:
     hbytes = bytes(b[PREAMBLE : PREAMBLE + hlen])
     computed = zlib.crc32(hbytes)
     if computed != hcrc:
-        raise FormatError(f"{p}: corrupted: checksum of the header does not match (stored {hcrc:08x}, computed {computed:08x})")
+        raise FormatError(
+            f"{p}: corrupted: checksum of the header does not match (stored {hcrc:08x}, computed {computed:08x})"
+        )
     return _Bincode(hbytes, p)
 
 
@@ -288,12 +298,14 @@ def _columns(b: np.ndarray, columns: list[dict], p: str, verify: bool) -> dict[s
             raise FormatError(f"{p}: truncated: column {c['name']} needs bytes up to {end}, the file has {n}")
         last = max(last, end)
     if columns and n > last:
-        raise FormatError(f"{p}: inconsistent: {n - last} bytes after the last column, which ends at byte {last} (appended to?)")
+        raise FormatError(
+            f"{p}: inconsistent: {n - last} bytes after the last column, which ends at byte {last} (appended to?)"
+        )
     out = {}
     for c in columns:
         data = b[c["offset"] : c["offset"] + c["nbytes"]]
         if verify:
-            computed = zlib.crc32(data)
+            computed = zlib.crc32(data.data)
             if computed != c["crc32"]:
                 raise FormatError(
                     f"{p}: corrupted: checksum of column {c['name']} does not match "
@@ -303,11 +315,17 @@ def _columns(b: np.ndarray, columns: list[dict], p: str, verify: bool) -> dict[s
     return out
 
 
-def _typed(cols, name: str, dtype: str, p: str, required: bool = True) -> np.ndarray | None:
+def _typed_opt(cols, name: str, dtype: str, p: str, required: bool = True) -> np.ndarray | None:
     if name not in cols:
         if required:
             raise FormatError(f"{p}: inconsistent: column {name} is missing")
         return None
+    return _typed(cols, name, dtype, p)
+
+
+def _typed(cols, name: str, dtype: str, p: str) -> np.ndarray:
+    if name not in cols:
+        raise FormatError(f"{p}: inconsistent: column {name} is missing")
     c, data = cols[name]
     if c["dtype"] != dtype:
         raise FormatError(f"{p}: inconsistent: column {name} has dtype {c['dtype']}, expected {dtype}")
@@ -344,7 +362,7 @@ def load_dataset(path, verify: bool = True) -> Dataset | FrameDataset:
 
     def shaped(name, dtype, width=None, required=True):
         """The column as (n, width), or (n,) when width is None."""
-        a = _typed(cols, name, dtype, p, required)
+        a = _typed_opt(cols, name, dtype, p, required)
         if a is None:
             return None
         want = n * (1 if width is None else width)
@@ -364,7 +382,9 @@ def load_dataset(path, verify: bool = True) -> Dataset | FrameDataset:
     covered = sum(e["len"] for e in episodes)
     if covered != n:
         raise bad(f"episodes cover {covered} rows of {n}")
-    return Dataset(p, meta, obs, actions, rewards, next_obs, terminated, truncated, episode, step, bmean, blogstd, episodes)
+    return Dataset(
+        p, meta, obs, actions, rewards, next_obs, terminated, truncated, episode, step, bmean, blogstd, episodes
+    )
 
 
 def _load_frames(b: np.ndarray, p: str, verify: bool) -> FrameDataset:
@@ -386,7 +406,10 @@ def _load_frames(b: np.ndarray, p: str, verify: bool) -> FrameDataset:
         a = _typed(cols, name, dtype, p)
         c = cols[name][0]
         if c["count"] != count or len(a) != count:
-            raise bad(f"column {name} is {c['count']} {c['dtype']} values in {c['nbytes']} bytes, expected {count} {dtype} values")
+            raise bad(
+                f"column {name} is {c['count']} {c['dtype']} values in {c['nbytes']} bytes, "
+                f"expected {count} {dtype} values"
+            )
         return a
 
     actions = take("actions", "u32", rows)
@@ -404,8 +427,13 @@ def _load_frames(b: np.ndarray, p: str, verify: bool) -> FrameDataset:
         raise bad(f"episodes cover {covered} rows of {rows}")
     for e, ep in enumerate(episodes):
         if ep["first_frame"] + ep["len"] + 1 > n_frames:
-            raise bad(f"episode {e} (id {ep['id']}) needs frames up to {ep['first_frame'] + ep['len'] + 1}, there are {n_frames}")
-    return FrameDataset(p, meta, n_actions, frames, frame_of, actions, rewards, terminated, truncated, episode, step, episodes)
+            raise bad(
+                f"episode {e} (id {ep['id']}) needs frames up to "
+                f"{ep['first_frame'] + ep['len'] + 1}, there are {n_frames}"
+            )
+    return FrameDataset(
+        p, meta, n_actions, frames, frame_of, actions, rewards, terminated, truncated, episode, step, episodes
+    )
 
 
 # ---------------------------------------------------------------------------------------------

@@ -14,8 +14,9 @@ from __future__ import annotations
 
 import json
 import struct
+from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Any, NamedTuple, Optional, Sequence
+from typing import Any, NamedTuple
 
 import numpy as np
 
@@ -112,7 +113,7 @@ class Header(NamedTuple):
     version: int
     op: int
     seq: int
-    count: int
+    count: int  # type: ignore[assignment]  # the wire name; shadows tuple.count
     body_len: int
 
 
@@ -138,17 +139,14 @@ def unpack_header(msg) -> Header:
     """
     n = len(msg)
     if n < HEADER_LEN:
-        raise ProtocolError(
-            ERR_MALFORMED, f"message of {n} bytes is shorter than the {HEADER_LEN}-byte header"
-        )
+        raise ProtocolError(ERR_MALFORMED, f"message of {n} bytes is shorter than the {HEADER_LEN}-byte header")
     magic, version, op, seq, count, body_len, _ = HEADER.unpack_from(msg, 0)
     if magic != MAGIC:
         raise ProtocolError(ERR_MALFORMED, f"bad magic {bytes(magic)!r}, expected b'ANSB'")
     if version != VERSION:
         raise ProtocolError(
             ERR_VERSION,
-            f"protocol version mismatch: the message has version {version}, "
-            f"this side speaks version {VERSION}",
+            f"protocol version mismatch: the message has version {version}, this side speaks version {VERSION}",
         )
     if body_len != n - HEADER_LEN:
         raise ProtocolError(
@@ -193,8 +191,7 @@ class _Reader:
         if end > len(self.msg):
             raise ProtocolError(
                 ERR_MALFORMED,
-                f"message truncated: needed {n} bytes at offset {self.pos}, "
-                f"message has {len(self.msg)}",
+                f"message truncated: needed {n} bytes at offset {self.pos}, message has {len(self.msg)}",
             )
         b = self.msg[self.pos : end]
         self.pos = end
@@ -213,9 +210,7 @@ class _Reader:
 
     def finished(self) -> None:
         if self.pos != len(self.msg):
-            raise ProtocolError(
-                ERR_MALFORMED, f"{len(self.msg) - self.pos} unexpected trailing bytes after the body"
-            )
+            raise ProtocolError(ERR_MALFORMED, f"{len(self.msg) - self.pos} unexpected trailing bytes after the body")
 
 
 # --- SPEC ------------------------------------------------------------------------------------
@@ -233,8 +228,8 @@ class Spec:
     obs_high: np.ndarray
     act_kind: int  # ACT_BOX or ACT_DISCRETE
     act_shape: tuple = ()  # Box only
-    act_low: Optional[np.ndarray] = None  # Box only
-    act_high: Optional[np.ndarray] = None
+    act_low: np.ndarray | None = None  # Box only
+    act_high: np.ndarray | None = None
     act_n: int = 0  # Discrete only
     act_start: int = 0
     env_id: str = ""
@@ -357,7 +352,7 @@ def reset_request_layout(k: int) -> ResetLayout:
     return ResetLayout(idx_off, has_seed_off, seed_off, seed_off + 8 * k)
 
 
-def encode_reset_request(seq: int, indices: Sequence[int], seeds: Sequence[Optional[int]]) -> bytes:
+def encode_reset_request(seq: int, indices: Sequence[int], seeds: Sequence[int | None]) -> bytes:
     """``seeds[i]`` is the seed for ``indices[i]``, or None for a reset without a seed."""
     k = len(indices)
     if len(seeds) != k:
@@ -379,9 +374,7 @@ def decode_reset_request(msg, num_envs: int):
     if k == 0:
         raise ProtocolError(ERR_BAD_RESET, "RESET with count 0: name at least one env")
     if k > num_envs:
-        raise ProtocolError(
-            ERR_BAD_RESET, f"RESET with count {k}, but this sidecar serves only {num_envs} envs"
-        )
+        raise ProtocolError(ERR_BAD_RESET, f"RESET with count {k}, but this sidecar serves only {num_envs} envs")
     lay = reset_request_layout(k)
     if len(msg) != lay.total:
         raise ProtocolError(
@@ -394,9 +387,7 @@ def decode_reset_request(msg, num_envs: int):
     seeds = np.frombuffer(buf, dtype="<u8", count=k, offset=lay.seed_off)
     if (indices >= num_envs).any():
         bad = int(indices[indices >= num_envs][0])
-        raise ProtocolError(
-            ERR_BAD_RESET, f"RESET env index {bad} is out of range (this sidecar has {num_envs} envs)"
-        )
+        raise ProtocolError(ERR_BAD_RESET, f"RESET env index {bad} is out of range (this sidecar has {num_envs} envs)")
     if len(np.unique(indices)) != k:
         raise ProtocolError(ERR_BAD_RESET, f"RESET names an env twice: {indices.tolist()}")
     if (has_seed > 1).any():
@@ -487,9 +478,7 @@ class StepReply:
     reset_obs: np.ndarray  # [n_ended, *obs_shape]
 
 
-def encode_step_reply(
-    seq: int, obs, reward, terminated, truncated, ended, reset_obs, obs_dtype: int
-) -> bytes:
+def encode_step_reply(seq: int, obs, reward, terminated, truncated, ended, reset_obs, obs_dtype: int) -> bytes:
     """Reference encoder (the server writes the same layout into a preallocated buffer)."""
     n = len(reward)
     w = _Writer(OP_STEP | REPLY_BIT, seq, n)

@@ -40,8 +40,12 @@ def main(argv=None) -> int:
     p.add_argument("--out", required=True)
     p.add_argument("--env-kwargs", default="{}")
     p.add_argument("--import", dest="imports", action="append", default=[])
-    p.add_argument("--stack", type=int, default=0,
-                   help="wrap in FrameStackObservation(env, K, padding_type='reset') (0: no stacking)")
+    p.add_argument(
+        "--stack",
+        type=int,
+        default=0,
+        help="wrap in FrameStackObservation(env, K, padding_type='reset') (0: no stacking)",
+    )
     a = p.parse_args(argv)
     import importlib
 
@@ -83,6 +87,7 @@ def main(argv=None) -> int:
         actions = np.frombuffer(raw, dtype="<i8")
     else:
         shape = env.action_space.shape
+        assert shape is not None
         actions = np.frombuffer(raw, dtype="<f4").reshape((-1,) + shape)
         actions = actions.astype(env.action_space.dtype)
     out = open(a.out, "wb")

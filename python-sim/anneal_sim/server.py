@@ -23,7 +23,7 @@ import threading
 import time
 import warnings
 from math import isfinite
-from typing import Any, Optional
+from typing import Any
 
 import numpy as np
 
@@ -36,7 +36,7 @@ class StartupError(Exception):
     """A problem that keeps the sidecar from starting; printed as one ``error:`` line."""
 
 
-def _one_line(text: str) -> str:
+def _one_line(text: object) -> str:
     return " ".join(str(text).split())
 
 
@@ -64,7 +64,9 @@ class EnvInfo:
             )
         self.obs_shape = tuple(int(d) for d in obs_space.shape)
         if len(self.obs_shape) > 255:
-            raise StartupError(f"env '{env_id}': observation has {len(self.obs_shape)} dimensions, at most 255 are supported")
+            raise StartupError(
+                f"env '{env_id}': observation has {len(self.obs_shape)} dimensions, at most 255 are supported"
+            )
         self.obs_len = int(np.prod(self.obs_shape, dtype=np.int64))
         self.obs_code = P.OBS_U8 if obs_space.dtype == np.uint8 else P.OBS_F32
         self.obs_dtype = P.obs_np_dtype(self.obs_code)
@@ -75,11 +77,17 @@ class EnvInfo:
             self.act_kind = P.ACT_BOX
             self.act_shape = tuple(int(d) for d in act_space.shape)
             if len(self.act_shape) > 255:
-                raise StartupError(f"env '{env_id}': action has {len(self.act_shape)} dimensions, at most 255 are supported")
+                raise StartupError(
+                    f"env '{env_id}': action has {len(self.act_shape)} dimensions, at most 255 are supported"
+                )
             self.act_len = int(np.prod(self.act_shape, dtype=np.int64))
             self.act_dtype = act_space.dtype
-            self.act_low = np.broadcast_to(np.asarray(act_space.low, dtype=np.float64), self.act_shape).reshape(-1)
-            self.act_high = np.broadcast_to(np.asarray(act_space.high, dtype=np.float64), self.act_shape).reshape(-1)
+            self.act_low: np.ndarray | None = np.broadcast_to(
+                np.asarray(act_space.low, dtype=np.float64), self.act_shape
+            ).reshape(-1)
+            self.act_high: np.ndarray | None = np.broadcast_to(
+                np.asarray(act_space.high, dtype=np.float64), self.act_shape
+            ).reshape(-1)
             self.act_n = 0
             self.act_start = 0
         elif isinstance(act_space, spaces.Discrete):
@@ -146,7 +154,7 @@ class EnvInfo:
         )
 
 
-def _dist_version(name: str) -> Optional[str]:
+def _dist_version(name: str) -> str | None:
     try:
         from importlib.metadata import version
 
@@ -171,8 +179,7 @@ def make_envs(env_id: str, num_envs: int, env_kwargs: dict) -> list:
             import ale_py
         except ImportError:
             raise StartupError(
-                f"Python package 'ale-py' is missing (needed for '{env_id}'); "
-                f"install with: pip install -e python-sim"
+                f"Python package 'ale-py' is missing (needed for '{env_id}'); install with: pip install -e python-sim"
             ) from None
         gymnasium.register_envs(ale_py)
     # "preprocess": "dqn" wraps an ALE env in gymnasium's AtariPreprocessing (atari.py).
@@ -184,16 +191,14 @@ def make_envs(env_id: str, num_envs: int, env_kwargs: dict) -> list:
         raise StartupError(str(e)) from None
     kw = builtin_envs.make_kwargs(env_id, env_kwargs_rest)
     out = []
-    for i in range(num_envs):
+    for _ in range(num_envs):
         try:
             if preprocess is None:
                 env = gymnasium.make(env_id, disable_env_checker=True, **kw)
             else:
                 env = atari.make(env_id, preprocess, disable_env_checker=True, **kw)
         except gymnasium.error.DependencyNotInstalled as e:
-            raise StartupError(
-                f"env '{env_id}' needs a package that is missing: {_one_line(e)}"
-            ) from None
+            raise StartupError(f"env '{env_id}' needs a package that is missing: {_one_line(e)}") from None
         except (gymnasium.error.UnregisteredEnv, gymnasium.error.NamespaceNotFound) as e:
             raise StartupError(
                 f"unknown env id '{env_id}' ({_one_line(e)}). Check the spelling, or pass "
@@ -202,13 +207,11 @@ def make_envs(env_id: str, num_envs: int, env_kwargs: dict) -> list:
         except ImportError as e:
             name = getattr(e, "name", None) or "?"
             raise StartupError(
-                f"env '{env_id}' needs Python package '{name}', which is missing: {_one_line(e)}; "
-                f"install it with pip"
+                f"env '{env_id}' needs Python package '{name}', which is missing: {_one_line(e)}; install it with pip"
             ) from None
         except Exception as e:
             raise StartupError(
-                f"cannot create env '{env_id}' with kwargs {json.dumps(env_kwargs)}: "
-                f"{type(e).__name__}: {_one_line(e)}"
+                f"cannot create env '{env_id}' with kwargs {json.dumps(env_kwargs)}: {type(e).__name__}: {_one_line(e)}"
             ) from None
         out.append(env)
     first = out[0]
@@ -294,7 +297,9 @@ class Server:
         self.rsp_addr = ctypes.addressof((ctypes.c_char * rcap).from_buffer(self.rsp))
         od = inf.obs_dtype
         self.obs_views = [
-            np.frombuffer(self.rsp, dtype=od, count=inf.obs_len, offset=lay.obs_off + i * lay.obs_nbytes).reshape(inf.obs_shape)
+            np.frombuffer(self.rsp, dtype=od, count=inf.obs_len, offset=lay.obs_off + i * lay.obs_nbytes).reshape(
+                inf.obs_shape
+            )
             for i in range(N)
         ]
         self.rew_view = np.frombuffer(self.rsp, dtype="<f8", count=N, offset=lay.rew_off)
@@ -327,7 +332,9 @@ class Server:
         self.iox = iox
         iox.set_log_level_from_env_or(iox.LogLevel.Warn)
         try:
-            node = iox.NodeBuilder.new().signal_handling_mode(iox.SignalHandlingMode.Disabled).create(iox.ServiceType.Ipc)
+            node = (
+                iox.NodeBuilder.new().signal_handling_mode(iox.SignalHandlingMode.Disabled).create(iox.ServiceType.Ipc)
+            )
         except Exception as e:
             raise StartupError(f"cannot create the iceoryx2 node: {type(e).__name__}: {_one_line(e)}") from None
         self.node = node
@@ -472,7 +479,7 @@ class Server:
         for j in range(k):
             i = int(indices[j])
             if has_seed[j]:
-                seed: Optional[int] = int(seeds[j])
+                seed: int | None = int(seeds[j])
             elif not self.ever_reset[i]:
                 seed = self.seed + i
             else:
@@ -512,8 +519,8 @@ class Server:
             self.error(seq, P.ERR_NONFINITE, f"non-finite action (NaN or inf) for envs {bad}")
         else:
             lo, hi = inf.act_start, inf.act_start + inf.act_n
-            bad = [(i, a) for i, a in enumerate(self.actions.tolist()) if not lo <= a < hi]
-            self.error(seq, P.ERR_DISCRETE_RANGE, f"discrete action out of range {lo}..{hi - 1} (env, action): {bad}")
+            pairs = [(i, a) for i, a in enumerate(self.actions.tolist()) if not lo <= a < hi]
+            self.error(seq, P.ERR_DISCRETE_RANGE, f"discrete action out of range {lo}..{hi - 1} (env, action): {pairs}")
 
     def make_step_handler(self):
         """Returns the STEP handler with everything it touches bound to locals.
@@ -528,8 +535,9 @@ class Server:
         actions = self.actions
         is_box = self.is_box
         check_finite = self.check_finite
-        actions_flat = self.actions_flat if is_box else None
-        zeros_f32 = self.zeros_f32 if is_box else None
+        # Only read for Box actions.
+        actions_flat: np.ndarray = self.actions_flat if is_box else np.empty(0, np.float32)
+        zeros_f32: np.ndarray = self.zeros_f32 if is_box else np.empty(0, np.float32)
         act_is_f32 = self.act_is_f32
         act_dtype = self.info.act_dtype if is_box else None
         act_lo, act_hi = self.act_lo, self.act_hi
@@ -557,6 +565,7 @@ class Server:
                 # All finite iff x·0 == 0: inf·0 and NaN·0 are NaN; the products cannot overflow.
                 if check_finite and not isfinite(actions_flat.dot(zeros_f32)):
                     return step_error(seq, count, body_len)
+                acts: Any
                 if act_is_f32:
                     acts = actions.copy()  # one copy per step: the env may keep its action
                 else:
@@ -585,15 +594,16 @@ class Server:
                 nend_view[0] = 0
                 total = step_total0
             else:
-                total = reset_ended(seq, ended)
-                if total is None:
+                t = reset_ended(seq, ended)
+                if t is None:
                     return
+                total = t
             pack_header(rsp, 0, MAGIC, VERSION, OP_REPLY, seq, N, total - HEADER_LEN, 0)
             publish_rsp(total)
 
         return handle_step
 
-    def _reset_ended(self, seq: int, ended: list) -> Optional[int]:
+    def _reset_ended(self, seq: int, ended: list) -> int | None:
         """Resets the envs whose episode ended, writes ``n_ended``, ``ended_index`` and
         ``reset_obs``; returns the reply length (None after sending an ERROR)."""
         lay = self.layout
@@ -610,7 +620,9 @@ class Server:
                 np.copyto(self._reset_obs_view(roff + j * nbytes), obs)
             except Exception as e:
                 self.needs_reset.add(i)
-                self.error(seq, P.ERR_ENV_EXCEPTION, f"env {i}: reset after the episode end raised {type(e).__name__}: {e}")
+                self.error(
+                    seq, P.ERR_ENV_EXCEPTION, f"env {i}: reset after the episode end raised {type(e).__name__}: {e}"
+                )
                 return None
         return lay.total(m)
 
@@ -657,7 +669,7 @@ class Server:
                 if n <= cap:
                     memmove(req_addr, sample.payload_ptr, n)
                     del sample
-                    msg = req
+                    msg: bytes | bytearray = req
                 else:
                     msg = bytes((ctypes.c_uint8 * n).from_address(sample.payload_ptr))
                     del sample

@@ -92,8 +92,22 @@ def test_frames_equal_in_process_atari_preprocessing(env_id, n_actions, max_fram
 
 
 def _serve(env_id, kwargs):
-    cmd = [sys.executable, "-m", "anneal_sim", "serve", "--service", unique_service(), "--env", env_id,
-           "--num-envs", "1", "--seed", "0", "--env-kwargs", json.dumps(kwargs)]
+    cmd = [
+        sys.executable,
+        "-m",
+        "anneal_sim",
+        "serve",
+        "--service",
+        unique_service(),
+        "--env",
+        env_id,
+        "--num-envs",
+        "1",
+        "--seed",
+        "0",
+        "--env-kwargs",
+        json.dumps(kwargs),
+    ]
     return subprocess.run(cmd, stdin=subprocess.PIPE, capture_output=True, text=True, timeout=120)
 
 

@@ -61,8 +61,12 @@ def step_checked(client, actions):
     lay = P.step_reply_layout(n, spec.obs_len, spec.obs_np_dtype.itemsize)
     obs_end = lay.obs_off + n * lay.obs_nbytes
     n_ended = struct.unpack_from("<II", raw, lay.nend_off)
-    gaps = [(obs_end, lay.rew_off), (lay.term_off + n, lay.trunc_off), (lay.trunc_off + n, lay.nend_off),
-            (lay.ended_off + 4 * n_ended[0], lay.reset_obs_off(n_ended[0]))]
+    gaps = [
+        (obs_end, lay.rew_off),
+        (lay.term_off + n, lay.trunc_off),
+        (lay.trunc_off + n, lay.nend_off),
+        (lay.ended_off + 4 * n_ended[0], lay.reset_obs_off(n_ended[0])),
+    ]
     for a, b in gaps:
         assert raw[a:b] == bytes(b - a), (a, b, raw[a:b])
     assert n_ended[1] == 0  # reserved
@@ -181,8 +185,14 @@ def test_error_codes(counting):
 def test_discrete_u8_import_and_env_exception():
     """--import, Discrete with a start offset, uint8 2-D observations, codes 6, 7 and 9."""
     svc = unique_service()
-    car = spawn(svc, "annealtest/DiscreteStart-v0", num_envs=3, seed=0,
-                extra_args=["--import", "anneal_test_envs"], env=_env_with_tests_on_path())
+    car = spawn(
+        svc,
+        "annealtest/DiscreteStart-v0",
+        num_envs=3,
+        seed=0,
+        extra_args=["--import", "anneal_test_envs"],
+        env=_env_with_tests_on_path(),
+    )
     with car, Client(svc, proc=car) as c:
         spec = c.spec()
         assert (spec.act_kind, spec.act_n, spec.act_start) == (P.ACT_DISCRETE, 3, -1)
@@ -195,8 +205,9 @@ def test_discrete_u8_import_and_env_exception():
         assert rep.reward.tolist() == [-1.0, 0.0, -1.0] and rep.ended.size == 0
         for bad in ([2, 0, 0], [0, -2, 0]):
             expect_error(c, P.encode_step_request(c.next_seq(), np.array(bad), spec), P.ERR_DISCRETE_RANGE, "-1..1")
-        text = expect_error(c, P.encode_step_request(c.next_seq(), np.array([0, 1, 0]), spec),
-                            P.ERR_ENV_EXCEPTION, "env 1", "boom")
+        text = expect_error(
+            c, P.encode_step_request(c.next_seq(), np.array([0, 1, 0]), spec), P.ERR_ENV_EXCEPTION, "env 1", "boom"
+        )
         assert "ValueError" in text
         # The env that raised must be reset before the next STEP; then it serves on.
         expect_error(c, P.encode_step_request(c.next_seq(), np.array([0, 0, 0]), spec), P.ERR_NOT_RESET, "[1]")
@@ -218,8 +229,19 @@ def test_exits_when_stdin_closes():
 
 
 def _serve(*args):
-    cmd = [sys.executable, "-m", "anneal_sim", "serve", "--service", unique_service(), "--num-envs", "1",
-           "--seed", "0", *args]
+    cmd = [
+        sys.executable,
+        "-m",
+        "anneal_sim",
+        "serve",
+        "--service",
+        unique_service(),
+        "--num-envs",
+        "1",
+        "--seed",
+        "0",
+        *args,
+    ]
     return subprocess.run(cmd, stdin=subprocess.PIPE, capture_output=True, text=True, timeout=60)
 
 

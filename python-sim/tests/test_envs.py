@@ -61,8 +61,12 @@ def test_counting_default_term_len_5():
     "kwargs, obs_shape, obs_dtype, act",
     [
         ({}, (4,), np.float32, gym.spaces.Box(-1, 1, (1,), np.float32)),
-        ({"obs_shape": [2, 3], "obs_dtype": "uint8", "act_dim": 0, "act_n": 5}, (2, 3), np.uint8,
-         gym.spaces.Discrete(5)),
+        (
+            {"obs_shape": [2, 3], "obs_dtype": "uint8", "act_dim": 0, "act_n": 5},
+            (2, 3),
+            np.uint8,
+            gym.spaces.Discrete(5),
+        ),
         ({"act_dim": 6}, (4,), np.float32, gym.spaces.Box(-1, 1, (6,), np.float32)),
     ],
 )

@@ -131,15 +131,26 @@ def test_spec_box_layout_and_round_trip():
 
 
 def test_spec_discrete_layout_and_round_trip():
-    s = P.Spec(1, -1, P.OBS_U8, (2, 3), np.zeros(6), np.full(6, 255.0), P.ACT_DISCRETE,
-               act_n=6, act_start=-1, env_id="ALE/X", info={})
+    s = P.Spec(
+        1,
+        -1,
+        P.OBS_U8,
+        (2, 3),
+        np.zeros(6),
+        np.full(6, 255.0),
+        P.ACT_DISCRETE,
+        act_n=6,
+        act_start=-1,
+        env_id="ALE/X",
+        info={},
+    )
     b = P.encode_spec_reply(1, s)
     assert struct.unpack_from("<Ii", b, 24) == (1, -1)
     assert b[32:34] == bytes([2, 2])
     assert struct.unpack_from("<II", b, 36) == (2, 3)  # ends at 44 -> pad to 48
     assert b[44:48] == bytes(4)
     end_high = 48 + 2 * 6 * 8
-    assert b[end_high:end_high + 4] == bytes([2, 0, 0, 0])
+    assert b[end_high : end_high + 4] == bytes([2, 0, 0, 0])
     assert struct.unpack_from("<qq", b, P.pad8(end_high + 4)) == (6, -1)
     d = P.decode_spec_reply(b)
     assert (d.act_kind, d.act_n, d.act_start, d.obs_dtype) == (P.ACT_DISCRETE, 6, -1, P.OBS_U8)
@@ -171,7 +182,13 @@ def test_step_reply_layout():
     # 3 envs, obs 3 f32: obs 24..60, reward at 64, term at 88, trunc at 96, n_ended at 104
     lay = P.step_reply_layout(3, 3, 4)
     assert (lay.obs_off, lay.rew_off, lay.term_off, lay.trunc_off, lay.nend_off, lay.ended_off) == (
-        24, 64, 88, 96, 104, 112)
+        24,
+        64,
+        88,
+        96,
+        104,
+        112,
+    )
     assert lay.reset_obs_off(0) == 112 and lay.total(0) == 112
     assert lay.reset_obs_off(1) == 120 and lay.total(1) == 132
     assert lay.reset_obs_off(2) == 120 and lay.total(3) == 128 + 36
@@ -184,8 +201,9 @@ def test_step_reply_round_trip():
     s = _box_spec()
     s.num_envs = 3
     obs = np.arange(9, dtype=np.float32).reshape(3, 3)
-    b = P.encode_step_reply(9, obs, [1.0, -2.5, 3.0], [0, 1, 0], [0, 0, 1], [1, 2],
-                            np.full((2, 3), 7, np.float32), P.OBS_F32)
+    b = P.encode_step_reply(
+        9, obs, [1.0, -2.5, 3.0], [0, 1, 0], [0, 0, 1], [1, 2], np.full((2, 3), 7, np.float32), P.OBS_F32
+    )
     lay = P.step_reply_layout(3, 3, 4)
     assert len(b) == lay.total(2)
     assert struct.unpack_from("<II", b, lay.nend_off) == (2, 0)

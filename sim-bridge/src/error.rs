@@ -54,7 +54,7 @@ pub enum BridgeError {
 
     #[error(
         "sidecar {worker} (pid {pid}) did not answer {op} within {timeout:?}; it is stuck or too slow \
-         (raise PoolConfig::reply_timeout if the env is legitimately slow)\n--- last stderr lines of sidecar {worker} ---\n{stderr}"
+         (if the env is legitimately this slow, raise the limit: ANNEAL_REPLY_TIMEOUT=SECONDS)\n--- last stderr lines of sidecar {worker} ---\n{stderr}"
     )]
     Timeout {
         worker: usize,
@@ -83,8 +83,8 @@ pub enum BridgeError {
     BadAction(String),
 
     #[error(
-        "non-finite action {value} for env {env} (element {element}); \
-         set PoolConfig::allow_nonfinite to send NaN/inf anyway"
+        "non-finite action {value} for env {env} (element {element}): the policy's output is \
+         NaN or infinite (diverged weights, or a non-finite observation), so it is not sent"
     )]
     NonFiniteAction {
         env: usize,

@@ -31,7 +31,8 @@ pub struct PoolConfig {
     pub extra_env: Vec<(String, String)>,
     /// How long a sidecar may take to start (imports, env creation).
     pub start_timeout: Duration,
-    /// How long one request may take before the sidecar counts as stuck.
+    /// How long one request may take before the sidecar counts as stuck (default 60 s, or
+    /// `$ANNEAL_REPLY_TIMEOUT` seconds).
     pub reply_timeout: Duration,
     /// While blocked on a reply, how often the sidecar's liveness is checked. A dead
     /// sidecar is reported within about this time.
@@ -49,6 +50,25 @@ pub struct PoolConfig {
     pub allow_nonfinite: bool,
 }
 
+/// `$ANNEAL_REPLY_TIMEOUT` (seconds) if set to a positive number, else 60 s: how long one
+/// request may take before a sidecar counts as stuck, settable without code for envs that are
+/// legitimately slow.
+fn reply_timeout_from_env() -> Duration {
+    let default = Duration::from_secs(60);
+    match std::env::var("ANNEAL_REPLY_TIMEOUT") {
+        Ok(v) => match v.trim().parse::<f64>() {
+            Ok(s) if s.is_finite() && s > 0.0 => Duration::from_secs_f64(s),
+            _ => {
+                tracing::warn!(
+                    "ANNEAL_REPLY_TIMEOUT={v:?} is not a positive number of seconds; using 60"
+                );
+                default
+            }
+        },
+        Err(_) => default,
+    }
+}
+
 impl PoolConfig {
     pub fn new(env_id: impl Into<String>) -> Self {
         PoolConfig {
@@ -61,7 +81,7 @@ impl PoolConfig {
             python: None,
             extra_env: Vec::new(),
             start_timeout: Duration::from_secs(120),
-            reply_timeout: Duration::from_secs(60),
+            reply_timeout: reply_timeout_from_env(),
             liveness_poll: Duration::from_millis(20),
             spin: SpinPolicy::default(),
             sidecar_spin_us: 200,

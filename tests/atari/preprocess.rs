@@ -77,6 +77,7 @@ fn first_diff(a: &[u8], b: &[u8]) -> Option<(usize, usize, usize)> {
 }
 
 #[test]
+#[allow(clippy::needless_range_loop)]
 fn pong_frames_stacked_on_the_rust_side_equal_gymnasium_frame_stack() {
     let (env_id, w, n, seed, steps) = ("ALE/Pong-v5", 2, 2, 21u64, 240usize);
     // 400 emulator frames: about 95 agent steps of 4 frames (the reset no-ops count too), so

@@ -174,6 +174,44 @@ fn assert_tensorboard_mirrors(
     assert_eq!(got, want, "TensorBoard's scalars vs {}", csv.display());
 }
 
+/// Each checkpoint of `run` by name with its `SHA256SUMS` (the hashes of all its files).
+fn checkpoint_sums(run: &Path) -> Vec<(String, String)> {
+    let mut v: Vec<(String, String)> = std::fs::read_dir(run.join("checkpoints"))
+        .unwrap()
+        .map(|e| {
+            let e = e.unwrap();
+            let name = e.file_name().to_string_lossy().into_owned();
+            let sums = std::fs::read_to_string(e.path().join("SHA256SUMS"))
+                .unwrap_or_else(|e| panic!("{name}: {e}"));
+            (name, sums)
+        })
+        .collect();
+    v.sort();
+    v
+}
+
+/// Hidden entries (a write in progress, or a dead writer's leftovers) in `dir`.
+fn hidden_entries(dir: &Path) -> Vec<String> {
+    match std::fs::read_dir(dir) {
+        Ok(rd) => rd
+            .filter_map(|e| e.ok())
+            .map(|e| e.file_name().to_string_lossy().into_owned())
+            .filter(|n| n.starts_with('.'))
+            .collect(),
+        Err(_) => vec![],
+    }
+}
+
+/// Flips one bit in the middle of `path`; returns the original bytes.
+fn flip_a_bit(path: &Path) -> Vec<u8> {
+    let orig = std::fs::read(path).unwrap();
+    let mut b = orig.clone();
+    let i = b.len() / 2;
+    b[i] ^= 0x10;
+    std::fs::write(path, &b).unwrap();
+    orig
+}
+
 fn actor_of(run: &Path) -> serde_json::Value {
     let v: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(run.join("policy.json")).unwrap()).unwrap();
@@ -261,6 +299,17 @@ fn train_writes_a_run_and_resume_after_a_kill_equals_the_uninterrupted_run() {
             .collect::<Vec<_>>()
     };
     assert_eq!(strip(&ma), strip(&mb), "metrics (without updates/s) differ");
+    // Byte for byte: every checkpoint (parameter ids and optimiser states included) and the
+    // answer; the killed run's unfinished checkpoint left nothing behind.
+    assert_eq!(checkpoint_sums(&a), checkpoint_sums(&b));
+    for f in ["policy.json", "config.toml"] {
+        assert_eq!(
+            std::fs::read(a.join(f)).unwrap(),
+            std::fs::read(b.join(f)).unwrap(),
+            "{f}"
+        );
+    }
+    assert_eq!(hidden_entries(&b.join("checkpoints")), Vec::<String>::new());
     // TensorBoard sees metrics.csv in both, the resumed run without stale or repeated points
     // (its event file was rewritten from the metrics cut back to the checkpoint), and the
     // stopping rule's event where selection.json says it fired (and none if it did not).
@@ -295,6 +344,12 @@ fn bad_input_is_refused_with_a_clear_error() {
     std::fs::write(&cfg, "tau0 = 1.0\nbatch_sise = 10\n").unwrap();
     let e = err(&train(&cfg, &ds, &dir.path().join("r1"), &[]));
     assert!(e.contains("batch_sise"), "{e}");
+    assert!(e.starts_with("error: --config "), "{e}");
+    assert_eq!(
+        e.matches(cfg.to_str().unwrap()).count(),
+        1,
+        "the path once: {e}"
+    );
 
     let cfg = dir.path().join("hopper.toml");
     std::fs::write(&cfg, "obs_dim = 11\nact_dim = 3\n").unwrap();
@@ -305,6 +360,20 @@ fn bad_input_is_refused_with_a_clear_error() {
     synthetic(&nan, 600, true);
     let e = err(&train(&quick(), &nan, &dir.path().join("r3"), &[]));
     assert!(e.contains("non-finite observation"), "{e}");
+    assert!(!e.contains("data: data:"), "{e}");
+
+    // One line, in the file's terms: the duplicate key named with its line; a missing file's
+    // OS error said once.
+    let cfg = dir.path().join("twice.toml");
+    std::fs::write(&cfg, "tau0 = 1.0\nbatch_size = 10\ntau0 = 2.0\n").unwrap();
+    let e = err(&train(&cfg, &ds, &dir.path().join("r5"), &[]));
+    assert!(e.contains("line 3, column 1: duplicate key `tau0`"), "{e}");
+    assert_eq!(e.trim().lines().count(), 1, "{e}");
+    let absent = dir.path().join("absent.anneal");
+    let e = err(&train(&quick(), &absent, &dir.path().join("r6"), &[]));
+    assert!(e.starts_with("error: --dataset: "), "{e}");
+    assert_eq!(e.matches("absent.anneal").count(), 1, "{e}");
+    assert_eq!(e.matches("os error 2").count(), 1, "{e}");
 
     // Divergence: absurd learning rates blow the critics up; the error names the update and
     // the last good checkpoint, which is kept.
@@ -711,4 +780,138 @@ fn on_a_collected_hopper_dataset_bc_recovers_beta_and_kl_grows_as_tau_decays() {
         "{table}"
     );
     assert!(table.contains("| h |"), "the dataset's row: {table}");
+}
+
+#[test]
+fn kill_9_at_checkpoint_time_loses_nothing_and_damaged_checkpoints_are_refused() {
+    let dir = tempfile::tempdir().unwrap();
+    let ds = dir.path().join("lin.anneal");
+    synthetic(&ds, 3000, false);
+    // A checkpoint every 25 updates, so that kills land while one is being written.
+    let cfg = dir.path().join("often.toml");
+    std::fs::write(
+        &cfg,
+        "algo = \"continuation\"\ntotal_updates = 600\nbc_updates = 200\ntau_every = 100\n\
+         tau0 = 10.0\ntau_decay = 0.5\ncritic_hidden = [64, 64]\nvar_window = 100\n\
+         log_every = 25\ncheckpoint_every = 25\nstop_at_trigger = false\n",
+    )
+    .unwrap();
+    let a = dir.path().join("a");
+    ok(&train(&cfg, &ds, &a, &["--seed", "5"]));
+    assert!(!checkpoint_sums(&a).is_empty());
+
+    // SIGKILL the moment a checkpoint (or a pruned rewrite of one) is being written, that is
+    // while checkpoints/ holds a hidden temporary directory, and resume; again and again.
+    let b = dir.path().join("b");
+    let mut kills = 0;
+    for round in 0..8 {
+        let mut c = anneal();
+        c.args(["train", "--quiet", "--seed", "5", "--config"])
+            .arg(&cfg)
+            .arg("--dataset")
+            .arg(&ds)
+            .arg("--out")
+            .arg(&b);
+        if round > 0 {
+            c.arg("--resume");
+        }
+        let mut child = c
+            .stdout(Stdio::null())
+            .stderr(Stdio::null())
+            .spawn()
+            .unwrap();
+        let t0 = std::time::Instant::now();
+        let ck = b.join("checkpoints");
+        loop {
+            if child.try_wait().unwrap().is_some() {
+                break;
+            }
+            if !hidden_entries(&ck).is_empty() {
+                child.kill().unwrap();
+                kills += 1;
+                break;
+            }
+            assert!(
+                t0.elapsed().as_secs() < 120,
+                "round {round} neither ended nor wrote"
+            );
+        }
+        child.wait().unwrap();
+    }
+    eprintln!("{kills} kills while a checkpoint was being written");
+    assert!(kills >= 1, "no kill landed at checkpoint time");
+    ok(&train(&cfg, &ds, &b, &["--seed", "5", "--resume"]));
+    assert_eq!(
+        checkpoint_sums(&a),
+        checkpoint_sums(&b),
+        "killed run's checkpoints differ"
+    );
+    assert_eq!(
+        std::fs::read(a.join("policy.json")).unwrap(),
+        std::fs::read(b.join("policy.json")).unwrap()
+    );
+    assert_eq!(hidden_entries(&b.join("checkpoints")), Vec::<String>::new());
+
+    // A damaged or altered checkpoint or run file is refused by name, before it is used.
+    let last = b.join("checkpoints").join("u0000000600");
+    let resume = || train(&cfg, &ds, &b, &["--seed", "5", "--resume"]);
+    for (file, says) in [
+        (
+            last.join("critic-fused.bin"),
+            "critic-fused.bin does not match its checksum",
+        ),
+        (
+            last.join("actor.bpk"),
+            "actor.bpk does not match its checksum",
+        ),
+        (
+            last.join("state.json"),
+            "state.json does not match its checksum",
+        ),
+        (b.join("run.json"), "run.json does not match its checksum"),
+        (
+            b.join("config.toml"),
+            "config.toml does not match its checksum",
+        ),
+    ] {
+        let orig = flip_a_bit(&file);
+        let o = resume();
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert!(
+            !o.status.success() && err.contains(says),
+            "{}: {err}",
+            file.display()
+        );
+        assert_eq!(err.trim().lines().count(), 1, "one line: {err}");
+        std::fs::write(&file, orig).unwrap();
+    }
+    std::fs::write(last.join("notes.txt"), "mine").unwrap();
+    let o = resume();
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(err.contains("notes.txt is not in SHA256SUMS"), "{err}");
+    std::fs::remove_file(last.join("notes.txt")).unwrap();
+    ok(&resume());
+
+    // The baselines' own files (the VAE, the perturbation model, CQL's scalars, every
+    // optimiser) are as reproducible.
+    let small = dir.path().join("small.toml");
+    std::fs::write(
+        &small,
+        "total_updates = 60\ncritic_hidden = [32, 32]\nvae_hidden = [32, 32]\n\
+         bcq_perturb_hidden = [32, 32]\ncql_bc_warmup = 20\nbc_updates = 20\nvar_window = 10\nlog_every = 30\ncheckpoint_every = 30\n",
+    )
+    .unwrap();
+    for algo in ["bcq", "cql"] {
+        let runs: Vec<PathBuf> = (0..2)
+            .map(|i| dir.path().join(format!("{algo}{i}")))
+            .collect();
+        for r in &runs {
+            ok(&train(&small, &ds, r, &["--seed", "2", "--algo", algo]));
+        }
+        assert_eq!(
+            checkpoint_sums(&runs[0]),
+            checkpoint_sums(&runs[1]),
+            "{algo}"
+        );
+    }
 }

@@ -129,6 +129,7 @@ fn soft_clipped_target_matches_a_hand_computation() {
 }
 
 #[test]
+#[allow(clippy::needless_range_loop)]
 fn mmd_matches_a_hand_computation() {
     // B = 2 states, 3 samples of each set, A = 2.
     let x = [

@@ -45,6 +45,8 @@ fn seeds(seed: u64, i: u64) -> (u64, u64) {
 
 /// Runs `cfg.episodes` episodes through `pool`. `greedy(stacks)` gets the `[n_envs × 4 × 84 ×
 /// 84]` stacks of all envs and returns one greedy action per env.
+// Env `g` indexes the step's columns and the per-env state alike.
+#[allow(clippy::needless_range_loop)]
 pub fn evaluate(
     pool: &mut VecEnv,
     greedy: &mut dyn FnMut(&[u8]) -> Vec<u32>,

@@ -18,6 +18,7 @@ use anneal_learners::discrete::learner::{DiscreteLearner, DiscreteStats};
 use anneal_learners::monitor::{Phase, VarianceMonitor};
 use anneal_learners::run::{
     continuation_answer, metrics_mirror, rule_event, write_metrics_row, MetricsRow, Selection,
+    RUN_FILES,
 };
 use anyhow::{bail, Context, Result};
 use burn::prelude::Device;
@@ -46,10 +47,15 @@ pub struct RunInfo {
     pub env_id: String,
     pub n_actions: u32,
     pub config_hash: String,
+    /// `FrameDataset::content_sha256` of the data trained on (a resume must use the same);
+    /// absent in older runs.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub dataset_sha256: Option<String>,
 }
 
 impl RunInfo {
     pub fn load(run: &Path) -> Result<Self> {
+        anneal_learners::run::verify_run_file(run, "run.json")?;
         let p = run.join("run.json");
         let text = std::fs::read_to_string(&p)
             .with_context(|| format!("{}: not an Atari run directory", run.display()))?;
@@ -115,17 +121,11 @@ pub fn checkpoints(run: &Path) -> Result<Vec<(PathBuf, CheckpointState)>> {
 /// the Adam moments (two thirds of a checkpoint of Ours) go; `--resume` uses the newest.
 pub fn prune(run: &Path) -> Result<()> {
     let all = checkpoints(run)?;
+    let drop = |name: &str| name.ends_with("-opt.bpk") || name.ends_with("-target.bpk");
     for (dir, _) in all.iter().rev().skip(1) {
-        for e in std::fs::read_dir(dir)? {
-            let p = e?.path();
-            let name = p
-                .file_name()
-                .map(|n| n.to_string_lossy().into_owned())
-                .unwrap_or_default();
-            if name.ends_with("-opt.bpk") || name.ends_with("-target.bpk") {
-                std::fs::remove_file(&p).with_context(|| p.display().to_string())?;
-            }
-        }
+        // A pruned copy with its own SHA256SUMS replaces the checkpoint in one step; one
+        // without training state is left alone.
+        anneal_learners::checkpoint::rewrite_without(dir, &drop, &[])?;
     }
     Ok(())
 }
@@ -161,11 +161,13 @@ pub fn train(
         env_id: ds.meta.env_id.clone(),
         n_actions: ds.n_actions,
         config_hash: cfg.hash(),
+        dataset_sha256: Some(ds.content_sha256()),
     };
     // One command per run directory at a time (see anneal_datasets::lock).
     std::fs::create_dir_all(out).with_context(|| out.display().to_string())?;
     let _lock = anneal_datasets::lock::lock_run_dir(out)?;
     if opts.resume {
+        anneal_learners::run::verify_run_file(out, "config.toml")?;
         let saved = DiscreteConfig::load(&cfg_path).map_err(|e| {
             anyhow::anyhow!(
                 "{}: cannot resume, no usable config.toml: {e}",
@@ -188,6 +190,19 @@ pub fn train(
                 old.n_actions
             );
         }
+        if let (Some(was), Some(now)) = (&old.dataset_sha256, &info.dataset_sha256) {
+            if was != now {
+                bail!(
+                    "{}: cannot resume on other data: the run was trained on {} (content \
+                     SHA-256 {}…), --dataset holds different transitions ({}…)",
+                    out.display(),
+                    old.dataset.as_deref().unwrap_or("a dataset"),
+                    &was[..12],
+                    &now[..12]
+                );
+            }
+        }
+        anneal_learners::run::record_sums(out, &RUN_FILES[..2])?;
     } else {
         if out.join("run.json").exists() || ckpt_root.exists() {
             bail!(
@@ -197,6 +212,7 @@ pub fn train(
         }
         anneal_datasets::atomic_write(&cfg_path, cfg.to_toml().as_bytes())?;
         write_json(&out.join("run.json"), &info)?;
+        anneal_learners::run::record_sums(out, &RUN_FILES[..2])?;
     }
 
     let mut learner = DiscreteLearner::new(
@@ -384,5 +400,6 @@ pub fn train(
         diverged_at: None,
     };
     write_json(&out.join("selection.json"), &sel)?;
+    anneal_learners::run::record_sums(out, &RUN_FILES)?;
     Ok(sel)
 }

@@ -6,6 +6,7 @@ use anneal_atari::dqn::{self, DqnConfig, DqnProgress};
 use anneal_atari::eval::{self as aeval, EvalConfig};
 use anneal_atari::run::{self as arun, Progress, TrainOptions};
 use anneal_datasets::frames::FrameDataset;
+use anneal_datasets::rollout::mean_sample_std as mean_std;
 use anneal_datasets::rollout::summarize;
 use anneal_learners::discrete::config::{DiscreteAlgo, DiscreteConfig};
 use anneal_learners::discrete::learner::DiscreteLearner;
@@ -259,6 +260,14 @@ fn run_collect(a: CollectArgs) -> Result<()> {
         Some(k) => Some(k),
         None => file.extra_kwargs.clone(),
     };
+    // The output is proven writable, and held against a second writer, before any sidecar
+    // starts: a collection is never lost to a directory it cannot write.
+    if let Some(dir) = a.out.parent().filter(|d| !d.as_os_str().is_empty()) {
+        std::fs::create_dir_all(dir)
+            .with_context(|| format!("--out: creating {}", dir.display()))?;
+    }
+    let _lock = anneal_datasets::lock::lock_output_file(&a.out)
+        .with_context(|| format!("--out {} cannot be written", a.out.display()))?;
     let b = bar(a.samples as u64, "transitions", a.quiet);
     let t0 = std::time::Instant::now();
     let mut ds = anneal_atari::collect::collect_atari(
@@ -277,9 +286,6 @@ fn run_collect(a: CollectArgs) -> Result<()> {
     .with_context(|| format!("collecting {} transitions of {}", a.samples, file.env_id))?;
     b.finish_and_clear();
     ds.meta.command = command;
-    if let Some(dir) = a.out.parent().filter(|d| !d.as_os_str().is_empty()) {
-        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
-    }
     ds.save(&a.out)
         .with_context(|| format!("writing {}", a.out.display()))?;
     let st = anneal_datasets::frames::frame_return_stats(&ds);
@@ -329,10 +335,8 @@ fn run_info(a: InfoArgs) -> Result<()> {
 }
 
 fn run_train(a: TrainArgs) -> Result<()> {
-    let cfg = DiscreteConfig::load(&a.config)
-        .with_context(|| format!("reading the config {}", a.config.display()))?;
-    let ds = FrameDataset::load(&a.dataset)
-        .with_context(|| format!("reading the dataset {}", a.dataset.display()))?;
+    let cfg = DiscreteConfig::load(&a.config).map_err(|e| crate::config_err(&a.config, e))?;
+    let ds = FrameDataset::load(&a.dataset).map_err(|e| anyhow::anyhow!("--dataset: {e}"))?;
     let device = a.backend.device().context("choosing the backend")?;
     anyhow::ensure!(
         !a.backend.fused(),
@@ -534,12 +538,6 @@ fn plot_curve(run: &Path, rows: &[EvalRow], selected: u64, info: &arun::RunInfo)
     Ok(())
 }
 
-/// Mean and (population) std.
-fn mean_std(v: &[f64]) -> (f64, f64) {
-    let (m, sd, _, _) = summarize(v);
-    (m, sd)
-}
-
 /// One method on one game: the seeds' selected-checkpoint scores and their curves.
 struct Cell {
     scores: Vec<f64>,
@@ -714,7 +712,7 @@ fn run_table(a: TableArgs) -> Result<()> {
         }
         md.push('\n');
     }
-    md.push_str("\nScores: the mean return (ε = 0.001 evaluation episodes) of each run's selected checkpoint (ours: the stopping rule's; baselines: the final one), mean ± std over seeds.\n");
+    md.push_str("\nScores: the mean return (ε = 0.001 evaluation episodes) of each run's selected checkpoint (ours: the stopping rule's; baselines: the final one), mean ± sample std (n − 1) over seeds.\n");
     anneal_datasets::atomic_write(&out.join("table.md"), md.as_bytes())?;
     print!("{md}");
 

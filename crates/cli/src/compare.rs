@@ -6,6 +6,7 @@
 
 use crate::eval_run::RunEval;
 use crate::table::Table;
+use anneal_datasets::rollout::mean_sample_std as mean_std;
 use anneal_learners::run::{RunInfo, Selection};
 use anneal_learners::{Algo, TrainConfig};
 use anyhow::{bail, Context, Result};
@@ -82,17 +83,6 @@ fn dataset_label(info: &RunInfo) -> String {
                 .map(|s| s.to_string_lossy().into_owned())
         })
         .unwrap_or_else(|| info.env_id.clone())
-}
-
-fn mean_std(v: &[f64]) -> (f64, f64) {
-    let n = v.len() as f64;
-    let m = v.iter().sum::<f64>() / n;
-    let var = if v.len() > 1 {
-        v.iter().map(|x| (x - m).powi(2)).sum::<f64>() / (n - 1.0)
-    } else {
-        0.0
-    };
-    (m, var.sqrt())
 }
 
 pub fn run(a: CompareArgs) -> Result<()> {
@@ -270,7 +260,7 @@ pub fn run(a: CompareArgs) -> Result<()> {
         md.push_str(&format!("| {} |\n", m_cells.join(" | ")));
     }
     println!("{}", term.render());
-    println!("return of the selected checkpoint, mean ± std over seeds (n = seeds); * best per row; Behavior = mean return of the dataset's complete episodes");
+    println!("return of the selected checkpoint, mean ± sample std over seeds (n = seeds); * best per row; Behavior = mean return of the dataset's complete episodes");
     let mut notes = String::new();
     for (ds, row) in &diverged {
         for (m, ups) in row {
@@ -284,7 +274,7 @@ pub fn run(a: CompareArgs) -> Result<()> {
     }
     print!("{notes}");
     if let Some(p) = &a.markdown {
-        md.push_str("\nReturn of the checkpoint each run's rule selected, mean ± std over seeds (n = seeds); bold: best per row. Behavior: mean return of the dataset's complete episodes.\n");
+        md.push_str("\nReturn of the checkpoint each run's rule selected, mean ± sample std over seeds (n = seeds); bold: best per row. Behavior: mean return of the dataset's complete episodes.\n");
         if !notes.is_empty() {
             md.push('\n');
             md.push_str(&notes.replace('\n', "\n\n"));

@@ -34,7 +34,7 @@ impl GaussianPolicy for Exported {
 /// the state, so "mean action" and "sampled" are the same for it).
 pub enum CheckpointPolicy {
     Gaussian(Exported),
-    Bcq(anneal_learners::bcq::BcqPolicy),
+    Bcq(Box<anneal_learners::bcq::BcqPolicy>),
 }
 
 impl CheckpointPolicy {
@@ -44,9 +44,9 @@ impl CheckpointPolicy {
         cfg: &TrainConfig,
     ) -> Result<CheckpointPolicy, anneal_learners::LearnerError> {
         Ok(match info.algo {
-            anneal_learners::Algo::Bcq => CheckpointPolicy::Bcq(
+            anneal_learners::Algo::Bcq => CheckpointPolicy::Bcq(Box::new(
                 anneal_learners::bcq::BcqPolicy::load(dir, cfg, info.obs_dim, info.act_dim)?,
-            ),
+            )),
             _ => CheckpointPolicy::Gaussian(Exported(checkpoint::load_policy(
                 dir,
                 cfg,

@@ -133,9 +133,40 @@ fn main() {
         .init();
     sim_bridge::install_ctrlc_handler();
     if let Err(e) = run(cli) {
-        eprintln!("error: {e:#}");
+        eprintln!("error: {}", error_line(&e));
         std::process::exit(1);
     }
+}
+
+/// A config file's error as `--config PATH: what is wrong` (the learners' config errors
+/// already start with the path; I/O errors name it too).
+pub(crate) fn config_err(
+    path: &std::path::Path,
+    e: anneal_learners::LearnerError,
+) -> anyhow::Error {
+    match e {
+        anneal_learners::LearnerError::Config(m) if m.starts_with(&path.display().to_string()) => {
+            anyhow::anyhow!("--config {m}")
+        }
+        e => anyhow::anyhow!("--config: {e}"),
+    }
+}
+
+/// The error and its causes joined by ": ", leaving out a cause whose text the message
+/// already holds (an I/O error wrapped as "PATH: ERROR" would otherwise be printed twice).
+fn error_line(e: &anyhow::Error) -> String {
+    let mut out = String::new();
+    for cause in e.chain() {
+        let s = cause.to_string();
+        if out.contains(&s) {
+            continue;
+        }
+        if !out.is_empty() {
+            out.push_str(": ");
+        }
+        out.push_str(&s);
+    }
+    out
 }
 
 fn run(cli: Cli) -> Result<()> {

@@ -48,10 +48,9 @@ pub struct TrainArgs {
 }
 
 pub fn run(args: TrainArgs) -> Result<()> {
-    let cfg = TrainConfig::load(&args.config)
-        .with_context(|| format!("reading the config {}", args.config.display()))?;
+    let cfg = TrainConfig::load(&args.config).map_err(|e| crate::config_err(&args.config, e))?;
     let ds = anneal_datasets::Dataset::load(&args.dataset)
-        .with_context(|| format!("reading the dataset {}", args.dataset.display()))?;
+        .map_err(|e| anyhow::anyhow!("--dataset: {e}"))?;
     let device = args.backend.device().context("choosing the backend")?;
     let opts = RunOptions {
         algo: args.algo.unwrap_or(cfg.algo),

@@ -100,9 +100,10 @@ impl ArsConfig {
                 self.top, self.directions
             )));
         }
-        if !(self.step_size > 0.0 && self.noise > 0.0)
-            || !self.step_size.is_finite()
-            || !self.noise.is_finite()
+        if !(self.step_size > 0.0
+            && self.noise > 0.0
+            && self.step_size.is_finite()
+            && self.noise.is_finite())
         {
             return Err(DatasetError::Config(
                 "--step-size and --noise must be positive and finite".into(),
@@ -219,7 +220,7 @@ pub fn evaluate_noisy(
     let std = variance.sqrt();
     let mut rngs: Vec<rand::rngs::StdRng> = seeds
         .iter()
-        .map(|&s| rand::rngs::StdRng::seed_from_u64(mix_seed(s, 0x4e4f_4953_45, 0)))
+        .map(|&s| rand::rngs::StdRng::seed_from_u64(mix_seed(s, 0x4e_4f49_5345, 0)))
         .collect();
     run_episodes(
         pool,
@@ -280,7 +281,7 @@ impl RandomInit {
 /// normal matrix; orthonormal columns when there are more actions than observations) times
 /// `gain`, `b = 0`. Gain 0 is the all-zeros policy.
 pub fn random_init(obs_dim: usize, act_dim: usize, init: RandomInit) -> LinearPolicy {
-    let mut rng = rand::rngs::StdRng::seed_from_u64(mix_seed(init.seed, 0x7468_6574_615f_30, 1));
+    let mut rng = rand::rngs::StdRng::seed_from_u64(mix_seed(init.seed, 0x74_6865_7461_5f30, 1));
     let (rows, cols) = if act_dim <= obs_dim {
         (act_dim, obs_dim)
     } else {

@@ -41,7 +41,7 @@ pub fn episode_seed(seed: u64, k: u64) -> u64 {
 
 /// SplitMix64's output mixing of a word (the seed derivations here combine their inputs into
 /// one word, then mix it with this).
-pub(crate) fn splitmix64_finish(mut z: u64) -> u64 {
+pub fn splitmix64_finish(mut z: u64) -> u64 {
     z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
     z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
     z ^ (z >> 31)

@@ -160,6 +160,45 @@ struct FrameFileHeader {
 }
 
 impl FrameDataset {
+    /// SHA-256 (hex) of the data themselves (sizes, frames, frame indices, actions, rewards,
+    /// flags, episode and step columns), not of the file: what a run records so that
+    /// `--resume` refuses other data, wherever the file lies.
+    pub fn content_sha256(&self) -> String {
+        use sha2::{Digest, Sha256};
+        let mut h = Sha256::new();
+        for n in [
+            self.len() as u64,
+            self.frames.len() as u64,
+            self.n_actions as u64,
+        ] {
+            h.update(n.to_le_bytes());
+        }
+        h.update(&self.frames);
+        let mut buf = Vec::with_capacity(8 * 8192);
+        let mut feed = |h: &mut Sha256, it: &mut dyn Iterator<Item = u64>, width: usize| loop {
+            buf.clear();
+            for x in (&mut *it).take(8192) {
+                buf.extend_from_slice(&x.to_le_bytes()[..width]);
+            }
+            if buf.is_empty() {
+                break;
+            }
+            h.update(&buf);
+        };
+        feed(&mut h, &mut self.frame_of.iter().copied(), 8);
+        feed(&mut h, &mut self.actions.iter().map(|&a| a as u64), 4);
+        feed(
+            &mut h,
+            &mut self.rewards.iter().map(|r| r.to_bits() as u64),
+            4,
+        );
+        feed(&mut h, &mut self.terminated.iter().map(|&b| b as u64), 1);
+        feed(&mut h, &mut self.truncated.iter().map(|&b| b as u64), 1);
+        feed(&mut h, &mut self.episode.iter().map(|&e| e as u64), 4);
+        feed(&mut h, &mut self.step.iter().map(|&t| t as u64), 4);
+        h.finalize().iter().map(|b| format!("{b:02x}")).collect()
+    }
+
     /// Number of transitions.
     pub fn len(&self) -> usize {
         self.actions.len()

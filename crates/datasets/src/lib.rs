@@ -17,6 +17,7 @@ pub mod lock;
 pub mod policy;
 pub mod rollout;
 pub mod sample;
+pub mod sums;
 
 pub use format::{Dataset, EpisodeInfo, FormatError, Metadata};
 pub use sample::{Batch, Sampler};

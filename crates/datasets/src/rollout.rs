@@ -31,6 +31,21 @@ pub fn summarize(xs: &[f64]) -> (f64, f64, f64, f64) {
     (mean, var.sqrt(), min, max)
 }
 
+/// Mean and sample standard deviation (divided by n − 1; 0 for a single value) of results
+/// over seeds or runs: the one convention of anneal's tables and their bands (Table 1 by
+/// `anneal compare`, Table 2 by `anneal atari table`, Table 3's report). The spread of episode
+/// returns within one evaluation is [`summarize`]'s population std. Empty: NaN.
+pub fn mean_sample_std(xs: &[f64]) -> (f64, f64) {
+    let n = xs.len() as f64;
+    let m = xs.iter().sum::<f64>() / n;
+    let var = if xs.len() > 1 {
+        xs.iter().map(|x| (x - m).powi(2)).sum::<f64>() / (n - 1.0)
+    } else {
+        0.0
+    };
+    (m, var.sqrt())
+}
+
 /// Share of `xs` above `mean + std` (appendix F's "above mean + 1σ"); 0 for no values.
 pub fn share_above_1sigma(xs: &[f64], mean: f64, std: f64) -> f64 {
     xs.iter().filter(|&&r| r > mean + std).count() as f64 / xs.len().max(1) as f64

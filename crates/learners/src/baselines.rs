@@ -28,12 +28,13 @@ pub struct Mlp {
 impl Mlp {
     pub fn init(sizes: &[usize], seed: u64, device: &Device) -> Self {
         let mut rng = rand::rngs::StdRng::seed_from_u64(seed);
-        Mlp {
+        let m = Mlp {
             layers: sizes
                 .windows(2)
                 .map(|w| Dense::init(&mut rng, w[0], w[1], device))
                 .collect(),
-        }
+        };
+        crate::models::stable_ids(m, seed)
     }
     pub fn forward(&self, x: Tensor<2>) -> Tensor<2> {
         let n = self.layers.len();
@@ -250,7 +251,7 @@ impl Extra {
         let err = |e: burn::store::RecordError| LearnerError::ckpt(dir, e);
         let opt = |o: &Option<ModuleOptimizer>, name: &str| -> Result<(), LearnerError> {
             match o {
-                Some(o) => o.save(dir.join(name)).map_err(err),
+                Some(o) => crate::checkpoint::save_optimizer(o, &dir.join(name)).map_err(err),
                 None => Ok(()),
             }
         };

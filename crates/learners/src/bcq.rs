@@ -242,6 +242,7 @@ impl BcqPolicy {
         obs_dim: usize,
         act_dim: usize,
     ) -> Result<BcqPolicy, LearnerError> {
+        crate::checkpoint::verify(dir)?;
         let device = Device::flex();
         let err = |e: burn::store::RecordError| LearnerError::ckpt(dir, e);
         let file = |name: &str| -> Result<std::path::PathBuf, LearnerError> {

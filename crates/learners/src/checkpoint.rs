@@ -3,7 +3,10 @@
 //! (`manifest.json`: update, τ, var ratio, config hash).
 //!
 //! Written atomically: everything goes to a hidden temporary directory that is renamed into
-//! place once complete, so `checkpoints/` never holds a partial checkpoint. Older checkpoints
+//! place once complete, so `checkpoints/` never holds a partial checkpoint. Every checkpoint
+//! directory ends with `SHA256SUMS` (`anneal_datasets::sums`), checked before anything is
+//! loaded from it; parameter ids are stable (`crate::models::stable_ids`) and optimiser
+//! states are written in name order, so the same run writes the same bytes twice. Older checkpoints
 //! keep their policy (π and β) and manifest; their training state is pruned once a newer full
 //! checkpoint exists, so a million-update run holds one resumable checkpoint plus the policies
 //! of every τ change and every periodic checkpoint (the learning curves of `anneal eval --run`,
@@ -12,7 +15,9 @@
 use crate::algo::Learner;
 use crate::monitor::VarianceMonitor;
 use crate::LearnerError;
+use anneal_datasets::sums;
 use burn::module::Module;
+use burn::optim::ModuleOptimizer;
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
 
@@ -105,14 +110,122 @@ pub fn write_dir_atomically<E: From<LearnerError>>(
     let _ = std::fs::remove_dir_all(&tmp);
     std::fs::create_dir_all(&tmp).map_err(|e| LearnerError::io(&tmp, e))?;
     write(&tmp)?;
-    if dst.exists() {
-        std::fs::remove_dir_all(dst).map_err(|e| LearnerError::io(dst, e))?;
-    }
-    std::fs::rename(&tmp, dst).map_err(|e| LearnerError::io(dst, e))?;
+    sums::write_all(&tmp).map_err(|e| LearnerError::ckpt(dst, e))?;
+    replace_dir(&tmp, dst).map_err(|e| LearnerError::io(dst, e))?;
     if let Ok(d) = std::fs::File::open(&parent) {
         let _ = d.sync_all();
     }
     Ok(())
+}
+
+/// Moves the complete directory `tmp` to `dst`. A `dst` already there is swapped with `tmp` in
+/// one step (Linux `renameat2(RENAME_EXCHANGE)`), so no moment exists without a `dst`, and
+/// the old one, now at `tmp`, is removed (a kill before that leaves a dead writer's temporary
+/// directory, removed by the next write). Elsewhere, and on filesystems without the exchange,
+/// the old one is removed first.
+fn replace_dir(tmp: &Path, dst: &Path) -> std::io::Result<()> {
+    if !dst.exists() {
+        return std::fs::rename(tmp, dst);
+    }
+    #[cfg(target_os = "linux")]
+    {
+        use std::os::unix::ffi::OsStrExt;
+        let c = |p: &Path| {
+            std::ffi::CString::new(p.as_os_str().as_bytes())
+                .map_err(|e| std::io::Error::new(std::io::ErrorKind::InvalidInput, e))
+        };
+        let (a, b) = (c(tmp)?, c(dst)?);
+        // SAFETY: two valid NUL-terminated paths; the call only renames.
+        let r = unsafe {
+            libc::renameat2(
+                libc::AT_FDCWD,
+                a.as_ptr(),
+                libc::AT_FDCWD,
+                b.as_ptr(),
+                libc::RENAME_EXCHANGE,
+            )
+        };
+        if r == 0 {
+            return std::fs::remove_dir_all(tmp);
+        }
+        let e = std::io::Error::last_os_error();
+        if !matches!(e.raw_os_error(), Some(libc::EINVAL) | Some(libc::ENOSYS)) {
+            return Err(e);
+        }
+    }
+    std::fs::remove_dir_all(dst)?;
+    std::fs::rename(tmp, dst)
+}
+
+/// Checks the checkpoint directory `dir` against its `SHA256SUMS` before anything is read
+/// from it: every file listed, none changed, none added. A checkpoint written before anneal
+/// kept checksums has none; it is read with a warning.
+pub fn verify(dir: &Path) -> Result<(), LearnerError> {
+    match sums::verify(dir, None, true) {
+        Ok(sums::Verified::Ok) => Ok(()),
+        Ok(sums::Verified::NoSums) => {
+            tracing::warn!(
+                "{}: no {} (written by an older anneal): its files cannot be checked",
+                dir.display(),
+                sums::FILE
+            );
+            Ok(())
+        }
+        Err(e) => Err(LearnerError::ckpt(dir, e)),
+    }
+}
+
+/// Writes an optimiser's state to `path` with its tensors in name order: burn keeps the
+/// states in a hash map whose order changes from process to process, which would make the
+/// same state a different file each time.
+pub fn save_optimizer(opt: &ModuleOptimizer, path: &Path) -> Result<(), burn::store::RecordError> {
+    let reader = burn_pack::Reader::from_bytes(opt.into_bytes()?)?;
+    let (metadata, scalars) = (reader.metadata().clone(), reader.scalars().clone());
+    let mut w = burn_pack::Writer::new(reader.into_tensors()?);
+    for (k, v) in &metadata {
+        w = w.with_metadata(k, v);
+    }
+    for (k, v) in &scalars {
+        w = w.with_scalar(k, *v);
+    }
+    w.write_to_file(path)?;
+    Ok(())
+}
+
+/// Rewrites the checkpoint directory `dir` without the files `drop` names, atomically (a
+/// pruned copy replaces it, with its own `SHA256SUMS`), and with `replace`'s files written
+/// over the kept ones. The kept files are checked first, so a damaged file is never given a
+/// fresh checksum. Does nothing when there is nothing to drop or replace.
+pub fn rewrite_without(
+    dir: &Path,
+    drop: &dyn Fn(&str) -> bool,
+    replace: &[(&str, Vec<u8>)],
+) -> Result<(), LearnerError> {
+    let names = sums::covered_files(dir).map_err(|e| LearnerError::io(dir, e))?;
+    let kept: Vec<&str> = names
+        .iter()
+        .map(String::as_str)
+        .filter(|n| !drop(n))
+        .collect();
+    if kept.len() == names.len() && replace.is_empty() {
+        return Ok(());
+    }
+    if sums::verify(dir, Some(&kept), false).map_err(|e| LearnerError::ckpt(dir, e))?
+        == sums::Verified::NoSums
+    {
+        tracing::warn!("{}: no {}: pruned unchecked", dir.display(), sums::FILE);
+    }
+    write_dir_atomically(dir, |tmp| -> Result<(), LearnerError> {
+        for n in &kept {
+            std::fs::copy(dir.join(n), tmp.join(n))
+                .map_err(|e| LearnerError::io(&dir.join(n), e))?;
+        }
+        for (n, bytes) in replace {
+            let p = tmp.join(n);
+            std::fs::write(&p, bytes).map_err(|e| LearnerError::io(&p, e))?;
+        }
+        Ok(())
+    })
 }
 
 /// Writes a full checkpoint into `root/u<update>/`, atomically; replaces one already there.
@@ -147,18 +260,9 @@ pub fn save(
         };
         critic.save_file(tmp.join("critic.bpk")).map_err(err)?;
         target.save_file(tmp.join("target.bpk")).map_err(err)?;
-        learner
-            .actor_opt
-            .save(tmp.join("actor-opt.bpk"))
-            .map_err(err)?;
-        learner
-            .behavior_opt
-            .save(tmp.join("behavior-opt.bpk"))
-            .map_err(err)?;
-        learner
-            .critic_opt
-            .save(tmp.join("critic-opt.bpk"))
-            .map_err(err)?;
+        save_optimizer(&learner.actor_opt, &tmp.join("actor-opt.bpk")).map_err(err)?;
+        save_optimizer(&learner.behavior_opt, &tmp.join("behavior-opt.bpk")).map_err(err)?;
+        save_optimizer(&learner.critic_opt, &tmp.join("critic-opt.bpk")).map_err(err)?;
         if let Some(c) = &learner.cql {
             write_json(&tmp.join(CQL_STATE), c)?;
         }
@@ -208,24 +312,25 @@ pub fn prune(root: &Path) -> Result<(), LearnerError> {
         }
         let mut m2 = m.clone();
         m2.resumable = false;
-        write_json(&p.join("manifest.json"), &m2)?;
+        let manifest = serde_json::to_string_pretty(&m2).expect("serialises");
         // BCQ acts through its first critic: its checkpoints keep the critics.
         let keep_critic = m.algo == crate::Algo::Bcq.name();
-        for f in STATE_FILES
-            .iter()
-            .filter(|f| **f != "manifest.json" && !(keep_critic && **f == "critic.bpk"))
-            .chain(&crate::baselines::EXTRA_STATE_FILES)
-        {
-            let _ = std::fs::remove_file(p.join(f));
-        }
-        let _ = std::fs::remove_file(p.join(FUSED_STATE));
-        let _ = std::fs::remove_file(p.join(CQL_STATE));
+        let drop = |f: &str| {
+            (STATE_FILES.contains(&f)
+                && f != "manifest.json"
+                && !(keep_critic && f == "critic.bpk"))
+                || crate::baselines::EXTRA_STATE_FILES.contains(&f)
+                || f == FUSED_STATE
+                || f == CQL_STATE
+        };
+        rewrite_without(p, &drop, &[("manifest.json", manifest.into_bytes())])?;
     }
     Ok(())
 }
 
 /// Loads the weights, optimiser states and loop state of a full checkpoint into `learner`.
 pub fn load(dir: &Path, learner: &mut Learner) -> Result<LoopState, LearnerError> {
+    verify(dir)?;
     let err = |e: burn::store::RecordError| LearnerError::ckpt(dir, e);
     for f in POLICY_FILES.iter().chain(&STATE_FILES) {
         if !dir.join(f).exists() {
@@ -310,6 +415,7 @@ pub fn load_policy(
     obs_dim: usize,
     act_dim: usize,
 ) -> Result<crate::algo::PolicyExport, LearnerError> {
+    verify(dir)?;
     let device = burn::prelude::Device::flex();
     let p = crate::models::GaussianPolicy::init(cfg, obs_dim, act_dim, 0, &device)
         .try_load_file(dir.join("actor.bpk"))

@@ -347,8 +347,23 @@ impl Default for TrainConfig {
 
 /// A config from TOML (unknown keys are refused by the type's serde attributes, naming the
 /// key). Shared by [`TrainConfig`] and the Atari `DiscreteConfig`.
+/// Parses TOML into `T`; an error is one line with its line and column, naming the key where
+/// toml's own message does not (a duplicate key).
 pub(crate) fn parse_toml<T: serde::de::DeserializeOwned>(text: &str) -> Result<T, LearnerError> {
-    toml::from_str(text).map_err(|e| LearnerError::Config(e.message().to_string()))
+    toml::from_str(text).map_err(|e| {
+        let mut m = e.message().trim().to_string();
+        if let Some(sp) = e.span() {
+            let before = text.get(..sp.start).unwrap_or("");
+            let line = before.matches('\n').count() + 1;
+            let col = before.len() - before.rfind('\n').map_or(0, |i| i + 1) + 1;
+            let what = text.get(sp).unwrap_or("").trim();
+            if m == "duplicate key" && !what.is_empty() {
+                m = format!("duplicate key `{what}`");
+            }
+            m = format!("line {line}, column {col}: {m}");
+        }
+        LearnerError::Config(m)
+    })
 }
 
 /// `parse(file's text)`, its configuration errors prefixed with the file's path.
@@ -401,7 +416,7 @@ impl TrainConfig {
             .filter(|(k, v)| b.get(*k) != Some(*v))
             .map(|(k, v)| match b.get(k) {
                 Some(w) => format!("{k} = {v} in the run, {w} now"),
-                None => format!("{k}"),
+                None => k.clone(),
             })
             .collect();
         keys.extend(b.keys().filter(|k| !a.contains_key(*k)).cloned());

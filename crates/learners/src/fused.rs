@@ -360,6 +360,8 @@ impl FusedCritics {
     /// Writes the weights back into burn modules `(online, target)` on `device` (checkpoints,
     /// evaluation of Q through burn).
     pub fn to_modules(&self, device: &Device) -> (CriticEnsemble, CriticEnsemble) {
+        /// The seed of the parameter ids of the modules built here.
+        const FUSED_IDS_SEED: u64 = 0x6675_7365_6420_6964;
         let k = self.critics.len();
         let layers = self.sizes.len() - 1;
         let stack = |get: &dyn Fn(&Critic, usize) -> Vec<f32>, l: usize, shape: [usize; 3]| {
@@ -391,7 +393,9 @@ impl FusedCritics {
                 w.push(stack(&gw, l, [k, i, o]));
                 b.push(stack(&gb, l, [k, 1, o]));
             }
-            CriticEnsemble { w, b }
+            // Stable ids (the same for online and target, as a clone has): the records
+            // written from here are the same bytes in every run with the same weights.
+            crate::models::stable_ids(CriticEnsemble { w, b }, FUSED_IDS_SEED)
         };
         (build(false), build(true))
     }
@@ -440,6 +444,8 @@ impl FusedCritics {
     }
 
     /// One Adam step on `Σ_k mean_b (Q_k(x_b) − y_b)²`; returns that loss (before the step).
+    // Rows index three arrays at once (`h`, `y`, `dz`).
+    #[allow(clippy::needless_range_loop)]
     pub fn train_step(&mut self, x: &[f32], y: &[f32], opt: &Adam) -> f64 {
         let (bsz, sizes) = (self.batch, self.sizes.clone());
         self.step += 1;

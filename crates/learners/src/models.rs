@@ -9,9 +9,50 @@
 //! function of its seed.
 
 use crate::config::{PolicyKind, TrainConfig};
-use burn::module::{Module, Param};
+use burn::module::{Module, ModuleMapper, Param, ParamId};
 use burn::prelude::*;
 use rand::{Rng, SeedableRng};
+
+/// `module` with parameter ids that depend only on `seed` and the parameters' order, in place
+/// of burn's random ones. Records and optimiser states carry these ids, so with them two runs
+/// with the same settings write byte-identical checkpoints (and a user can compare runs by
+/// hash). Ids only need to be distinct within one module (each has its own optimiser); every
+/// network's `init` ends with this.
+pub fn stable_ids<M: Module>(module: M, seed: u64) -> M {
+    struct Ids {
+        base: u64,
+        next: u64,
+    }
+    impl Ids {
+        fn id(&mut self) -> ParamId {
+            self.next += 1;
+            ParamId::from(anneal_datasets::collect::splitmix64_finish(
+                self.base ^ self.next.wrapping_mul(0x9E37_79B9_7F4A_7C15),
+            ))
+        }
+    }
+    impl ModuleMapper for Ids {
+        fn map_float<const D: usize>(&mut self, p: Param<Tensor<D>>) -> Param<Tensor<D>> {
+            let (_, t, m) = p.consume();
+            Param::from_mapped_value(self.id(), t, m)
+        }
+        fn map_int<const D: usize>(&mut self, p: Param<Tensor<D, Int>>) -> Param<Tensor<D, Int>> {
+            let (_, t, m) = p.consume();
+            Param::from_mapped_value(self.id(), t, m)
+        }
+        fn map_bool<const D: usize>(
+            &mut self,
+            p: Param<Tensor<D, Bool>>,
+        ) -> Param<Tensor<D, Bool>> {
+            let (_, t, m) = p.consume();
+            Param::from_mapped_value(self.id(), t, m)
+        }
+    }
+    module.map(&mut Ids {
+        base: anneal_datasets::collect::splitmix64_finish(seed),
+        next: 0,
+    })
+}
 
 fn uniform(rng: &mut rand::rngs::StdRng, n: usize, bound: f32) -> Vec<f32> {
     (0..n).map(|_| rng.random_range(-bound..bound)).collect()
@@ -81,12 +122,13 @@ impl GaussianPolicy {
             TensorData::new(vec![cfg.init_log_std as f32; act_dim], [act_dim]),
             device,
         );
-        GaussianPolicy {
+        let p = GaussianPolicy {
             layers,
             log_std: Param::from_tensor(log_std),
             log_std_min: cfg.log_std_min,
             log_std_max: cfg.log_std_max,
-        }
+        };
+        stable_ids(p, seed)
     }
 
     /// The mean `[B, A]` for observations `[B, S]`.
@@ -143,7 +185,7 @@ impl CriticEnsemble {
             w.push(Param::from_tensor(wt));
             b.push(Param::from_tensor(bt));
         }
-        CriticEnsemble { w, b }
+        stable_ids(CriticEnsemble { w, b }, seed)
     }
 
     pub fn num_critics(&self) -> usize {

@@ -42,7 +42,7 @@ impl TauSchedule {
 
     /// True when `update` is the first update of a stage (τ changes before it runs).
     pub fn is_stage_start(&self, update: u64) -> bool {
-        update >= self.bc_updates && (update - self.bc_updates) % self.every == 0
+        update >= self.bc_updates && (update - self.bc_updates).is_multiple_of(self.every)
     }
 
     /// The first update of stage `stage`.

@@ -3,8 +3,8 @@
 //!
 //! A run directory holds `config.toml` (the config used), `run.json` (algorithm, seed,
 //! dataset), `metrics.csv`, `checkpoints/u<update>/`, `selection.json` (which checkpoint is
-//! the answer and why) and `policy.json` (that checkpoint's π as plain numbers; none for BCQ,
-//! which has no policy network).
+//! the answer and why), `policy.json` (that checkpoint's π as plain numbers; none for BCQ,
+//! which has no policy network) and `SHA256SUMS` ([`RUN_FILES`]).
 //!
 //! Resume is exact: the sampler is re-created with the run's seed and fast-forwarded by the
 //! number of updates done, the per-update noise is a function of (seed, update), and the
@@ -88,8 +88,40 @@ pub struct RunInfo {
     pub backend: Option<String>,
 }
 
+/// The small files of a run directory its `SHA256SUMS` covers (`anneal_datasets::sums`):
+/// `config.toml` and `run.json` from the start, the rest once the run ends (a resumed run
+/// drops them from the list until it ends again).
+pub const RUN_FILES: [&str; 5] = [
+    "config.toml",
+    "run.json",
+    "metrics.csv",
+    "selection.json",
+    "policy.json",
+];
+
+/// Rewrites the run directory's `SHA256SUMS` for those of `names` that exist.
+pub fn record_sums(run: &Path, names: &[&str]) -> Result<(), LearnerError> {
+    let names: Vec<String> = names.iter().map(|s| s.to_string()).collect();
+    anneal_datasets::sums::write(run, &names).map_err(|e| LearnerError::RunDir {
+        path: run.to_path_buf(),
+        msg: e,
+    })
+}
+
+/// Checks the run file `name` against the run's `SHA256SUMS` (where the list has it; runs
+/// from before checksums have none).
+pub fn verify_run_file(run: &Path, name: &str) -> Result<(), LearnerError> {
+    anneal_datasets::sums::verify(run, Some(&[name]), false)
+        .map(|_| ())
+        .map_err(|e| LearnerError::RunDir {
+            path: run.to_path_buf(),
+            msg: e,
+        })
+}
+
 impl RunInfo {
     pub fn load(run: &Path) -> Result<Self, LearnerError> {
+        verify_run_file(run, "run.json")?;
         let p = run.join("run.json");
         let text = std::fs::read_to_string(&p).map_err(|e| LearnerError::RunDir {
             path: run.to_path_buf(),
@@ -104,6 +136,9 @@ impl RunInfo {
 
 impl Selection {
     pub fn load(run: &Path) -> Result<Self, LearnerError> {
+        if run.join("selection.json").exists() {
+            verify_run_file(run, "selection.json")?;
+        }
         let p = run.join("selection.json");
         let text = std::fs::read_to_string(&p).map_err(|e| LearnerError::RunDir {
             path: run.to_path_buf(),
@@ -249,8 +284,11 @@ pub fn check_dataset(cfg: &TrainConfig, ds: &Dataset) -> Result<(), LearnerError
     if ds.is_empty() {
         return Err(LearnerError::Data("the dataset has no transitions".into()));
     }
-    ds.check_finite()
-        .map_err(|e| LearnerError::Data(e.to_string()))?;
+    ds.check_finite().map_err(|e| match e {
+        // Already says "data: ...".
+        anneal_datasets::DatasetError::Data(m) => LearnerError::Data(m),
+        e => LearnerError::Data(e.to_string()),
+    })?;
     Ok(())
 }
 
@@ -299,6 +337,9 @@ pub fn train(
     std::fs::create_dir_all(out).map_err(|e| LearnerError::io(out, e))?;
     let _lock = anneal_datasets::lock::lock_run_dir(out).map_err(|e| run_dir_err(e.to_string()))?;
     if opts.resume {
+        for f in ["config.toml", "run.json"] {
+            verify_run_file(out, f)?;
+        }
         let saved = TrainConfig::load(&cfg_path)
             .map_err(|e| run_dir_err(format!("cannot resume, no usable config.toml: {e}")))?;
         if saved != *cfg {
@@ -313,6 +354,9 @@ pub fn train(
         let old: RunInfo =
             serde_json::from_str(&text).map_err(|e| run_dir_err(format!("run.json: {e}")))?;
         check_resume(&old, &info).map_err(|m| run_dir_err(format!("cannot resume: {m}")))?;
+        // metrics.csv is cut back and the answer recomputed: until the run ends again, the
+        // list covers only what stays as it is.
+        record_sums(out, &RUN_FILES[..2])?;
     } else {
         if out.join("run.json").exists() || ckpt_root.exists() {
             return Err(run_dir_err(
@@ -324,6 +368,7 @@ pub fn train(
         let text = serde_json::to_string_pretty(&info).expect("serialises");
         anneal_datasets::atomic_write(&out.join("run.json"), text.as_bytes())
             .map_err(|e| run_dir_err(e.to_string()))?;
+        record_sums(out, &RUN_FILES[..2])?;
     }
 
     let mut learner = Learner::new(
@@ -543,6 +588,7 @@ pub fn train(
         diverged_at: None,
     };
     write(&out.join("selection.json"), &sel)?;
+    record_sums(out, &RUN_FILES)?;
     Ok(sel)
 }
 
@@ -698,7 +744,8 @@ fn record_divergence(
         final_update: j,
         diverged_at: Some(j),
     };
-    write(&out.join("selection.json"), &sel)
+    write(&out.join("selection.json"), &sel)?;
+    record_sums(out, &RUN_FILES)
 }
 
 fn write<T: Serialize>(path: &Path, v: &T) -> Result<(), LearnerError> {

@@ -310,6 +310,9 @@ pub fn behavior(
     (pol, log_beta, positives.len())
 }
 
+/// Mean and sample std over seeds (n − 1): the convention of all of anneal's tables
+/// (`anneal_datasets::rollout::mean_sample_std`, which this burn- and bridge-free crate does
+/// not link).
 fn mean_std(x: &[f64]) -> (f64, f64) {
     let n = x.len() as f64;
     let m = x.iter().sum::<f64>() / n;

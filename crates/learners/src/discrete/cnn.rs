@@ -89,11 +89,12 @@ pub struct NatureCnn {
 impl NatureCnn {
     pub fn init(outputs: usize, seed: u64, device: &Device) -> Self {
         let mut rng = rand::rngs::StdRng::seed_from_u64(seed);
-        NatureCnn {
+        let net = NatureCnn {
             torso: Torso::init(&mut rng, device),
             fc: Dense::init(&mut rng, CONV_OUT, 512, device),
             out: Dense::init(&mut rng, 512, outputs, device),
-        }
+        };
+        crate::models::stable_ids(net, seed)
     }
 
     /// `[B, outputs]` for stacked frames `[B, 4, 84, 84]` already scaled to [0, 1].

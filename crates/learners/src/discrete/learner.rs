@@ -75,13 +75,14 @@ pub struct BcqNet {
 impl BcqNet {
     pub fn init(n_actions: usize, seed: u64, device: &Device) -> Self {
         let mut rng = rand::rngs::StdRng::seed_from_u64(seed);
-        BcqNet {
+        let net = BcqNet {
             torso: Torso::init(&mut rng, device),
             q_fc: Dense::init(&mut rng, CONV_OUT, 512, device),
             q_out: Dense::init(&mut rng, 512, n_actions, device),
             i_fc: Dense::init(&mut rng, CONV_OUT, 512, device),
             i_out: Dense::init(&mut rng, 512, n_actions, device),
-        }
+        };
+        crate::models::stable_ids(net, seed)
     }
     /// `(Q [B, A], imitation logits [B, A])`.
     pub fn forward(&self, x: Tensor<4>) -> (Tensor<2>, Tensor<2>) {
@@ -127,8 +128,7 @@ impl<M: Module> WithTarget<M> {
             .clone()
             .save_file(dir.join(format!("{stem}-target.bpk")))
             .map_err(err)?;
-        self.opt
-            .save(dir.join(format!("{stem}-opt.bpk")))
+        crate::checkpoint::save_optimizer(&self.opt, &dir.join(format!("{stem}-opt.bpk")))
             .map_err(err)
     }
 
@@ -755,10 +755,12 @@ impl DiscreteLearner {
                     .clone()
                     .save_file(dir.join("actor.bpk"))
                     .map_err(err)?;
-                actor_opt.save(dir.join("actor-opt.bpk")).map_err(err)?;
+                crate::checkpoint::save_optimizer(actor_opt, &dir.join("actor-opt.bpk"))
+                    .map_err(err)?;
                 if let Some((b, o)) = behavior {
                     b.clone().save_file(dir.join("behavior.bpk")).map_err(err)?;
-                    o.save(dir.join("behavior-opt.bpk")).map_err(err)?;
+                    crate::checkpoint::save_optimizer(o, &dir.join("behavior-opt.bpk"))
+                        .map_err(err)?;
                 }
                 if let Some(c) = critics {
                     c.save_files(dir, "critics")?;
@@ -799,6 +801,7 @@ impl DiscreteLearner {
     /// and network sizes, checked against `discrete.json`). Adam states are loaded where
     /// present; otherwise the optimisers keep their current (fresh) state.
     pub fn load(&mut self, dir: &Path) -> Result<(), LearnerError> {
+        crate::checkpoint::verify(dir)?;
         let m = Self::read_meta(dir)?;
         let mine = self.meta();
         let same_sizes = match self.algo {

@@ -95,6 +95,8 @@ fn reproduce_mujoco_runs_every_method_writes_the_report_and_resumes() {
     assert!(report.contains("![Hopper-v5 α = 0.6](curves/Hopper-v5-a0.6.png)"));
     let png = std::fs::read(out.join("curves/Hopper-v5-a0.6.png")).unwrap();
     assert!(png.len() > 10_000 && png.starts_with(b"\x89PNG"));
+    let png = std::fs::read(out.join("curves/Hopper-v5-a0.6-iqm.png")).unwrap();
+    assert!(png.len() > 5_000 && png.starts_with(b"\x89PNG"));
 
     // A rerun redoes nothing.
     let text = reproduce(&out);

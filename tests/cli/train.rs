@@ -780,6 +780,41 @@ fn on_a_collected_hopper_dataset_bc_recovers_beta_and_kl_grows_as_tau_decays() {
         "{table}"
     );
     assert!(table.contains("| h |"), "the dataset's row: {table}");
+    // Beyond mean ± std: the IQM with its bootstrap interval (one seed: no spread) and the
+    // probability of improvement, in the terminal and the markdown.
+    let stdout = String::from_utf8_lossy(&o.stdout);
+    for text in [&table, &stdout.to_string()] {
+        assert!(text.contains("IQM over seeds"), "{text}");
+        assert!(text.contains("h: P(Ours > BC) = "), "{text}");
+        assert!(
+            text.contains("h: Ours' stopping rule picked within"),
+            "{text}"
+        );
+    }
+    let sel = |run: &Path| -> f64 {
+        let ev: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(run.join("eval.json")).unwrap()).unwrap();
+        ev["checkpoints"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .find(|c| c["selected"] == true)
+            .unwrap()["mean"]
+            .as_f64()
+            .unwrap()
+    };
+    let (x, y) = (sel(&cont), sel(&bc));
+    let want = if x > y {
+        "1.00 [1.00, 1.00]"
+    } else if x < y {
+        "0.00 [0.00, 0.00]"
+    } else {
+        "0.50 [0.50, 0.50]"
+    };
+    assert!(
+        table.contains(&format!("h: P(Ours > BC) = {want}")),
+        "{x} vs {y}: {table}"
+    );
 }
 
 #[test]
@@ -914,4 +949,144 @@ fn kill_9_at_checkpoint_time_loses_nothing_and_damaged_checkpoints_are_refused()
             "{algo}"
         );
     }
+}
+
+#[test]
+fn a_fork_at_the_end_of_cloning_equals_the_run_that_continued_and_the_gate_records_its_j() {
+    let dir = tempfile::tempdir().unwrap();
+    let ds = dir.path().join("lin.anneal");
+    synthetic(&ds, 3000, false);
+    let base = "total_updates = 900\nbc_updates = 300\ntau_every = 100\ntau0 = 10.0\n\
+                tau_decay = 0.5\ncritic_hidden = [64, 64]\nvar_window = 100\nlog_every = 50\n\
+                checkpoint_every = 100\nstop_at_trigger = false\n";
+    let cfg = dir.path().join("fork.toml");
+    std::fs::write(&cfg, base).unwrap();
+    let run = |name: &str, extra: &[&str]| {
+        let out = dir.path().join(name);
+        ok(&train(&cfg, &ds, &out, extra));
+        out
+    };
+    let a = run("ours", &["--seed", "4"]);
+    let c = run("constant", &["--seed", "4", "--algo", "constant"]);
+    let j = a.join("checkpoints/u0000000300");
+    // The end of cloning keeps its training state after the run has moved on.
+    let m: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(j.join("manifest.json")).unwrap()).unwrap();
+    assert_eq!(
+        (m["resumable"].as_bool(), m["tau_trained"].is_null()),
+        (Some(true), true)
+    );
+
+    // Forked there (the seed is the source run's), each equals the run that went on from
+    // there: Ours itself, and Constant τ trained from scratch.
+    let from = j.to_str().unwrap();
+    let f1 = run("fork-ours", &["--from", from]);
+    let f2 = run("fork-constant", &["--from", from, "--algo", "constant"]);
+    let from_j = |run: &Path| -> Vec<(String, String)> {
+        checkpoint_sums(run)
+            .into_iter()
+            .filter(|(n, _)| n.as_str() >= "u0000000300")
+            .collect()
+    };
+    for (fork, whole) in [(&f1, &a), (&f2, &c)] {
+        assert_eq!(checkpoint_sums(fork), from_j(whole), "{}", fork.display());
+        assert_eq!(
+            std::fs::read(fork.join("policy.json")).unwrap(),
+            std::fs::read(whole.join("policy.json")).unwrap()
+        );
+    }
+    let info: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(f2.join("run.json")).unwrap()).unwrap();
+    assert_eq!(info["forked_from"].as_str(), Some(from));
+
+    // Only from the end of cloning, on the same terms.
+    let refused = |name: &str, cfg: &Path, extra: &[&str], says: &str| {
+        let o = train(cfg, &ds, &dir.path().join(name), extra);
+        let e = String::from_utf8_lossy(&o.stderr);
+        assert!(!o.status.success() && e.contains(says), "{name}: {e}");
+    };
+    let later = a.join("checkpoints/u0000000400");
+    refused(
+        "r1",
+        &cfg,
+        &["--from", later.to_str().unwrap()],
+        "is not the end of its run's behavior cloning",
+    );
+    refused(
+        "r2",
+        &cfg,
+        &["--from", from, "--seed", "5"],
+        "--seed was 4, now 5",
+    );
+    let other = dir.path().join("other.toml");
+    std::fs::write(&other, format!("{base}critic_lr = 0.0007\n")).unwrap();
+    refused(
+        "r3",
+        &other,
+        &["--from", from],
+        "differs in what shaped the cloning (critic_lr",
+    );
+    refused(
+        "r4",
+        &cfg,
+        &["--from", from, "--algo", "bcq"],
+        "continuation family",
+    );
+
+    // The convergence gate: cloning goes on past bc_updates until mean Q settles (or the
+    // cap); the run records its J, the stages follow it, and a run killed mid-cloning and
+    // resumed decides the same J.
+    let gated = dir.path().join("gated.toml");
+    std::fs::write(
+        &gated,
+        format!("{base}bc_gate_tol = 0.02\nbc_gate_window = 100\nbc_gate_max = 700\n"),
+    )
+    .unwrap();
+    let g = dir.path().join("gated");
+    ok(&train(&gated, &ds, &g, &["--seed", "4"]));
+    let sel: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(g.join("selection.json")).unwrap()).unwrap();
+    let bc_end = sel["bc_end"].as_u64().expect("bc_end");
+    assert!(
+        (300..=700).contains(&bc_end) && bc_end.is_multiple_of(100),
+        "{sel}"
+    );
+    assert_eq!(sel["final_update"].as_u64(), Some(bc_end + 600), "{sel}");
+    let m: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(g.join(format!("checkpoints/u{bc_end:010}/manifest.json")))
+            .unwrap(),
+    )
+    .unwrap();
+    assert!(
+        m["tau_trained"].is_null() && m["tau_next"].as_f64() == Some(10.0),
+        "{m}"
+    );
+    let rows = std::fs::read_to_string(g.join("metrics.csv")).unwrap();
+    let last_bc = rows
+        .lines()
+        .rfind(|l| l.contains(",behavior-cloning,"))
+        .and_then(|l| l.split(',').next())
+        .and_then(|u| u.parse::<u64>().ok());
+    assert_eq!(last_bc, Some(bc_end), "cloning ends at the gate's J");
+    let g2 = dir.path().join("gated-killed");
+    let mut child = anneal()
+        .args(["train", "--quiet", "--seed", "4", "--config"])
+        .arg(&gated)
+        .arg("--dataset")
+        .arg(&ds)
+        .arg("--out")
+        .arg(&g2)
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    let t0 = std::time::Instant::now();
+    while !g2.join("checkpoints/u0000000200").exists() && child.try_wait().unwrap().is_none() {
+        assert!(t0.elapsed().as_secs() < 120, "no checkpoint appeared");
+        std::thread::sleep(std::time::Duration::from_millis(5));
+    }
+    child.kill().unwrap();
+    child.wait().unwrap();
+    ok(&train(&gated, &ds, &g2, &["--seed", "4", "--resume"]));
+    assert_eq!(checkpoint_sums(&g), checkpoint_sums(&g2));
 }

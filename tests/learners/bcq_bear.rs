@@ -262,6 +262,7 @@ fn manifest(cfg: &TrainConfig, update: u64) -> (Manifest, LoopState) {
         LoopState {
             update,
             monitor: VarianceMonitor::new(10, 1.5),
+            gate: None,
         },
     )
 }

@@ -398,6 +398,7 @@ pub fn train(
         stop: monitor.decision.clone(),
         final_update: end,
         diverged_at: None,
+        bc_end: None,
     };
     write_json(&out.join("selection.json"), &sel)?;
     anneal_learners::run::record_sums(out, &RUN_FILES)?;

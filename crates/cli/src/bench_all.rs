@@ -230,7 +230,7 @@ pub fn run(a: BenchAllArgs) -> Result<()> {
         backends: if a.quick {
             "fused".into()
         } else {
-            "fused,flex,ndarray".into()
+            "fused,flex".into()
         },
         python: None,
         threads: None,

@@ -25,8 +25,9 @@ pub struct BenchTrainArgs {
     /// Interleaved rounds (peer, then each backend); the median of each is reported.
     #[arg(long, default_value_t = 3)]
     pub rounds: usize,
-    /// Backends to measure (comma-separated).
-    #[arg(long, default_value = "fused,flex,ndarray")]
+    /// Backends to measure (comma-separated; `ndarray` needs a build with
+    /// `--features anneal-learners/ndarray`).
+    #[arg(long, default_value = "fused,flex")]
     pub backends: String,
     /// Python with torch for the peer (default: $ANNEAL_PEER_PYTHON, then .venv-peers/bin/python
     /// from scripts/peers/install-torch, then .venv/bin/python).

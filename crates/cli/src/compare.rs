@@ -273,12 +273,15 @@ pub fn run(a: CompareArgs) -> Result<()> {
         }
     }
     print!("{notes}");
+    let (stats_term, stats_md) = statistics(&cells, &methods, &evaluated);
+    print!("{stats_term}");
     if let Some(p) = &a.markdown {
         md.push_str("\nReturn of the checkpoint each run's rule selected, mean ± sample std over seeds (n = seeds); bold: best per row. Behavior: mean return of the dataset's complete episodes.\n");
         if !notes.is_empty() {
             md.push('\n');
             md.push_str(&notes.replace('\n', "\n\n"));
         }
+        md.push_str(&stats_md);
         std::fs::write(p, md).with_context(|| format!("writing {}", p.display()))?;
         println!("wrote {}", p.display());
     }
@@ -294,6 +297,9 @@ pub fn run(a: CompareArgs) -> Result<()> {
                 behavior.get(ds).copied().flatten(),
                 &png,
             )?;
+            println!("wrote {}", png.display());
+            let png = dir.join(format!("{ds}-iqm.png"));
+            intervals(ds, &cells[ds], &methods, &png)?;
             println!("wrote {}", png.display());
         }
     }
@@ -417,5 +423,130 @@ fn curves(
         );
     }
     Figure::new(1, 1).panel(ch).save_png(png, (1350, 650))?;
+    Ok(())
+}
+
+/// The statistics of Agarwal et al. 2021 per dataset (`anneal_evaluators::stats`): each
+/// method's IQM over seeds with its 95 % stratified bootstrap interval, the probability that
+/// Ours improves on each other method, and how far the stopping rule's pick is from the best
+/// checkpoint of its run in hindsight. Terminal text and markdown.
+fn statistics(
+    cells: &BTreeMap<String, BTreeMap<String, Vec<f64>>>,
+    methods: &[String],
+    evaluated: &[Evaluated],
+) -> (String, String) {
+    use anneal_evaluators::stats::Bootstrap;
+    let boot = Bootstrap::default();
+    let fmt = |i: anneal_evaluators::stats::Interval| {
+        format!("{:.1} [{:.1}, {:.1}]", i.point, i.lo, i.hi)
+    };
+    let mut header = vec!["dataset".to_string()];
+    header.extend(methods.iter().cloned());
+    let mut t = Table::new(&header.iter().map(|s| s.as_str()).collect::<Vec<_>>());
+    let mut md = format!(
+        "\nIQM over seeds [95 % stratified bootstrap interval, {} resamples] (Agarwal et al. 2021):\n\n| {} |\n|{}|\n",
+        boot.reps,
+        header.join(" | "),
+        vec!["---"; header.len()].join("|")
+    );
+    let mut poi = String::new();
+    let mut gaps = String::new();
+    for (ds, row) in cells {
+        let mut r = vec![ds.clone()];
+        for m in methods {
+            r.push(
+                row.get(m)
+                    .map(|v| fmt(boot.iqm(v)))
+                    .unwrap_or_else(|| "-".into()),
+            );
+        }
+        md.push_str(&format!("| {} |\n", r.join(" | ")));
+        t.row(r);
+        if let Some((ours, xs)) = row.iter().find(|(m, _)| m.starts_with("Ours")) {
+            for (m, ys) in row.iter().filter(|(m, _)| *m != ours) {
+                let p = boot.prob_improvement(xs, ys);
+                poi.push_str(&format!(
+                    "{ds}: P(Ours > {m}) = {:.2} [{:.2}, {:.2}]\n",
+                    p.point, p.lo, p.hi
+                ));
+            }
+        }
+        // The stopping rule against hindsight: (best − selected) / |best| per Ours run.
+        let per_run: Vec<f64> = evaluated
+            .iter()
+            .filter(|e| &e.dataset == ds && e.method.starts_with("Ours"))
+            .filter_map(|e| {
+                let sel = e.eval.selected()?.mean;
+                let best = e
+                    .eval
+                    .checkpoints
+                    .iter()
+                    .map(|c| c.mean)
+                    .fold(f64::NEG_INFINITY, f64::max);
+                Some((best - sel) / best.abs().max(f64::MIN_POSITIVE))
+            })
+            .collect();
+        if !per_run.is_empty() {
+            let pct: Vec<String> = per_run
+                .iter()
+                .map(|g| format!("{:.1} %", 100.0 * g))
+                .collect();
+            let worst = 100.0 * per_run.iter().cloned().fold(0.0, f64::max);
+            gaps.push_str(&format!(
+                "{ds}: Ours' stopping rule picked within {worst:.1} % of each run's best evaluated checkpoint (per seed: {})\n",
+                pct.join(", ")
+            ));
+        }
+    }
+    let term = format!(
+        "\nIQM over seeds [95 % stratified bootstrap interval]\n{}\n{poi}{gaps}",
+        t.render()
+    );
+    if !poi.is_empty() {
+        md.push_str("\nProbability of improvement (P(X > Y) + ½ P(X = Y) over pairs of seeds), with its 95 % bootstrap interval:\n\n");
+        md.push_str(&poi.replace('\n', "\n\n"));
+    }
+    if !gaps.is_empty() {
+        md.push('\n');
+        md.push_str(&gaps.replace('\n', "\n\n"));
+    }
+    (term, md)
+}
+
+/// Each method's IQM with its 95 % interval on one dataset, as horizontal bars (PNG).
+fn intervals(
+    ds: &str,
+    row: &BTreeMap<String, Vec<f64>>,
+    methods: &[String],
+    png: &Path,
+) -> Result<()> {
+    use anneal_plot::{Figure, Legend, LineChart, Series, PALETTE};
+    let boot = anneal_evaluators::stats::Bootstrap::default();
+    let present: Vec<&String> = methods.iter().filter(|m| row.contains_key(*m)).collect();
+    let n = present.len() as f64;
+    let mut ch = LineChart::new(format!(
+        "{ds}: IQM of the selected checkpoints' returns, 95 % interval"
+    ))
+    .x_label("return (IQM over seeds)")
+    .y_label("method (top: first in the table)")
+    .y_range(-0.5, n - 0.5)
+    .legend(Legend::Outside);
+    for (k, m) in present.iter().enumerate() {
+        let i = boot.iqm(&row[*m]);
+        let y = n - 1.0 - k as f64;
+        let c = PALETTE[methods.iter().position(|x| x == *m).unwrap_or(k) % PALETTE.len()];
+        ch.push(
+            Series::line(
+                format!("{m} (n={})", row[*m].len()),
+                vec![(i.lo, y), (i.hi, y)],
+            )
+            .colour(c)
+            .width(6),
+        );
+        ch.push(Series::points("", vec![(i.point, y)]).colour((0, 0, 0)));
+    }
+    Figure::new(1, 1)
+        .panel(ch)
+        .save_png(png, (1100, 120 + 60 * present.len() as u32))?;
     Ok(())
 }

@@ -22,11 +22,17 @@ pub struct TrainArgs {
     /// `algo` when not given.
     #[arg(long)]
     pub algo: Option<Algo>,
-    #[arg(long, default_value_t = 0)]
-    pub seed: u64,
+    /// The run's seed (0 when not given; a fork takes its source run's).
+    #[arg(long)]
+    pub seed: Option<u64>,
     /// Continue a killed run from its newest resumable checkpoint.
     #[arg(long)]
     pub resume: bool,
+    /// Start a new run from another run's end of behavior cloning, RUN/checkpoints/uJ (π, β,
+    /// critics, Adam states, monitor): Constant τ and Ours then share one cloning phase per
+    /// seed. Only the τ schedule and the run's length may differ from that run's config.
+    #[arg(long, value_name = "CHECKPOINT")]
+    pub from: Option<PathBuf>,
     /// Compute backend: fused (default, CPU: the critics on the fused engine, the rest on
     /// burn-flex), flex or ndarray (CPU, all through burn's autodiff), wgpu or cuda (builds
     /// with the `wgpu` / `cuda` feature of anneal-learners).
@@ -52,15 +58,29 @@ pub fn run(args: TrainArgs) -> Result<()> {
     let ds = anneal_datasets::Dataset::load(&args.dataset)
         .map_err(|e| anyhow::anyhow!("--dataset: {e}"))?;
     let device = args.backend.device().context("choosing the backend")?;
+    let seed = match (&args.from, args.seed) {
+        (_, Some(s)) => s,
+        (Some(from), None) => {
+            let run = from
+                .parent()
+                .and_then(Path::parent)
+                .unwrap_or(Path::new("."));
+            run::RunInfo::load(run)
+                .map_err(|e| anyhow::anyhow!("--from {}: {e}", from.display()))?
+                .seed
+        }
+        (None, None) => 0,
+    };
     let opts = RunOptions {
         algo: args.algo.unwrap_or(cfg.algo),
-        seed: args.seed,
+        seed,
         out: args.out.clone(),
         resume: args.resume,
         device,
         backend: args.backend,
         snapshot_every: args.eval_every,
         dataset_path: Some(args.dataset.clone()),
+        from: args.from.clone(),
     };
     let bar = crate::progress::bar(
         cfg.total_updates,
@@ -92,6 +112,7 @@ pub fn run(args: TrainArgs) -> Result<()> {
         if let (Some(b), Some(pol)) = (&background, &p.policy) {
             b.submit(p.update, pol.clone());
         }
+        bar.set_length(p.total);
         bar.set_position(p.update);
         let tau = p.tau.map(|t| format!("{t:.4}")).unwrap_or_else(|| {
             // No τ: behavior cloning of ours (τ = ∞), or a baseline without one.

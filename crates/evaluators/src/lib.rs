@@ -11,6 +11,7 @@
 //! worker and its last stderr lines); a partial average is never reported.
 
 pub mod behavior;
+pub mod stats;
 
 use anneal_datasets::collect::episode_seed;
 use anneal_datasets::policy::LinearPolicy;

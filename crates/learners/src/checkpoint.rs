@@ -58,6 +58,9 @@ pub struct Manifest {
 pub struct LoopState {
     pub update: u64,
     pub monitor: VarianceMonitor,
+    /// The convergence gate of behavior cloning, when the run uses one.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub gate: Option<crate::monitor::BcGate>,
 }
 
 const POLICY_FILES: [&str; 2] = ["actor.bpk", "behavior.bpk"];
@@ -299,15 +302,21 @@ pub fn list(root: &Path) -> Result<Vec<(PathBuf, Manifest)>, LearnerError> {
     Ok(out)
 }
 
-/// Drops the training state of every checkpoint but the newest resumable one; removes
-/// periodic ones entirely once superseded (their policy is not a τ boundary).
+/// Whether `m` is the checkpoint at the end of behavior cloning (the policy trained with
+/// τ = ∞, the next update regularised): a run forks there (`RunOptions::from`).
+pub fn is_end_of_cloning(m: &Manifest) -> bool {
+    m.kind == Kind::TauChange && m.tau_trained.is_none() && m.tau_next.is_some()
+}
+
+/// Drops the training state of every checkpoint but the newest resumable one and the end of
+/// behavior cloning (kept whole, so other runs can fork from it).
 pub fn prune(root: &Path) -> Result<(), LearnerError> {
     let all = list(root)?;
     let Some(newest) = all.iter().rposition(|(_, m)| m.resumable) else {
         return Ok(());
     };
     for (i, (p, m)) in all.iter().enumerate() {
-        if i == newest || !m.resumable {
+        if i == newest || !m.resumable || is_end_of_cloning(m) {
             continue;
         }
         let mut m2 = m.clone();

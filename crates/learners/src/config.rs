@@ -144,6 +144,19 @@ pub enum PolicyKind {
     Mlp,
 }
 
+/// The convergence gate's default window (updates).
+pub const DEFAULT_GATE_WINDOW: u64 = 10_000;
+
+fn is_zero(x: &f64) -> bool {
+    *x == 0.0
+}
+fn is_zero_u64(x: &u64) -> bool {
+    *x == 0
+}
+fn is_default_gate_window(x: &u64) -> bool {
+    *x == DEFAULT_GATE_WINDOW
+}
+
 /// Every hyper-parameter of a run.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -158,8 +171,23 @@ pub struct TrainConfig {
     /// Total number of updates (J of behavior cloning included). The paper does not state it;
     /// its Figure 3 runs to about 1M updates, i.e. J + 50 I.
     pub total_updates: u64,
-    /// J: updates of the behavior-cloning phase (C.2.8: J = 500K).
+    /// J: updates of the behavior-cloning phase (C.2.8: J = 500K). With the convergence gate
+    /// (`bc_gate_tol > 0`) the least J.
     pub bc_updates: u64,
+    /// The convergence gate of behavior cloning (`monitor::BcGate`), off at 0: cloning goes on
+    /// past `bc_updates` until the critics' mean Q averaged over the last `bc_gate_window`
+    /// updates differs from the window before by at most this fraction, or until
+    /// `bc_gate_max` updates, so that x is measured on converged critics as the paper's
+    /// J = 500K ensures. `total_updates − bc_updates` updates follow the J it picks; the run
+    /// records that J (`selection.json`'s `bc_end`).
+    #[serde(skip_serializing_if = "is_zero")]
+    pub bc_gate_tol: f64,
+    /// The gate's window (updates).
+    #[serde(skip_serializing_if = "is_default_gate_window")]
+    pub bc_gate_window: u64,
+    /// The gate's cap on J (updates); must be set when the gate is on.
+    #[serde(skip_serializing_if = "is_zero_u64")]
+    pub bc_gate_max: u64,
     /// τ0, the first KL weight after behavior cloning (C.2.8: searched over {10000, 1000, 100}).
     pub tau0: f64,
     /// λ, the decay of τ (C.2.8: 0.9).
@@ -290,6 +318,9 @@ impl Default for TrainConfig {
             act_dim: None,
             total_updates: 1_000_000,
             bc_updates: 500_000,
+            bc_gate_tol: 0.0,
+            bc_gate_window: DEFAULT_GATE_WINDOW,
+            bc_gate_max: 0,
             tau0: 1000.0,
             tau_decay: 0.9,
             tau_every: 10_000,
@@ -493,6 +524,27 @@ impl TrainConfig {
         }
         if !self.algo.is_baseline() && self.total_updates < self.bc_updates {
             return bad("total_updates must be at least bc_updates".into());
+        }
+        if !(self.bc_gate_tol.is_finite() && self.bc_gate_tol >= 0.0) {
+            return bad(format!(
+                "bc_gate_tol = {} must be a fraction ≥ 0 (0: no gate)",
+                self.bc_gate_tol
+            ));
+        }
+        if self.bc_gate_tol > 0.0 {
+            if self.bc_gate_max < self.bc_updates {
+                return bad(format!(
+                    "bc_gate_max = {} must be at least bc_updates = {}: the gate extends \
+                     behavior cloning up to it",
+                    self.bc_gate_max, self.bc_updates
+                ));
+            }
+            if self.bc_gate_window == 0 || self.bc_gate_window > self.bc_gate_max {
+                return bad(format!(
+                    "bc_gate_window = {} must be positive and at most bc_gate_max = {}",
+                    self.bc_gate_window, self.bc_gate_max
+                ));
+            }
         }
         // Written so that NaN fails every check.
         if self.cql_samples == 0

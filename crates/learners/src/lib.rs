@@ -93,8 +93,14 @@ impl Backend {
         use burn::prelude::Device;
         match self {
             Backend::Fused | Backend::Flex => Ok(Device::flex()),
+            #[cfg(feature = "ndarray")]
             #[allow(deprecated)]
             Backend::NdArray => Ok(Device::ndarray()),
+            #[cfg(not(feature = "ndarray"))]
+            Backend::NdArray => Err(LearnerError::Config(
+                "this build has no ndarray backend: rebuild with `--features anneal-learners/ndarray`"
+                    .into(),
+            )),
             #[cfg(feature = "wgpu")]
             Backend::Wgpu => Ok(Device::wgpu(burn::prelude::DeviceKind::DefaultDevice)),
             #[cfg(not(feature = "wgpu"))]

@@ -148,9 +148,84 @@ impl VarianceMonitor {
     }
 }
 
+/// The convergence gate of behavior cloning (`TrainConfig::bc_gate_*`): the mean of the
+/// critics' mean Q over consecutive windows of `window` updates (updates `0..W`, `W..2W`, …);
+/// cloning ends after the first window ending at or past `min` whose mean differs from the
+/// previous window's by at most `tol` (relative), or after `max` updates. Its state travels in
+/// checkpoints (`LoopState::gate`), so a resumed run decides the same J.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct BcGate {
+    pub min: u64,
+    pub max: u64,
+    pub window: u64,
+    pub tol: f64,
+    /// Σ mean Q over the current window so far.
+    #[serde(with = "exact::plain")]
+    sum: f64,
+    /// The previous window's mean.
+    #[serde(with = "exact::option")]
+    prev: Option<f64>,
+    /// The relative change at the last window's end.
+    #[serde(with = "exact::option")]
+    pub last_change: Option<f64>,
+    /// J, once decided.
+    pub decided: Option<u64>,
+}
+
+impl BcGate {
+    pub fn new(min: u64, max: u64, window: u64, tol: f64) -> Self {
+        BcGate {
+            min,
+            max,
+            window: window.max(1),
+            tol,
+            sum: 0.0,
+            prev: None,
+            last_change: None,
+            decided: None,
+        }
+    }
+
+    /// Records the critics' mean Q of cloning update `update` (called after every update of
+    /// cloning, in order); returns J when cloning ends after this update.
+    pub fn record(&mut self, update: u64, q_mean: f64) -> Option<u64> {
+        if self.decided.is_some() {
+            return None;
+        }
+        let n = update + 1;
+        self.sum += q_mean;
+        if n.is_multiple_of(self.window) {
+            let cur = self.sum / self.window as f64;
+            self.sum = 0.0;
+            if let Some(p) = self.prev {
+                self.last_change = Some(((cur - p) / p.abs().max(f64::MIN_POSITIVE)).abs());
+            }
+            self.prev = Some(cur);
+            if n >= self.min && self.last_change.is_some_and(|c| c <= self.tol) {
+                self.decided = Some(n);
+                return self.decided;
+            }
+        }
+        if n >= self.max {
+            self.decided = Some(n);
+            return self.decided;
+        }
+        None
+    }
+}
+
 /// f64 values stored as their bit patterns, so that a resumed run's monitor is bit-identical
 /// (a decimal round trip through JSON is not guaranteed to be exact).
 mod exact {
+    pub mod plain {
+        use serde::{Deserialize, Deserializer, Serialize, Serializer};
+        pub fn serialize<S: Serializer>(v: &f64, s: S) -> Result<S::Ok, S::Error> {
+            v.to_bits().serialize(s)
+        }
+        pub fn deserialize<'de, D: Deserializer<'de>>(d: D) -> Result<f64, D::Error> {
+            Ok(f64::from_bits(u64::deserialize(d)?))
+        }
+    }
     pub mod deque {
         use serde::{Deserialize, Deserializer, Serialize, Serializer};
         use std::collections::VecDeque;
@@ -175,5 +250,41 @@ mod exact {
         pub fn deserialize<'de, D: Deserializer<'de>>(d: D) -> Result<Option<f64>, D::Error> {
             Ok(Option::<u64>::deserialize(d)?.map(f64::from_bits))
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::BcGate;
+
+    #[test]
+    fn the_gate_ends_cloning_at_the_first_settled_window_past_its_minimum_or_at_its_cap() {
+        // Mean Q rises by 10 % per window of 10 updates, then settles at 100.
+        let q = |j: u64| {
+            if j < 50 {
+                50.0 * 1.1f64.powi((j / 10) as i32)
+            } else {
+                100.0
+            }
+        };
+        let mut g = BcGate::new(30, 200, 10, 0.01);
+        let j = (0..200).find_map(|j| g.record(j, q(j)));
+        // Windows 5 (updates 50..60) and 6 differ by 0: J = 70 (window 5 vs 4 changed a lot).
+        assert_eq!(j, Some(70));
+        assert_eq!(g.decided, Some(70));
+        assert_eq!(g.record(70, 1.0), None, "decided once");
+        // Never settling: the cap.
+        let mut g = BcGate::new(30, 95, 10, 0.01);
+        assert_eq!((0..200).find_map(|j| g.record(j, j as f64)), Some(95));
+        // Settled from the start, but not before the minimum.
+        let mut g = BcGate::new(35, 95, 10, 0.01);
+        assert_eq!((0..200).find_map(|j| g.record(j, 5.0)), Some(40));
+        // Exact through a checkpoint's JSON.
+        let mut g = BcGate::new(0, 1000, 7, 1e-9);
+        for j in 0..10 {
+            g.record(j, 0.1 * j as f64 + 1.0 / 3.0);
+        }
+        let back: BcGate = serde_json::from_str(&serde_json::to_string(&g).unwrap()).unwrap();
+        assert_eq!(back, g);
     }
 }

@@ -14,7 +14,7 @@
 use crate::algo::{Learner, PolicyExport, UpdateStats, Which};
 use crate::checkpoint::{self, Kind, LoopState, Manifest};
 use crate::config::{Algo, TrainConfig};
-use crate::monitor::{Phase, StopDecision, VarianceMonitor};
+use crate::monitor::{BcGate, Phase, StopDecision, TauSchedule, VarianceMonitor};
 use crate::LearnerError;
 use anneal_datasets::sample::{Batch, Sampler};
 use anneal_datasets::Dataset;
@@ -39,7 +39,26 @@ pub struct RunOptions {
     pub snapshot_every: Option<u64>,
     /// Where the dataset came from (recorded in `run.json`).
     pub dataset_path: Option<PathBuf>,
+    /// Fork: start a new run from this checkpoint of another run, the end of its behavior
+    /// cloning (`checkpoint::is_end_of_cloning`), with its π, β, critics, Adam states, monitor
+    /// and sampler position; only the τ schedule and the run's length may differ
+    /// ([`FORK_KEYS`]). The fork equals the run that continued there with the same settings.
+    pub from: Option<PathBuf>,
 }
+
+/// The config keys a fork may change: what only matters after behavior cloning.
+pub const FORK_KEYS: [&str; 10] = [
+    "algo",
+    "total_updates",
+    "tau0",
+    "tau_decay",
+    "tau_every",
+    "constant_tau",
+    "var_threshold",
+    "stop_at_trigger",
+    "checkpoint_every",
+    "log_every",
+];
 
 /// Reported to the caller's progress callback.
 #[derive(Debug, Clone)]
@@ -67,6 +86,9 @@ pub struct Selection {
     /// good checkpoint is its answer (`anneal train` still exits with the error).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub diverged_at: Option<u64>,
+    /// The J the convergence gate chose (`TrainConfig::bc_gate_tol`), when the run has one.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub bc_end: Option<u64>,
 }
 
 /// What `run.json` says: who trained this run, on what.
@@ -86,6 +108,9 @@ pub struct RunInfo {
     /// The compute backend (`--backend`); absent in older runs.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub backend: Option<String>,
+    /// The checkpoint this run was forked from (`RunOptions::from`), if it was.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub forked_from: Option<String>,
 }
 
 /// The small files of a run directory its `SHA256SUMS` covers (`anneal_datasets::sums`):
@@ -255,6 +280,62 @@ pub fn check_resume(old: &RunInfo, now: &RunInfo) -> Result<(), String> {
     }
 }
 
+/// Checks that a run with config `cfg` on the data of `now` may start from the checkpoint
+/// `from` of another run: the end of its behavior cloning, with its training state; the same
+/// data, seed, sizes and backend; a config that differs only in [`FORK_KEYS`]; an algorithm of
+/// the continuation family on both sides.
+pub fn check_fork(from: &Path, cfg: &TrainConfig, now: &RunInfo) -> Result<(), String> {
+    let m = checkpoint::list(from.parent().unwrap_or(Path::new(".")))
+        .map_err(|e| e.to_string())?
+        .into_iter()
+        .find(|(d, _)| d.file_name() == from.file_name())
+        .map(|(_, m)| m)
+        .ok_or("not a checkpoint (RUN/checkpoints/uNNNNNNNNNN with a manifest.json)")?;
+    if !checkpoint::is_end_of_cloning(&m) {
+        return Err(format!(
+            "u{} is not the end of its run's behavior cloning (a τ-change checkpoint of the \
+             cloned policy): fork from that one",
+            m.update
+        ));
+    }
+    if !m.resumable {
+        return Err("it holds no training state".into());
+    }
+    let run = from
+        .parent()
+        .and_then(Path::parent)
+        .ok_or("not inside a run directory")?;
+    let old = RunInfo::load(run).map_err(|e| e.to_string())?;
+    if !old.algo.uses_tau() || !now.algo.uses_tau() {
+        return Err(format!(
+            "forks are for the continuation family (continuation, constant): the run is {}, \
+             --algo {}",
+            old.algo, now.algo
+        ));
+    }
+    check_resume(
+        &old,
+        &RunInfo {
+            algo: old.algo,
+            ..now.clone()
+        },
+    )?;
+    let src = TrainConfig::load(&run.join("config.toml")).map_err(|e| e.to_string())?;
+    let bad: Vec<String> = src
+        .differing_keys(cfg)
+        .into_iter()
+        .filter(|d| !FORK_KEYS.contains(&d.split(' ').next().unwrap_or("")))
+        .collect();
+    if !bad.is_empty() {
+        return Err(format!(
+            "the config differs in what shaped the cloning ({}); a fork may change only {}",
+            bad.join(", "),
+            FORK_KEYS.join(", ")
+        ));
+    }
+    Ok(())
+}
+
 /// Checks that the dataset fits the config and is usable.
 pub fn check_dataset(cfg: &TrainConfig, ds: &Dataset) -> Result<(), LearnerError> {
     if let Some(o) = cfg.obs_dim {
@@ -331,11 +412,23 @@ pub fn train(
         config_hash: cfg.hash(),
         dataset_sha256: Some(ds.content_sha256()),
         backend: Some(opts.backend.name().to_string()),
+        forked_from: opts.from.as_ref().map(|p| p.display().to_string()),
     };
     // One command per run directory at a time, from before anything in it is read or
     // written until this function returns (or the process dies).
     std::fs::create_dir_all(out).map_err(|e| LearnerError::io(out, e))?;
     let _lock = anneal_datasets::lock::lock_run_dir(out).map_err(|e| run_dir_err(e.to_string()))?;
+    if opts.from.is_some() && opts.resume {
+        return Err(run_dir_err(
+            "--resume continues a run and --from starts a new one: pass one of them".into(),
+        ));
+    }
+    // A fork's starting point; a resumed fork falls back to it while it has no checkpoint.
+    let mut fork_source = opts.from.clone();
+    if let Some(from) = &opts.from {
+        check_fork(from, cfg, &info)
+            .map_err(|m| run_dir_err(format!("cannot fork --from {}: {m}", from.display())))?;
+    }
     if opts.resume {
         for f in ["config.toml", "run.json"] {
             verify_run_file(out, f)?;
@@ -354,6 +447,7 @@ pub fn train(
         let old: RunInfo =
             serde_json::from_str(&text).map_err(|e| run_dir_err(format!("run.json: {e}")))?;
         check_resume(&old, &info).map_err(|m| run_dir_err(format!("cannot resume: {m}")))?;
+        fork_source = old.forked_from.map(PathBuf::from);
         // metrics.csv is cut back and the answer recomputed: until the run ends again, the
         // list covers only what stays as it is.
         record_sums(out, &RUN_FILES[..2])?;
@@ -387,21 +481,45 @@ pub fn train(
     let mut noise = learner.noise();
     let mut monitor = VarianceMonitor::new(cfg.var_window, cfg.var_threshold);
     let mut start = 0u64;
+    let mut gate = (cfg.bc_gate_tol > 0.0 && opts.algo.uses_tau()).then(|| {
+        BcGate::new(
+            cfg.bc_updates,
+            cfg.bc_gate_max,
+            cfg.bc_gate_window,
+            cfg.bc_gate_tol,
+        )
+    });
 
     let metrics_path = out.join("metrics.csv");
-    if opts.resume {
-        let all = checkpoint::list(&ckpt_root)?;
-        if let Some((dir, _)) = all.iter().rev().find(|(_, m)| m.resumable) {
+    // The checkpoint to continue from: the run's newest resumable one, else a fork's source.
+    let all = checkpoint::list(&ckpt_root)?;
+    let own = all
+        .iter()
+        .rev()
+        .find(|(_, m)| m.resumable)
+        .map(|(d, _)| d.clone());
+    let forking = !opts.resume || own.is_none();
+    let continue_from = match (opts.resume, own) {
+        (true, Some(d)) => Some(d),
+        _ => fork_source.clone(),
+    };
+    if opts.resume || continue_from.is_some() {
+        if let Some(dir) = &continue_from {
             let st = checkpoint::load(dir, &mut learner)?;
             start = st.update;
             monitor = st.monitor;
+            if st.gate.is_some() {
+                gate = st.gate;
+            }
             // Same batches as the uninterrupted run: replay the sampler's draws.
             for _ in 0..start {
                 sampler.sample_into(ds, &mut batch);
             }
             tracing::info!(update = start, dir = %dir.display(), "resuming");
         }
-        truncate_metrics(&metrics_path, start)?;
+        if opts.resume {
+            truncate_metrics(&metrics_path, start)?;
+        }
     }
     if !metrics_path.exists() || start == 0 {
         anneal_datasets::atomic_write(&metrics_path, format!("{METRICS_HEADER}\n").as_bytes())
@@ -413,39 +531,51 @@ pub fn train(
         .map_err(|e| LearnerError::io(&metrics_path, e))?;
     let mut tb = metrics_mirror(out, &metrics_path, &monitor)?;
 
-    let schedule = learner.schedule;
+    // Where cloning ends: J, or the J the gate decided (its cap until it decides); the
+    // regularised updates follow it.
+    if let Some(g) = &gate {
+        learner.schedule.bc_updates = g.decided.unwrap_or(g.max);
+    }
+    let end_after = |g: &Option<BcGate>| match g {
+        Some(g) => g.decided.unwrap_or(g.max) + (cfg.total_updates - cfg.bc_updates),
+        None => cfg.total_updates,
+    };
     let is_cont = opts.algo == Algo::Continuation;
     let mut last_good = String::from("(none yet)");
-    let manifest = |update: u64, kind: Kind, monitor: &VarianceMonitor| Manifest {
-        update,
-        kind,
-        algo: opts.algo.to_string(),
-        tau_trained: if update == 0 || !opts.algo.uses_tau() {
-            None
-        } else {
-            tau_opt(schedule.phase(update - 1))
-        },
-        tau_next: if !opts.algo.uses_tau() {
-            None
-        } else {
-            tau_opt(schedule.phase(update))
-        },
-        var_ratio: monitor.ratio(),
-        config_hash: cfg.hash(),
-        seed: opts.seed,
-        resumable: true,
-    };
+    let manifest =
+        |update: u64, kind: Kind, monitor: &VarianceMonitor, schedule: &TauSchedule| Manifest {
+            update,
+            kind,
+            algo: opts.algo.to_string(),
+            tau_trained: if update == 0 || !opts.algo.uses_tau() {
+                None
+            } else {
+                tau_opt(schedule.phase(update - 1))
+            },
+            tau_next: if !opts.algo.uses_tau() {
+                None
+            } else {
+                tau_opt(schedule.phase(update))
+            },
+            var_ratio: monitor.ratio(),
+            config_hash: cfg.hash(),
+            seed: opts.seed,
+            resumable: true,
+        };
     let save = |learner: &Learner,
                 update: u64,
                 kind: Kind,
                 monitor: &VarianceMonitor,
+                gate: &Option<BcGate>,
                 last_good: &mut String|
      -> Result<(), LearnerError> {
         let st = LoopState {
             update,
             monitor: monitor.clone(),
+            gate: gate.clone(),
         };
-        let dir = checkpoint::save(&ckpt_root, learner, &manifest(update, kind, monitor), &st)?;
+        let m = manifest(update, kind, monitor, &learner.schedule);
+        let dir = checkpoint::save(&ckpt_root, learner, &m, &st)?;
         checkpoint::prune(&ckpt_root)?;
         *last_good = dir.display().to_string();
         Ok(())
@@ -455,25 +585,44 @@ pub fn train(
     let mut window_t = Instant::now();
     let mut window_n = 0u64;
     let mut rate = 0.0;
-    let mut end = cfg.total_updates;
+    let mut end = end_after(&gate);
     let mut last = UpdateStats::default();
     // A resumed run whose stopping rule already fired (and stopped it) has nothing left to do.
     let stop_now = is_cont && cfg.stop_at_trigger && monitor.decision.is_some();
     if stop_now {
         end = start;
     }
-    for j in start..end {
+    // A fork holds its starting point: the end of cloning, written as this run's.
+    if fork_source.is_some() && forking && start > 0 {
+        save(
+            &learner,
+            start,
+            Kind::TauChange,
+            &monitor,
+            &gate,
+            &mut last_good,
+        )?;
+    }
+    let mut j = start;
+    while j < end {
         // A checkpoint at every τ change (and the end of behavior cloning), and periodically.
         if j > start || j == 0 {
-            if opts.algo.uses_tau() && schedule.is_stage_start(j) {
-                save(&learner, j, Kind::TauChange, &monitor, &mut last_good)?;
-            } else if j > 0 && j % cfg.checkpoint_every == 0 {
-                save(&learner, j, Kind::Periodic, &monitor, &mut last_good)?;
+            if opts.algo.uses_tau() && learner.schedule.is_stage_start(j) {
+                save(
+                    &learner,
+                    j,
+                    Kind::TauChange,
+                    &monitor,
+                    &gate,
+                    &mut last_good,
+                )?;
+            } else if j > 0 && j.is_multiple_of(cfg.checkpoint_every) {
+                save(&learner, j, Kind::Periodic, &monitor, &gate, &mut last_good)?;
             }
         }
         sampler.sample_into(ds, &mut batch);
         noise.fill(opts.seed, j);
-        let phase = schedule.phase(j);
+        let phase = learner.schedule.phase(j);
         let stats = learner.update(j, &batch, &noise);
         if let Err(e) = check_finite(&stats, j, cfg.max_abs_loss, &last_good) {
             // The outcome of a diverged run is recorded like any other: its answer is the
@@ -482,10 +631,19 @@ pub fn train(
             return Err(e);
         }
         last = stats;
+        if let (Some(g), Phase::BehaviorCloning) = (gate.as_mut(), phase) {
+            if let Some(bc_end) = g.record(j, stats.q_mean) {
+                // Cloning ends after this update: the monitor takes x now, and the τ stages
+                // (and the end of the run) move with J.
+                learner.schedule.bc_updates = bc_end;
+                end = end_after(&gate);
+                tracing::info!(update = bc_end, "behavior cloning converged (gate)");
+            }
+        }
         let fired = if !opts.algo.uses_tau() {
             None
         } else {
-            monitor.record(j, phase, &schedule, stats.var_q)
+            monitor.record(j, phase, &learner.schedule, stats.var_q)
         };
         window_n += 1;
         let el = window_t.elapsed().as_secs_f64();
@@ -494,7 +652,7 @@ pub fn train(
             window_t = Instant::now();
             window_n = 0;
         }
-        if (j + 1) % cfg.log_every == 0 || j + 1 == cfg.total_updates {
+        if (j + 1).is_multiple_of(cfg.log_every) || j + 1 == end {
             let tau = match phase {
                 _ if opts.algo.is_baseline() => "-".to_string(),
                 Phase::BehaviorCloning => "inf".to_string(),
@@ -532,13 +690,13 @@ pub fn train(
         }
         let snapshot = opts
             .snapshot_every
-            .filter(|n| *n > 0 && (j + 1) % n == 0)
+            .filter(|n| *n > 0 && (j + 1).is_multiple_of(*n))
             .map(|_| learner.policy_export(Which::Actor));
-        if (j + 1) % 50 == 0 || j + 1 == cfg.total_updates || snapshot.is_some() {
+        if (j + 1).is_multiple_of(50) || j + 1 == end || snapshot.is_some() {
             on_progress(&Progress {
                 policy: snapshot,
                 update: j + 1,
-                total: cfg.total_updates,
+                total: end,
                 tau: if !opts.algo.uses_tau() {
                     None
                 } else {
@@ -562,10 +720,11 @@ pub fn train(
                 break;
             }
         }
+        j += 1;
     }
     let _ = last;
     if end > start {
-        save(&learner, end, Kind::Final, &monitor, &mut last_good)?;
+        save(&learner, end, Kind::Final, &monitor, &gate, &mut last_good)?;
     }
     tracing::info!(seconds = t0.elapsed().as_secs_f64(), "training done");
 
@@ -586,6 +745,7 @@ pub fn train(
         stop: monitor.decision.clone(),
         final_update: end,
         diverged_at: None,
+        bc_end: gate.as_ref().and_then(|g| g.decided),
     };
     write(&out.join("selection.json"), &sel)?;
     record_sums(out, &RUN_FILES)?;
@@ -743,6 +903,7 @@ fn record_divergence(
         stop: None,
         final_update: j,
         diverged_at: Some(j),
+        bc_end: None,
     };
     write(&out.join("selection.json"), &sel)?;
     record_sums(out, &RUN_FILES)

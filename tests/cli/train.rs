@@ -1032,6 +1032,18 @@ fn a_fork_at_the_end_of_cloning_equals_the_run_that_continued_and_the_gate_recor
         &["--from", from, "--algo", "bcq"],
         "continuation family",
     );
+    let short = dir.path().join("short.toml");
+    std::fs::write(
+        &short,
+        base.replace("total_updates = 900", "total_updates = 300"),
+    )
+    .unwrap();
+    refused(
+        "r5",
+        &short,
+        &["--from", from],
+        "leaves nothing to train after u300",
+    );
 
     // The convergence gate: cloning goes on past bc_updates until mean Q settles (or the
     // cap); the run records its J, the stages follow it, and a run killed mid-cloning and

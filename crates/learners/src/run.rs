@@ -301,6 +301,12 @@ pub fn check_fork(from: &Path, cfg: &TrainConfig, now: &RunInfo) -> Result<(), S
     if !m.resumable {
         return Err("it holds no training state".into());
     }
+    if cfg.bc_gate_tol == 0.0 && cfg.total_updates <= m.update {
+        return Err(format!(
+            "total_updates = {} leaves nothing to train after u{}",
+            cfg.total_updates, m.update
+        ));
+    }
     let run = from
         .parent()
         .and_then(Path::parent)

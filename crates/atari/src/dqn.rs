@@ -574,10 +574,7 @@ impl DqnAgent {
 }
 
 pub(crate) fn sha256_hex(bytes: &[u8]) -> String {
-    Sha256::digest(bytes)
-        .iter()
-        .map(|b| format!("{b:02x}"))
-        .collect()
+    anneal_datasets::hex(&Sha256::digest(bytes))
 }
 
 // ───────────────────────────────── Run directory ─────────────────────────────────

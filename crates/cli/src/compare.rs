@@ -273,7 +273,8 @@ pub fn run(a: CompareArgs) -> Result<()> {
         }
     }
     print!("{notes}");
-    let (stats_term, stats_md) = statistics(&cells, &methods, &evaluated);
+    let iqms = iqm_cells(&cells);
+    let (stats_term, stats_md) = statistics(&cells, &iqms, &methods, &evaluated);
     print!("{stats_term}");
     if let Some(p) = &a.markdown {
         md.push_str("\nReturn of the checkpoint each run's rule selected, mean ± sample std over seeds (n = seeds); bold: best per row. Behavior: mean return of the dataset's complete episodes.\n");
@@ -299,7 +300,7 @@ pub fn run(a: CompareArgs) -> Result<()> {
             )?;
             println!("wrote {}", png.display());
             let png = dir.join(format!("{ds}-iqm.png"));
-            intervals(ds, &cells[ds], &methods, &png)?;
+            intervals(ds, &iqms[ds], &methods, &png)?;
             println!("wrote {}", png.display());
         }
     }
@@ -432,6 +433,7 @@ fn curves(
 /// checkpoint of its run in hindsight. Terminal text and markdown.
 fn statistics(
     cells: &BTreeMap<String, BTreeMap<String, Vec<f64>>>,
+    iqms: &BTreeMap<String, IqmRow>,
     methods: &[String],
     evaluated: &[Evaluated],
 ) -> (String, String) {
@@ -455,8 +457,9 @@ fn statistics(
         let mut r = vec![ds.clone()];
         for m in methods {
             r.push(
-                row.get(m)
-                    .map(|v| fmt(boot.iqm(v)))
+                iqms[ds]
+                    .get(m)
+                    .map(|(i, _)| fmt(*i))
                     .unwrap_or_else(|| "-".into()),
             );
         }
@@ -513,15 +516,27 @@ fn statistics(
     (term, md)
 }
 
-/// Each method's IQM with its 95 % interval on one dataset, as horizontal bars (PNG).
-fn intervals(
-    ds: &str,
-    row: &BTreeMap<String, Vec<f64>>,
-    methods: &[String],
-    png: &Path,
-) -> Result<()> {
-    use anneal_plot::{Figure, Legend, LineChart, Series, PALETTE};
+/// One dataset's methods: the IQM over seeds with its 95 % interval, and the seeds.
+type IqmRow = BTreeMap<String, (anneal_evaluators::stats::Interval, usize)>;
+
+/// Every cell's IQM and interval, bootstrapped once for the tables and the plots.
+fn iqm_cells(cells: &BTreeMap<String, BTreeMap<String, Vec<f64>>>) -> BTreeMap<String, IqmRow> {
     let boot = anneal_evaluators::stats::Bootstrap::default();
+    cells
+        .iter()
+        .map(|(ds, row)| {
+            let r = row
+                .iter()
+                .map(|(m, v)| (m.clone(), (boot.iqm(v), v.len())))
+                .collect();
+            (ds.clone(), r)
+        })
+        .collect()
+}
+
+/// Each method's IQM with its 95 % interval on one dataset, as horizontal bars (PNG).
+fn intervals(ds: &str, row: &IqmRow, methods: &[String], png: &Path) -> Result<()> {
+    use anneal_plot::{Figure, Legend, LineChart, Series, PALETTE};
     let present: Vec<&String> = methods.iter().filter(|m| row.contains_key(*m)).collect();
     let n = present.len() as f64;
     let mut ch = LineChart::new(format!(
@@ -532,16 +547,13 @@ fn intervals(
     .y_range(-0.5, n - 0.5)
     .legend(Legend::Outside);
     for (k, m) in present.iter().enumerate() {
-        let i = boot.iqm(&row[*m]);
+        let (i, seeds) = row[*m];
         let y = n - 1.0 - k as f64;
         let c = PALETTE[methods.iter().position(|x| x == *m).unwrap_or(k) % PALETTE.len()];
         ch.push(
-            Series::line(
-                format!("{m} (n={})", row[*m].len()),
-                vec![(i.lo, y), (i.hi, y)],
-            )
-            .colour(c)
-            .width(6),
+            Series::line(format!("{m} (n={seeds})"), vec![(i.lo, y), (i.hi, y)])
+                .colour(c)
+                .width(6),
         );
         ch.push(Series::points("", vec![(i.point, y)]).colour((0, 0, 0)));
     }

@@ -359,31 +359,19 @@ impl Dataset {
     /// the sizes; not the metadata (a copy or an import of the same data hashes the same).
     pub fn content_sha256(&self) -> String {
         use sha2::{Digest, Sha256};
-        // Values are turned into bytes a block at a time: hashing them one by one costs more
-        // than the hash.
-        fn feed<T: Copy, const N: usize>(h: &mut Sha256, v: &[T], le: fn(T) -> [u8; N]) {
-            let mut buf = Vec::with_capacity(N * 8192);
-            for block in v.chunks(8192) {
-                buf.clear();
-                for &x in block {
-                    buf.extend_from_slice(&le(x));
-                }
-                h.update(&buf);
-            }
-        }
         let mut h = Sha256::new();
         for n in [self.len(), self.obs_dim, self.act_dim] {
             h.update((n as u64).to_le_bytes());
         }
-        feed(&mut h, &self.obs, f32::to_le_bytes);
-        feed(&mut h, &self.actions, f32::to_le_bytes);
-        feed(&mut h, &self.rewards, f64::to_le_bytes);
-        feed(&mut h, &self.next_obs, f32::to_le_bytes);
-        feed(&mut h, &self.terminated, |b| [b as u8]);
-        feed(&mut h, &self.truncated, |b| [b as u8]);
-        feed(&mut h, &self.episode, u32::to_le_bytes);
-        feed(&mut h, &self.step, u32::to_le_bytes);
-        h.finalize().iter().map(|b| format!("{b:02x}")).collect()
+        feed_le(&mut h, &self.obs, f32::to_le_bytes);
+        feed_le(&mut h, &self.actions, f32::to_le_bytes);
+        feed_le(&mut h, &self.rewards, f64::to_le_bytes);
+        feed_le(&mut h, &self.next_obs, f32::to_le_bytes);
+        feed_le(&mut h, &self.terminated, |b| [b as u8]);
+        feed_le(&mut h, &self.truncated, |b| [b as u8]);
+        feed_le(&mut h, &self.episode, u32::to_le_bytes);
+        feed_le(&mut h, &self.step, u32::to_le_bytes);
+        crate::hex(&h.finalize())
     }
 
     /// `truncated` with every episode's last transition flagged when it has no end flag: the
@@ -586,4 +574,23 @@ impl Dataset {
 
 fn align(n: usize) -> usize {
     n.div_ceil(ALIGN) * ALIGN
+}
+
+/// Feeds the values `v` to `h` as the bytes `le` makes of each (little-endian), a block at a
+/// time: hashing them one by one costs more than the hash. The content hashes of both
+/// dataset kinds are made with it.
+pub(crate) fn feed_le<T: Copy, const N: usize>(
+    h: &mut sha2::Sha256,
+    v: &[T],
+    le: fn(T) -> [u8; N],
+) {
+    use sha2::Digest;
+    let mut buf = Vec::with_capacity(N * 8192);
+    for block in v.chunks(8192) {
+        buf.clear();
+        for &x in block {
+            buf.extend_from_slice(&le(x));
+        }
+        h.update(&buf);
+    }
 }

@@ -174,29 +174,14 @@ impl FrameDataset {
             h.update(n.to_le_bytes());
         }
         h.update(&self.frames);
-        let mut buf = Vec::with_capacity(8 * 8192);
-        let mut feed = |h: &mut Sha256, it: &mut dyn Iterator<Item = u64>, width: usize| loop {
-            buf.clear();
-            for x in (&mut *it).take(8192) {
-                buf.extend_from_slice(&x.to_le_bytes()[..width]);
-            }
-            if buf.is_empty() {
-                break;
-            }
-            h.update(&buf);
-        };
-        feed(&mut h, &mut self.frame_of.iter().copied(), 8);
-        feed(&mut h, &mut self.actions.iter().map(|&a| a as u64), 4);
-        feed(
-            &mut h,
-            &mut self.rewards.iter().map(|r| r.to_bits() as u64),
-            4,
-        );
-        feed(&mut h, &mut self.terminated.iter().map(|&b| b as u64), 1);
-        feed(&mut h, &mut self.truncated.iter().map(|&b| b as u64), 1);
-        feed(&mut h, &mut self.episode.iter().map(|&e| e as u64), 4);
-        feed(&mut h, &mut self.step.iter().map(|&t| t as u64), 4);
-        h.finalize().iter().map(|b| format!("{b:02x}")).collect()
+        crate::format::feed_le(&mut h, &self.frame_of, u64::to_le_bytes);
+        crate::format::feed_le(&mut h, &self.actions, u32::to_le_bytes);
+        crate::format::feed_le(&mut h, &self.rewards, f32::to_le_bytes);
+        crate::format::feed_le(&mut h, &self.terminated, |b| [b as u8]);
+        crate::format::feed_le(&mut h, &self.truncated, |b| [b as u8]);
+        crate::format::feed_le(&mut h, &self.episode, u32::to_le_bytes);
+        crate::format::feed_le(&mut h, &self.step, u32::to_le_bytes);
+        crate::hex(&h.finalize())
     }
 
     /// Number of transitions.

@@ -56,6 +56,11 @@ impl DatasetError {
     }
 }
 
+/// Bytes as lowercase hex (how every hash anneal records is written).
+pub fn hex(bytes: &[u8]) -> String {
+    bytes.iter().map(|b| format!("{b:02x}")).collect()
+}
+
 /// Writes `bytes` to `path` atomically: a temporary file in the same directory, fsync, rename.
 /// A crash midway leaves either the old file or none, never a partial one under `path`.
 pub fn atomic_write(path: &Path, bytes: &[u8]) -> Result<(), DatasetError> {

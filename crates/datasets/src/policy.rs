@@ -88,7 +88,7 @@ impl LinearPolicy {
         for x in self.w.iter().chain(&self.b) {
             h.update(x.to_le_bytes());
         }
-        h.finalize().iter().map(|b| format!("{b:02x}")).collect()
+        crate::hex(&h.finalize())
     }
 }
 

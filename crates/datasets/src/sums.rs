@@ -26,11 +26,7 @@ pub fn hash_file(path: &Path) -> std::io::Result<String> {
         }
         h.update(&buf[..n]);
     }
-    Ok(hex(&h.finalize()))
-}
-
-fn hex(bytes: &[u8]) -> String {
-    bytes.iter().map(|b| format!("{b:02x}")).collect()
+    Ok(crate::hex(&h.finalize()))
 }
 
 /// The checksums of `dir/SHA256SUMS`, by file name; `None` when the directory has none.

@@ -412,8 +412,7 @@ pub(crate) fn load_toml<T>(
 /// SHA-256 of a config's canonical TOML, hex (first 16 digits).
 pub(crate) fn toml_hash(canonical: &str) -> String {
     use sha2::{Digest, Sha256};
-    let d = Sha256::digest(canonical.as_bytes());
-    d.iter().take(8).map(|b| format!("{b:02x}")).collect()
+    anneal_datasets::hex(&Sha256::digest(canonical.as_bytes())[..8])
 }
 
 impl TrainConfig {

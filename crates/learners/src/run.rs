@@ -436,9 +436,7 @@ pub fn train(
             .map_err(|m| run_dir_err(format!("cannot fork --from {}: {m}", from.display())))?;
     }
     if opts.resume {
-        for f in ["config.toml", "run.json"] {
-            verify_run_file(out, f)?;
-        }
+        verify_run_file(out, "config.toml")?;
         let saved = TrainConfig::load(&cfg_path)
             .map_err(|e| run_dir_err(format!("cannot resume, no usable config.toml: {e}")))?;
         if saved != *cfg {
@@ -448,10 +446,8 @@ pub fn train(
                 saved.differing_keys(cfg).join(", ")
             )));
         }
-        let text = std::fs::read_to_string(out.join("run.json"))
-            .map_err(|e| LearnerError::io(&out.join("run.json"), e))?;
-        let old: RunInfo =
-            serde_json::from_str(&text).map_err(|e| run_dir_err(format!("run.json: {e}")))?;
+        // Checked against the run's SHA256SUMS as it is read.
+        let old = RunInfo::load(out)?;
         check_resume(&old, &info).map_err(|m| run_dir_err(format!("cannot resume: {m}")))?;
         fork_source = old.forked_from.map(PathBuf::from);
         // metrics.csv is cut back and the answer recomputed: until the run ends again, the

@@ -307,7 +307,7 @@ fn precision_at_10_on_a_hand_made_case() {
         data[j] = 1;
         data[12 + j] = 1;
     }
-    let r = RewardTable::new(2, 12, data);
+    let r = RewardTable::binary(2, 12, &data);
     assert!((precision_at_k(&p, &cat, &r, &[0], 10) - 0.4).abs() < 1e-12);
     assert!((precision_at_k(&p, &cat, &r, &[1], 10) - 0.6).abs() < 1e-12);
     assert!((precision_at_k(&p, &cat, &r, &[0, 1], 10) - 0.5).abs() < 1e-12);

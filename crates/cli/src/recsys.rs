@@ -3,7 +3,8 @@
 //! work is in `anneal-recsys`; this is where errors get their context and the progress bar
 //! lives.
 
-use anneal_recsys::experiment::{self, Row};
+use anneal_recsys::experiment::{self, Protocol, Row, TauDecay, Users};
+use anneal_recsys::features::Feedback;
 use anneal_recsys::{report, Catalog, MovieLens, Progress, TableConfig};
 use anyhow::{bail, Context, Result};
 use clap::{Args, Subcommand};
@@ -43,6 +44,52 @@ pub struct DataArg {
     /// Base seed (rating split, simulator, behavior policies, logged datasets, user split).
     #[arg(long, default_value_t = 0)]
     seed: u64,
+    #[command(flatten)]
+    protocol: ProtocolArgs,
+}
+
+/// The protocol (the defaults are section 4.3 as we read it; see docs/results/recsys).
+#[derive(Args)]
+pub struct ProtocolArgs {
+    /// held-out: validation and test users are not in the logged data nor in the behavior
+    /// policies' ratings (the default, section 4.3); all-logged: every user is logged.
+    #[arg(long, value_name = "held-out|all-logged")]
+    users: Option<String>,
+    /// bernoulli: logged feedback is drawn from the simulator's probability (the default);
+    /// threshold: it is 1[p ≥ 0.5].
+    #[arg(long, value_name = "bernoulli|threshold")]
+    feedback: Option<String>,
+    /// per-ml1m-epoch: τ decays by λ per ML-1M epoch's worth of data (the default); per-epoch:
+    /// by λ per epoch of the data at hand.
+    #[arg(long, value_name = "per-ml1m-epoch|per-epoch")]
+    tau_decay: Option<String>,
+    /// With held-out users: the fraction of users that is logged (0.5).
+    #[arg(long)]
+    logged_fraction: Option<f64>,
+}
+
+impl ProtocolArgs {
+    fn apply(&self, cfg: &mut TableConfig) -> Result<()> {
+        let p = &mut cfg.protocol;
+        if let Some(u) = &self.users {
+            p.users = Users::parse(u)
+                .with_context(|| format!("--users {u}: expected held-out or all-logged"))?;
+        }
+        if let Some(f) = &self.feedback {
+            p.feedback = Feedback::parse(f)
+                .with_context(|| format!("--feedback {f}: expected bernoulli or threshold"))?;
+        }
+        if let Some(t) = &self.tau_decay {
+            p.tau_decay = TauDecay::parse(t).with_context(|| {
+                format!("--tau-decay {t}: expected per-ml1m-epoch or per-epoch")
+            })?;
+        }
+        if let Some(f) = self.logged_fraction {
+            cfg.logged_fraction = f;
+        }
+        cfg.validate()
+            .map_err(|e| anyhow::anyhow!("bad table settings: {e}"))
+    }
 }
 
 #[derive(Args)]
@@ -62,9 +109,14 @@ pub struct TableArgs {
     /// Seeds per cell (overrides the preset).
     #[arg(long)]
     seeds: Option<usize>,
-    /// Comma-separated rows of cross-entropy, ips, ours, ours-scaled (all).
+    /// Comma-separated rows of cross-entropy, ips, ours (all).
     #[arg(long)]
     rows: Option<String>,
+    /// Run the grid under anneal's first protocol, each protocol change on its own and all
+    /// of them (the protocol options are then ignored), and add the ablation table to the
+    /// report; the main table is the all-changes one.
+    #[arg(long)]
+    ablation: bool,
     /// Worker threads (default: all cores).
     #[arg(long)]
     threads: Option<usize>,
@@ -88,35 +140,69 @@ pub fn run(cmd: RecsysCmd) -> Result<()> {
             Ok(())
         }
         RecsysCmd::Simulate(a) => {
+            let mut cfg = TableConfig::paper();
+            a.protocol.apply(&mut cfg)?;
             let ml = load(&a.data)?;
             let cat = Catalog::from_movielens(&ml);
-            let cfg = TableConfig::paper();
-            let (_, _, r) = experiment::simulate(&ml, &cat, &cfg.sim, a.seed);
+            let (_, _, r) =
+                experiment::simulate(&ml, &cat, &cfg.sim, cfg.protocol.feedback, a.seed);
             print_sim(&r);
             Ok(())
         }
         RecsysCmd::Behavior(a) => {
+            let mut cfg = TableConfig::paper();
+            a.protocol.apply(&mut cfg)?;
             let ml = load(&a.data)?;
             let cat = Catalog::from_movielens(&ml);
-            let cfg = TableConfig::paper();
-            let (_, rewards, r) = experiment::simulate(&ml, &cat, &cfg.sim, a.seed);
+            let p = cfg.protocol;
+            let (_, rewards, r) = experiment::simulate(&ml, &cat, &cfg.sim, p.feedback, a.seed);
             print_sim(&r);
-            let (_, test) = experiment::split_users(cat.n_users(), cfg.val_fraction, a.seed);
+            let split = experiment::split_users(
+                cat.n_users(),
+                p.users,
+                cfg.logged_fraction,
+                cfg.val_fraction,
+                a.seed,
+            )
+            .map_err(|e| anyhow::anyhow!(e))?;
+            let mut is_logged = vec![false; cat.n_users()];
+            split
+                .logged
+                .iter()
+                .for_each(|&u| is_logged[u as usize] = true);
+            println!(
+                "protocol: {}; users: {} logged, {} validation, {} test",
+                p.label(),
+                split.logged.len(),
+                split.val.len(),
+                split.test.len()
+            );
             let all: Vec<u32> = (0..cat.n_users() as u32).collect();
             for (bi, &n) in cfg.behavior_ratings.iter().enumerate() {
-                let (pol, lb, pos) = experiment::behavior(&ml, &cat, &cfg.behavior, n, a.seed);
+                let (pol, lb, pos) =
+                    experiment::behavior(&ml, &cat, &cfg.behavior, n, &is_logged, a.seed);
                 let er = anneal_recsys::policy::expected_reward(&pol, &cat, &rewards, &all);
-                let p = anneal_recsys::policy::precision_at_k(&pol, &cat, &rewards, &test, 10);
+                let prec =
+                    anneal_recsys::policy::precision_at_k(&pol, &cat, &rewards, &split.test, 10);
                 print!(
                     "behavior from {n} ratings ({pos} positive): expected reward {er:.3}, \
                      test precision@10 {:.1} %;",
-                    100.0 * p
+                    100.0 * prec
                 );
                 for &k in &cfg.per_user {
-                    let mut rng = <rand::rngs::StdRng as rand::SeedableRng>::seed_from_u64(
-                        anneal_recsys::mix_seed(a.seed, &[7, bi as u64, k as u64]),
+                    let rng = |tag: u64| {
+                        <rand::rngs::StdRng as rand::SeedableRng>::seed_from_u64(
+                            anneal_recsys::mix_seed(a.seed, &[tag, bi as u64, k as u64]),
+                        )
+                    };
+                    let d = anneal_recsys::train::log_dataset(
+                        &lb,
+                        &rewards,
+                        k,
+                        &split.logged,
+                        &mut rng(7),
+                        &mut rng(9),
                     );
-                    let d = anneal_recsys::train::log_dataset(&lb, &rewards, k, &mut rng);
                     print!(
                         " {k}/user: {} samples, average reward {:.3};",
                         d.len(),
@@ -133,7 +219,7 @@ pub fn run(cmd: RecsysCmd) -> Result<()> {
                 Ok(r) => r,
                 Err(e) => bail!(e),
             };
-            let files = report::write_all(&r.report, &out, &r.command, &r.machine)
+            let files = report::write_all(&r.report, &r.ablation, &out, &r.command, &r.machine)
                 .with_context(|| format!("cannot write the report into {}", out.display()))?;
             for f in files {
                 eprintln!("wrote {}", f.display());
@@ -199,16 +285,12 @@ fn table(a: TableArgs) -> Result<()> {
             match Row::parse(item) {
                 Some(r) if !rows.contains(&r) => rows.push(r),
                 Some(_) => {}
-                None => bail!(
-                    "unknown row `{item}` in --rows (expected cross-entropy, ips, ours, ours-scaled)"
-                ),
+                None => bail!("unknown row `{item}` in --rows (expected cross-entropy, ips, ours)"),
             }
         }
         cfg.rows = rows;
     }
-    if let Err(e) = cfg.validate() {
-        bail!("bad table settings: {e}");
-    }
+    a.data.protocol.apply(&mut cfg)?;
     if let Some(t) = a.threads {
         if t == 0 {
             bail!("--threads must be at least 1");
@@ -243,16 +325,31 @@ fn table(a: TableArgs) -> Result<()> {
         }
         Progress::Epoch => bar.inc(1),
     };
-    let report = anneal_recsys::run_table(&ml, &cfg, &progress);
-    bar.finish_and_clear();
-    let report = match report {
-        Ok(r) => r,
-        Err(e) => bail!("bad table settings: {e}"),
+    let (report, ablation) = if a.ablation {
+        let entries = experiment::run_ablation(&ml, &cfg, &progress);
+        bar.finish_and_clear();
+        let entries = entries.map_err(|e| anyhow::anyhow!("bad table settings: {e}"))?;
+        let main = entries
+            .iter()
+            .find(|e| e.protocol == Protocol::FAITHFUL)
+            .map(|e| e.report.clone())
+            .context("the ablation has no faithful protocol (a bug)")?;
+        (main, entries)
+    } else {
+        let r = anneal_recsys::run_table(&ml, &cfg, &progress);
+        bar.finish_and_clear();
+        (
+            r.map_err(|e| anyhow::anyhow!("bad table settings: {e}"))?,
+            Vec::new(),
+        )
     };
     let machine = report::machine();
-    let files = report::write_all(&report, &a.out, &command_line(), &machine)
+    let files = report::write_all(&report, &ablation, &a.out, &command_line(), &machine)
         .with_context(|| format!("cannot write the report into {}", a.out.display()))?;
-    println!("{}", report::markdown(&report, &command_line(), &machine));
+    println!(
+        "{}",
+        report::markdown(&report, &ablation, &command_line(), &machine)
+    );
     for f in files {
         eprintln!("wrote {}", f.display());
     }

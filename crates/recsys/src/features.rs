@@ -106,22 +106,41 @@ impl Catalog {
     }
 }
 
-/// The simulator's binary feedback for every (user, movie) pair, row-major by user.
-#[derive(Debug, Clone, PartialEq, Eq)]
+/// The probability of positive feedback for every (user, movie) pair, row-major by user.
+///
+/// Under [`Feedback::Threshold`] every entry is 0 or 1 (`1[p ≥ 0.5]`); under
+/// [`Feedback::Bernoulli`] it is the simulator's `p`, and a logged reward is a draw from it.
+/// Either way an entry is the *expected* feedback, so precision@k and expected rewards read
+/// the table directly, with no sampling noise from the environment in any score.
+#[derive(Debug, Clone, PartialEq)]
 pub struct RewardTable {
     n_items: usize,
-    data: Vec<u8>,
+    data: Vec<f32>,
 }
 
 impl RewardTable {
-    pub fn new(n_users: usize, n_items: usize, data: Vec<u8>) -> Self {
+    /// `data` holds `n_users × n_items` probabilities in [0, 1].
+    pub fn new(n_users: usize, n_items: usize, data: Vec<f32>) -> Self {
         assert_eq!(data.len(), n_users * n_items, "reward table size");
+        assert!(
+            data.iter().all(|p| (0.0..=1.0).contains(p)),
+            "reward table entries are probabilities"
+        );
         RewardTable { n_items, data }
     }
-    pub fn get(&self, user: usize, item: usize) -> u8 {
+    /// The same table from 0/1 feedback.
+    pub fn binary(n_users: usize, n_items: usize, data: &[u8]) -> Self {
+        Self::new(
+            n_users,
+            n_items,
+            data.iter().map(|&x| (x != 0) as u8 as f32).collect(),
+        )
+    }
+    /// `P(r = 1 | user, item)`.
+    pub fn get(&self, user: usize, item: usize) -> f32 {
         self.data[user * self.n_items + item]
     }
-    pub fn row(&self, user: usize) -> &[u8] {
+    pub fn row(&self, user: usize) -> &[f32] {
         &self.data[user * self.n_items..(user + 1) * self.n_items]
     }
     pub fn n_items(&self) -> usize {
@@ -130,8 +149,48 @@ impl RewardTable {
     pub fn n_users(&self) -> usize {
         self.data.len() / self.n_items.max(1)
     }
-    /// Fraction of all pairs with positive feedback (a uniformly random policy's reward).
+    /// Mean probability of positive feedback over all pairs (a uniformly random policy's
+    /// expected reward).
     pub fn positive_rate(&self) -> f64 {
-        self.data.iter().map(|&x| x as u64).sum::<u64>() as f64 / self.data.len().max(1) as f64
+        self.data.iter().map(|&x| x as f64).sum::<f64>() / self.data.len().max(1) as f64
+    }
+    /// One feedback draw for `(user, item)`: `1` with probability `get(user, item)`. Entries
+    /// of exactly 0 or 1 draw nothing from `rng`, so threshold feedback is deterministic.
+    pub fn draw(&self, user: usize, item: usize, rng: &mut impl rand::Rng) -> f32 {
+        let p = self.get(user, item);
+        if p <= 0.0 {
+            0.0
+        } else if p >= 1.0 {
+            1.0
+        } else {
+            (rng.random::<f32>() < p) as u8 as f32
+        }
+    }
+}
+
+/// How the simulator's probability `p(u, m)` becomes feedback.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize)]
+pub enum Feedback {
+    /// `r = 1[p ≥ 0.5]`: the same answer every time (anneal's first protocol).
+    #[serde(rename = "threshold")]
+    Threshold,
+    /// `r ~ Bernoulli(p)`, seeded: a simulated user who answers by the model's probability.
+    #[serde(rename = "bernoulli")]
+    Bernoulli,
+}
+
+impl Feedback {
+    pub fn key(self) -> &'static str {
+        match self {
+            Feedback::Threshold => "threshold",
+            Feedback::Bernoulli => "bernoulli",
+        }
+    }
+    pub fn parse(s: &str) -> Option<Self> {
+        match s.trim().to_ascii_lowercase().as_str() {
+            "threshold" | "deterministic" => Some(Feedback::Threshold),
+            "bernoulli" | "sampled" => Some(Feedback::Bernoulli),
+            _ => None,
+        }
     }
 }

@@ -298,7 +298,8 @@ pub fn top_k(scores: &[f32], k: usize, out: &mut Vec<usize>) {
 const EVAL_CHUNK: usize = 256;
 
 /// Precision at `k` of the top-`k` movies by `π(·|u)` (the logits' order): the mean over
-/// `users` of the fraction of those movies with positive feedback.
+/// `users` of the fraction of those movies with positive feedback (its expectation under
+/// Bernoulli feedback: the mean of their probabilities).
 pub fn precision_at_k(
     policy: &SoftmaxPolicy,
     cat: &Catalog,
@@ -313,16 +314,32 @@ pub fn precision_at_k(
     let mut e = Vec::new();
     policy.item_embeddings_t(cat, &mut e);
     let (mut u, mut z, mut top) = (Vec::new(), Vec::new(), Vec::new());
-    let mut hits = 0usize;
+    let mut hits = 0f64;
     for chunk in users.chunks(EVAL_CHUNK) {
         policy.logits_with(cat, &e, chunk, &mut u, &mut z);
         for (&uid, zr) in chunk.iter().zip(z.chunks_exact(n)) {
             top_k(zr, k, &mut top);
             let row = rewards.row(uid as usize);
-            hits += top.iter().map(|&j| row[j] as usize).sum::<usize>();
+            hits += top.iter().map(|&j| row[j] as f64).sum::<f64>();
         }
     }
-    hits as f64 / (users.len() * k.min(n)) as f64
+    hits / (users.len() * k.min(n)) as f64
+}
+
+/// Precision at `k` of one list of movies recommended to every user (a non-personalised
+/// recommender).
+pub fn list_precision(rewards: &RewardTable, movies: &[usize], users: &[u32]) -> f64 {
+    if users.is_empty() || movies.is_empty() {
+        return 0.0;
+    }
+    let hits: f64 = users
+        .iter()
+        .map(|&u| {
+            let row = rewards.row(u as usize);
+            movies.iter().map(|&j| row[j] as f64).sum::<f64>()
+        })
+        .sum();
+    hits / (users.len() * movies.len()) as f64
 }
 
 /// Expected reward `mean_u Σ_a π(a|u) r(u, a)` of sampling from the policy.

@@ -1,10 +1,12 @@
 //! The Table 3 report of a [`TableReport`]: `report.md` (the machine, the command, the
-//! simulator, the behavior policies and datasets, the table, the ordering check),
+//! simulator, the behavior policies and datasets, the table with its reference rows, the
+//! target check and, when the run was an ablation, the ablation table),
 //! `results.json` (everything, every run), `curves.csv` (validation precision per epoch per
 //! run) and `curves.png` (mean validation curves, one panel per dataset). Every file is
 //! written atomically (a temporary file in the same folder, then a rename).
 
-use crate::experiment::{Row, TableReport};
+use crate::experiment::{AblationEntry, Row, TableReport, Users};
+use crate::features::Feedback;
 use crate::{atomic_write, temp_sibling};
 use anneal_plot::{Figure, Legend, LineChart, Series};
 use std::fmt::Write as _;
@@ -52,21 +54,80 @@ fn data_name(r: &TableReport) -> &'static str {
     }
 }
 
-/// Columns whose mean test precision is ordered `Ours > IPS > Cross-Entropy` for `ours`.
-fn ordering(r: &TableReport, ours: Row) -> Option<(usize, Vec<usize>)> {
-    let mut holds = 0;
-    let mut fails = Vec::new();
-    for di in 0..r.datasets.len() {
-        let o = r.cell(di, ours)?.test_mean;
-        let i = r.cell(di, Row::Ips)?.test_mean;
-        let c = r.cell(di, Row::CrossEntropy)?.test_mean;
-        if o > i && i > c {
-            holds += 1;
-        } else {
-            fails.push(di);
-        }
+/// How Ours compares with the baselines over the columns of a table (means over seeds).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Verdict {
+    pub columns: usize,
+    /// Columns where Ours' mean is above IPS's / Cross-Entropy's.
+    pub beats_ips: usize,
+    pub beats_ce: usize,
+    /// ... by more than the larger of the two cells' seed std.
+    pub clearly_beats_ips: usize,
+    pub clearly_beats_ce: usize,
+    /// Columns ordered Ours > IPS > Cross-Entropy.
+    pub paper_order: usize,
+}
+
+impl Verdict {
+    /// The target of issue 24, as in the paper's Table 3: Ours above IPS in every column and
+    /// above Cross-Entropy in at least 4 of 6 (two thirds of the columns).
+    pub fn target_holds(&self) -> bool {
+        self.columns > 0 && self.beats_ips == self.columns && 3 * self.beats_ce >= 2 * self.columns
     }
-    Some((holds, fails))
+}
+
+/// The [`Verdict`] of a table that has all three rows.
+pub fn verdict(r: &TableReport) -> Option<Verdict> {
+    let mut v = Verdict {
+        columns: r.datasets.len(),
+        beats_ips: 0,
+        beats_ce: 0,
+        clearly_beats_ips: 0,
+        clearly_beats_ce: 0,
+        paper_order: 0,
+    };
+    for di in 0..r.datasets.len() {
+        let o = r.cell(di, Row::Ours)?;
+        let i = r.cell(di, Row::Ips)?;
+        let c = r.cell(di, Row::CrossEntropy)?;
+        let above = |x: &crate::experiment::CellReport| o.test_mean > x.test_mean;
+        let clear = |x: &crate::experiment::CellReport| {
+            o.test_mean - x.test_mean > o.test_std.max(x.test_std)
+        };
+        v.beats_ips += above(i) as usize;
+        v.beats_ce += above(c) as usize;
+        v.clearly_beats_ips += clear(i) as usize;
+        v.clearly_beats_ce += clear(c) as usize;
+        v.paper_order += (above(i) && i.test_mean > c.test_mean) as usize;
+    }
+    Some(v)
+}
+
+/// The protocol in one line.
+fn protocol_line(r: &TableReport) -> String {
+    let p = &r.config.protocol;
+    let users = match p.users {
+        Users::AllLogged => "every user logged (the split only chooses who picks the epoch and \
+                             who is scored)"
+            .to_string(),
+        Users::HeldOut => format!(
+            "validation and test users held out of the logged data and of the behavior \
+             policies' ratings ({} % of the users logged)",
+            (100.0 * r.config.logged_fraction).round()
+        ),
+    };
+    let feedback = match p.feedback {
+        Feedback::Threshold => "feedback `1[p ≥ 0.5]`",
+        Feedback::Bernoulli => "feedback drawn from the simulator, `r ~ Bernoulli(p)`",
+    };
+    let tau = match p.tau_decay {
+        crate::experiment::TauDecay::PerEpoch => "τ decays by λ per epoch",
+        crate::experiment::TauDecay::PerMl1mEpoch => {
+            "τ decays by λ per ML-1M epoch's worth of data (6,040 users × the movies logged \
+             per user)"
+        }
+    };
+    format!("{} — {users}; {feedback}; {tau}", p.label())
 }
 
 fn dataset_label(r: &TableReport, di: usize) -> String {
@@ -78,8 +139,196 @@ fn dataset_label(r: &TableReport, di: usize) -> String {
     )
 }
 
-/// The report as markdown.
-pub fn markdown(r: &TableReport, command: &str, machine: &str) -> String {
+fn logged_users(r: &TableReport) -> usize {
+    // Results from before held-out users existed: everyone was logged.
+    if r.logged_users == 0 {
+        r.users
+    } else {
+        r.logged_users
+    }
+}
+
+/// `Ours > IPS in a of n columns (b clearly) ...` and whether the target holds.
+fn verdict_line(v: &Verdict) -> String {
+    format!(
+        "Ours > IPS in {} of {n} columns ({} by more than a seed std); Ours > Cross-Entropy in \
+         {} of {n} ({}); Ours > IPS > Cross-Entropy in {} of {n}. Target (Ours above IPS in \
+         every column and above Cross-Entropy in at least two thirds of them, as in the paper's \
+         Table 3): **{}**.",
+        v.beats_ips,
+        v.clearly_beats_ips,
+        v.beats_ce,
+        v.clearly_beats_ce,
+        v.paper_order,
+        if v.target_holds() { "holds" } else { "fails" },
+        n = v.columns
+    )
+}
+
+/// The rows of Table 3 (`| label | cell | ... |`), methods then the two references; `lead`
+/// is put before each label (for the ablation's protocol column).
+fn table_rows(r: &TableReport, lead: &str) -> Vec<String> {
+    let rows = &r.config.rows;
+    let best: Vec<f64> = (0..r.datasets.len())
+        .map(|di| {
+            rows.iter()
+                .filter_map(|&row| r.cell(di, row).map(|x| x.test_mean))
+                .fold(f64::NEG_INFINITY, f64::max)
+        })
+        .collect();
+    let mut out = Vec::new();
+    for (i, &row) in rows.iter().enumerate() {
+        let first = if i == 0 { lead } else { "" };
+        let mut line = if lead.is_empty() {
+            format!("| {} |", row.label())
+        } else {
+            format!("| {first} | {} |", row.label())
+        };
+        for (di, &b) in best.iter().enumerate() {
+            match r.cell(di, row) {
+                Some(x) => {
+                    let v = format!("{} ± {}", pct(x.test_mean), pct(x.test_std));
+                    if x.test_mean == b {
+                        let _ = write!(line, " **{v}** |");
+                    } else {
+                        let _ = write!(line, " {v} |");
+                    }
+                }
+                None => line.push_str(" |"),
+            }
+        }
+        out.push(line);
+    }
+    let k = r.config.train.top_k;
+    let refs: [(String, Vec<f64>); 2] = [
+        (
+            format!("*β's top-{k}*"),
+            r.datasets
+                .iter()
+                .map(|d| r.behaviors[d.behavior].test_precision)
+                .collect(),
+        ),
+        (
+            format!("*most positive in D (everyone the same {k})*"),
+            r.datasets
+                .iter()
+                .map(|d| d.popular_test_precision)
+                .collect(),
+        ),
+    ];
+    for (label, values) in refs {
+        let mut line = if lead.is_empty() {
+            format!("| {label} |")
+        } else {
+            format!("| | {label} |")
+        };
+        for v in values {
+            let _ = write!(line, " *{}* |", pct(v));
+        }
+        out.push(line);
+    }
+    out
+}
+
+/// The ablation section: every protocol's Table 3 and a summary of the verdicts.
+pub fn ablation_markdown(entries: &[AblationEntry]) -> String {
+    let mut s = String::new();
+    let Some(first) = entries.first() else {
+        return s;
+    };
+    let r0 = &first.report;
+    let _ = writeln!(s, "## Ablation: which change moves the ordering\n");
+    let _ = writeln!(
+        s,
+        "The same grid under anneal's first protocol, each of the three changes on its own, and \
+         all three. Rows marked † were not trained again: the τ schedule changes only Ours, so \
+         Cross-Entropy and IPS are the runs of the protocol with the same data, to the last \
+         digit. Test precision@{} (%), mean ± std over {} seeds.\n",
+        r0.config.train.top_k, r0.config.seeds
+    );
+    let _ = writeln!(
+        s,
+        "| protocol | | {} |",
+        (0..r0.datasets.len())
+            .map(|di| dataset_label(r0, di))
+            .collect::<Vec<_>>()
+            .join(" | ")
+    );
+    let _ = writeln!(s, "|---|---|{}", "---:|".repeat(r0.datasets.len()));
+    for e in entries {
+        let r = &e.report;
+        let mut avg = format!("| **{}** | data avg. reward |", e.protocol.label());
+        for d in &r.datasets {
+            let _ = write!(avg, " {:.2} |", d.average_reward);
+        }
+        let _ = writeln!(s, "{avg}");
+        for mut line in table_rows(r, "") {
+            for &row in &r.config.rows {
+                let reused =
+                    (0..r.datasets.len()).any(|di| r.cell(di, row).is_some_and(|c| c.reused));
+                let label = format!("| {} |", row.label());
+                if reused && line.starts_with(&label) {
+                    line = line.replacen(&label, &format!("| {} † |", row.label()), 1);
+                }
+            }
+            let _ = writeln!(s, "| {line}");
+        }
+    }
+    let _ = writeln!(s);
+    let _ = writeln!(
+        s,
+        "| protocol | Ours > IPS | Ours > Cross-Entropy | Ours > IPS > Cross-Entropy | best \
+         method per column | target |"
+    );
+    let _ = writeln!(s, "|---|---:|---:|---:|---|---|");
+    for e in entries {
+        let r = &e.report;
+        let Some(v) = verdict(r) else { continue };
+        let best: Vec<&str> = (0..r.datasets.len())
+            .map(|di| {
+                r.config
+                    .rows
+                    .iter()
+                    .filter_map(|&row| r.cell(di, row).map(|c| (row, c.test_mean)))
+                    .max_by(|a, b| a.1.total_cmp(&b.1))
+                    .map(|(row, _)| row.label())
+                    .unwrap_or("")
+            })
+            .collect();
+        let _ = writeln!(
+            s,
+            "| {} | {} of {n} ({} clear) | {} of {n} ({} clear) | {} of {n} | {} | {} |",
+            e.protocol.label(),
+            v.beats_ips,
+            v.clearly_beats_ips,
+            v.beats_ce,
+            v.clearly_beats_ce,
+            v.paper_order,
+            best.join(", "),
+            if v.target_holds() { "holds" } else { "fails" },
+            n = v.columns
+        );
+    }
+    let _ = writeln!(
+        s,
+        "\n\"Clear\": Ours' mean is above the other's by more than the larger of the two seed \
+         stds. Wall time of each protocol: {}.\n",
+        entries
+            .iter()
+            .map(|e| format!("{} {:.0} s", e.protocol.label(), e.report.wall_s))
+            .collect::<Vec<_>>()
+            .join("; ")
+    );
+    s
+}
+
+/// The report as markdown, with the ablation section when `ablation` is not empty.
+pub fn markdown(
+    r: &TableReport,
+    ablation: &[AblationEntry],
+    command: &str,
+    machine: &str,
+) -> String {
     let c = &r.config;
     let t = &c.train;
     let mut s = String::new();
@@ -102,16 +351,18 @@ pub fn markdown(r: &TableReport, command: &str, machine: &str) -> String {
         thousands(r.ratings),
         pct(r.simulator.rating_positive_rate)
     );
+    let _ = writeln!(s, "- Protocol: {}", protocol_line(r));
     let _ = writeln!(
         s,
-        "- Users: {} validation (choose each run's epoch), {} test (scored); every user is in \
-         every logged dataset",
-        r.val_users, r.test_users
+        "- Users: {} logged, {} validation (choose each run's epoch), {} test (scored)",
+        logged_users(r),
+        r.val_users,
+        r.test_users
     );
     let _ = writeln!(
         s,
         "- Target policies: {} epochs, batch {}, Adagrad lr {} (accumulators from {}), \
-         embedding dim {}, τ0 = {}, λ = {} per epoch; {} seeds (mean ± sample std over seeds); \
+         embedding dim {}, τ0 = {}, λ = {}; {} seeds (mean ± sample std over seeds); \
          base seed {}",
         t.epochs, t.batch, t.lr, t.adagrad_init_acc, t.dim, t.tau0, t.decay, c.seeds, c.seed
     );
@@ -143,12 +394,25 @@ pub fn markdown(r: &TableReport, command: &str, machine: &str) -> String {
         sim.refit_accuracy,
         sim.refit_auc
     );
-    let _ = writeln!(
-        s,
-        "Feedback is deterministic, `1[p ≥ 0.5]`. It is positive for {} % of all (user, movie) \
-         pairs: the reward of a uniformly random recommender.\n",
-        pct(sim.pair_positive_rate)
-    );
+    match c.protocol.feedback {
+        Feedback::Threshold => {
+            let _ = writeln!(
+                s,
+                "Feedback is deterministic, `1[p ≥ 0.5]`. It is positive for {} % of all (user, \
+                 movie) pairs: the reward of a uniformly random recommender.\n",
+                pct(sim.pair_positive_rate)
+            );
+        }
+        Feedback::Bernoulli => {
+            let _ = writeln!(
+                s,
+                "Feedback is drawn, `r ~ Bernoulli(p)`, seeded; scores use its expectation (a \
+                 recommended movie counts `p`). The mean `p` over all (user, movie) pairs, the \
+                 reward of a uniformly random recommender, is {} %.\n",
+                pct(sim.pair_positive_rate)
+            );
+        }
+    }
 
     let _ = writeln!(s, "## Behavior policies and logged datasets\n");
     let _ = writeln!(
@@ -197,32 +461,16 @@ pub fn markdown(r: &TableReport, command: &str, machine: &str) -> String {
     for line in [head, sep, avg, size] {
         let _ = writeln!(s, "{line}");
     }
-    let best: Vec<f64> = (0..r.datasets.len())
-        .map(|di| {
-            c.rows
-                .iter()
-                .filter_map(|&row| r.cell(di, row).map(|x| x.test_mean))
-                .fold(f64::NEG_INFINITY, f64::max)
-        })
-        .collect();
-    for &row in &c.rows {
-        let mut line = format!("| {} |", row.label());
-        for (di, &b) in best.iter().enumerate() {
-            match r.cell(di, row) {
-                Some(x) => {
-                    let v = format!("{} ± {}", pct(x.test_mean), pct(x.test_std));
-                    if x.test_mean == b {
-                        let _ = write!(line, " **{v}** |");
-                    } else {
-                        let _ = write!(line, " {v} |");
-                    }
-                }
-                None => line.push_str(" |"),
-            }
-        }
+    for line in table_rows(r, "") {
         let _ = writeln!(s, "{line}");
     }
-    let _ = writeln!(s, "\nBold: the best mean of its column.\n");
+    let _ = writeln!(
+        s,
+        "\nBold: the best method of its column. The last two rows are references, not \
+         trained on D: β's own top-{k} for each test user, and the {k} movies with the most \
+         positive feedback in D recommended to every test user (no personalisation).\n",
+        k = t.top_k
+    );
 
     let _ = writeln!(
         s,
@@ -255,25 +503,10 @@ pub fn markdown(r: &TableReport, command: &str, machine: &str) -> String {
     }
     let _ = writeln!(s);
 
-    for ours in [Row::Ours, Row::OursScaled] {
-        if !c.rows.contains(&ours) {
-            continue;
-        }
-        if let Some((holds, fails)) = ordering(r, ours) {
-            let _ = write!(
-                s,
-                "{} > IPS > Cross-Entropy (means): holds in {holds} of {} columns",
-                ours.label(),
-                r.datasets.len()
-            );
-            if fails.is_empty() {
-                let _ = writeln!(s, ".\n");
-            } else {
-                let names: Vec<String> = fails.iter().map(|&d| dataset_label(r, d)).collect();
-                let _ = writeln!(s, "; not in: {}.\n", names.join("; "));
-            }
-        }
+    if let Some(v) = verdict(r) {
+        let _ = writeln!(s, "{}\n", verdict_line(&v));
     }
+    s.push_str(&ablation_markdown(ablation));
     let _ = writeln!(s, "## Learning curves\n");
     let _ = writeln!(
         s,
@@ -385,6 +618,9 @@ pub struct Results {
     pub command: String,
     pub machine: String,
     pub report: TableReport,
+    /// Every protocol's table when the run was an ablation (`--ablation`).
+    #[serde(default)]
+    pub ablation: Vec<AblationEntry>,
 }
 
 /// Reads a `results.json` back (to render the report again without training).
@@ -411,10 +647,11 @@ pub enum ReportError {
     Plot(#[from] anneal_plot::PlotError),
 }
 
-/// Writes `report.md`, `results.json`, `curves.csv` and `curves.png` into `out` (created if
-/// missing); returns their paths.
+/// Writes `report.md`, `results.json`, `curves.csv` and `curves.png` (the main table's) into
+/// `out` (created if missing); returns their paths.
 pub fn write_all(
     r: &TableReport,
+    ablation: &[AblationEntry],
     out: &Path,
     command: &str,
     machine: &str,
@@ -425,9 +662,15 @@ pub fn write_all(
     };
     std::fs::create_dir_all(out).map_err(io(out))?;
     let md = out.join("report.md");
-    atomic_write(&md, markdown(r, command, machine).as_bytes()).map_err(io(&md))?;
+    atomic_write(&md, markdown(r, ablation, command, machine).as_bytes()).map_err(io(&md))?;
     let json = out.join("results.json");
-    let value = serde_json::json!({ "command": command, "machine": machine, "report": r });
+    let value = if ablation.is_empty() {
+        serde_json::json!({ "command": command, "machine": machine, "report": r })
+    } else {
+        serde_json::json!({
+            "command": command, "machine": machine, "report": r, "ablation": ablation
+        })
+    };
     let text = serde_json::to_string(&value).expect("a report serialises") + "\n";
     atomic_write(&json, text.as_bytes()).map_err(io(&json))?;
     let csv = out.join("curves.csv");

@@ -4,12 +4,12 @@
 //!
 //! with `x_u`, `y_m` the one-hot features of [`crate::features`] (demographics + user id,
 //! genres + movie id), trained by logistic loss with per-example Adagrad and L2 on the rows
-//! each example touches. Its feedback is deterministic: `r(u, m) = 1[p(u, m) ≥ 0.5]`, i.e.
-//! `1[logit ≥ 0]`, so that every policy is scored against the same fixed reward table and
-//! precision@10 has no sampling noise from the environment.
+//! each example touches. Its feedback is either `r(u, m) = 1[p(u, m) ≥ 0.5]` or a Bernoulli
+//! draw from `p(u, m)` ([`Feedback`]); every policy is scored by the expected feedback of the
+//! movies it recommends, so precision@10 has no sampling noise from the environment.
 
 use crate::data::Rating;
-use crate::features::{Catalog, RewardTable};
+use crate::features::{Catalog, Feedback, RewardTable};
 use crate::policy::normal;
 use rand::rngs::StdRng;
 use rand::seq::SliceRandom;
@@ -163,8 +163,9 @@ impl Simulator {
         self.logit_from(uf, mf, &pu, &qm)
     }
 
-    /// The deterministic feedback `1[p ≥ 0.5]` of every pair.
-    pub fn reward_table(&self, cat: &Catalog) -> RewardTable {
+    /// The feedback of every pair: `1[p ≥ 0.5]` ([`Feedback::Threshold`]) or `p` itself
+    /// ([`Feedback::Bernoulli`]).
+    pub fn reward_table(&self, cat: &Catalog, feedback: Feedback) -> RewardTable {
         let (nu, ni, d) = (cat.n_users(), cat.n_items(), self.dim);
         let mut qs = vec![0.0f32; ni * d];
         let mut vs = vec![0.0f32; ni];
@@ -178,7 +179,7 @@ impl Simulator {
                 vs[j] += self.v[f as usize];
             }
         }
-        let mut data = vec![0u8; nu * ni];
+        let mut data = vec![0f32; nu * ni];
         let mut pu = vec![0.0f32; d];
         for u in 0..nu {
             pu.fill(0.0);
@@ -194,7 +195,11 @@ impl Simulator {
                     .zip(&qs[j * d..(j + 1) * d])
                     .map(|(a, b)| a * b)
                     .sum();
-                data[u * ni + j] = (dot + vs[j] + wu >= 0.0) as u8;
+                let logit = dot + vs[j] + wu;
+                data[u * ni + j] = match feedback {
+                    Feedback::Threshold => (logit >= 0.0) as u8 as f32,
+                    Feedback::Bernoulli => sigmoid(logit),
+                };
             }
         }
         RewardTable::new(nu, ni, data)

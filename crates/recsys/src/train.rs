@@ -123,31 +123,36 @@ pub fn train_behavior(
     policy
 }
 
-/// A logged bandit dataset: for every user, `per_user` movies drawn from `β(·|u)` with
-/// replacement (so `β(a|u)` is exact), rewards from the table. `log_beta` is
-/// `[users × movies]`.
+/// A logged bandit dataset: for every user of `users`, `per_user` movies drawn from `β(·|u)`
+/// with replacement (so `β(a|u)` is exact), and a reward for each drawn from the table
+/// ([`RewardTable::draw`]). `log_beta` is `[all users × movies]`. Actions come from
+/// `actions`, feedback from `feedback`: two streams, so that the same actions are logged
+/// whatever the feedback model (paired datasets), and threshold feedback draws nothing.
 pub fn log_dataset(
     log_beta: &[f32],
     rewards: &RewardTable,
     per_user: usize,
-    rng: &mut impl Rng,
+    users: &[u32],
+    actions: &mut impl Rng,
+    feedback: &mut impl Rng,
 ) -> Vec<Sample> {
     let n = rewards.n_items();
-    let mut out = Vec::with_capacity(rewards.n_users() * per_user);
+    let mut out = Vec::with_capacity(users.len() * per_user);
     let mut cdf = vec![0.0f64; n];
-    for (u, lb) in log_beta.chunks_exact(n).enumerate() {
+    for &u in users {
+        let lb = &log_beta[u as usize * n..(u as usize + 1) * n];
         let mut c = 0.0;
         for (o, &l) in cdf.iter_mut().zip(lb) {
             c += (l as f64).exp();
             *o = c;
         }
         for _ in 0..per_user {
-            let x = rng.random::<f64>() * c;
+            let x = actions.random::<f64>() * c;
             let a = cdf.partition_point(|&v| v <= x).min(n - 1);
             out.push(Sample {
-                user: u as u32,
+                user: u,
                 action: a as u32,
-                reward: rewards.get(u, a) as f32,
+                reward: rewards.draw(u as usize, a, feedback),
                 beta: lb[a].exp(),
             });
         }

@@ -215,3 +215,92 @@ fn every_baseline_trains_evaluates_and_appears_in_the_table_and_best_keeps_a_fam
         "{row}"
     );
 }
+
+#[test]
+fn the_claim_preset_forks_constant_tau_from_ours_gated_end_of_cloning() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("claim");
+    // The quick profile with the claim preset's shape: a gate that cannot pass (tolerance
+    // 0), so cloning runs to its cap, J = 400, then 400 updates after it.
+    let cfg = dir.path().join("claim.toml");
+    let mut text = std::fs::read_to_string(repo().join("configs/quick.toml")).unwrap();
+    text = text.replace("total_updates = 1400", "total_updates = 600");
+    text = text.replace("bc_updates = 400 ", "bc_updates = 200 ");
+    text.push_str("bc_gate_tol = 1e-12\nbc_gate_window = 200\nbc_gate_max = 400\n");
+    std::fs::write(&cfg, text).unwrap();
+    let claim = |methods: &str| {
+        let mut c = Command::new(repo().join("scripts/reproduce-mujoco"));
+        c.env("ANNEAL", env!("CARGO_BIN_EXE_anneal"));
+        with_python(&mut c);
+        c.args([
+            "--claim",
+            "--seeds",
+            "1",
+            "--samples",
+            "2000",
+            "--episodes",
+            "2",
+        ])
+        .args(["--out", out.to_str().unwrap(), "--methods", methods])
+        .arg("--config")
+        .arg(&cfg)
+        .output()
+        .unwrap()
+    };
+    // Constant τ is listed first; Ours still trains first, and the fork comes from it.
+    let o = claim("constant1,ours");
+    let text = String::from_utf8_lossy(&o.stdout).into_owned();
+    assert!(
+        o.status.success(),
+        "{text}\n{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    let st = stages(&out);
+    let names: Vec<&str> = st.iter().map(|l| l.split(',').next().unwrap()).collect();
+    assert_eq!(
+        names,
+        [
+            "collect Hopper-v5 a0.6",
+            "train Hopper-v5 a0.6 ours s0",
+            "eval Hopper-v5 a0.6 ours s0",
+            "train Hopper-v5 a0.6 constant1 s0",
+            "eval Hopper-v5 a0.6 constant1 s0",
+        ]
+    );
+    let runs = out.join("runs/Hopper-v5-a0.6");
+    let json = |p: PathBuf| -> serde_json::Value {
+        serde_json::from_str(&std::fs::read_to_string(p).unwrap()).unwrap()
+    };
+    assert_eq!(json(runs.join("ours-s0/selection.json"))["bc_end"], 400);
+    let info = json(runs.join("constant1-s0/run.json"));
+    let from = info["forked_from"].as_str().unwrap();
+    assert!(from.ends_with("ours-s0/checkpoints/u0000000400"), "{from}");
+    let ups = |m: &str| -> Vec<u64> {
+        json(runs.join(format!("{m}-s0/eval.json")))["checkpoints"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|c| c["update"].as_u64().unwrap())
+            .collect()
+    };
+    // Ours: cloning to the gate's J, then 400 updates; the fork trains those same 400.
+    assert_eq!(ups("ours"), [200, 400, 600, 800]);
+    assert_eq!(ups("constant1").last(), Some(&800));
+    assert!(ups("constant1").iter().all(|&u| u >= 400));
+    let report = std::fs::read_to_string(out.join("report.md")).unwrap();
+    assert!(
+        report.contains("# MuJoCo reproduction (claim preset)"),
+        "{report}"
+    );
+
+    // A rerun redoes nothing; Constant τ without Ours is refused before any work.
+    let o = claim("constant1,ours");
+    assert!(o.status.success());
+    assert_eq!(stages(&out), st);
+    let o = claim("constant1");
+    let e = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        !o.status.success() && e.contains("add ours to --methods"),
+        "{e}"
+    );
+}

@@ -217,11 +217,13 @@ fn every_baseline_trains_evaluates_and_appears_in_the_table_and_best_keeps_a_fam
 }
 
 #[test]
-fn the_claim_preset_forks_constant_tau_from_ours_gated_end_of_cloning() {
+fn the_claim_preset_forks_constant_tau_from_ours_gated_end_of_cloning_and_a_fresh_machine_reuses_its_results(
+) {
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("claim");
+    let results = dir.path().join("results");
     // The quick profile with the claim preset's shape: a gate that cannot pass (tolerance
-    // 0), so cloning runs to its cap, J = 400, then 400 updates after it.
+    // 1e-12), so cloning runs to its cap, J = 400, then 400 updates after it.
     let cfg = dir.path().join("claim.toml");
     let mut text = std::fs::read_to_string(repo().join("configs/quick.toml")).unwrap();
     text = text.replace("total_updates = 1400", "total_updates = 600");
@@ -242,41 +244,80 @@ fn the_claim_preset_forks_constant_tau_from_ours_gated_end_of_cloning() {
             "2",
         ])
         .args(["--out", out.to_str().unwrap(), "--methods", methods])
+        .arg("--results")
+        .arg(&results)
         .arg("--config")
         .arg(&cfg)
         .output()
         .unwrap()
     };
-    // Constant τ is listed first; Ours still trains first, and the fork comes from it.
-    let o = claim("constant1,ours");
-    let text = String::from_utf8_lossy(&o.stdout).into_owned();
-    assert!(
-        o.status.success(),
-        "{text}\n{}",
-        String::from_utf8_lossy(&o.stderr)
-    );
-    let st = stages(&out);
-    let names: Vec<&str> = st.iter().map(|l| l.split(',').next().unwrap()).collect();
-    assert_eq!(
-        names,
-        [
-            "collect Hopper-v5 a0.6",
-            "train Hopper-v5 a0.6 ours s0",
-            "eval Hopper-v5 a0.6 ours s0",
-            "train Hopper-v5 a0.6 constant1 s0",
-            "eval Hopper-v5 a0.6 constant1 s0",
-        ]
-    );
-    let runs = out.join("runs/Hopper-v5-a0.6");
+    let ok = |o: std::process::Output| {
+        let text = String::from_utf8_lossy(&o.stdout).into_owned();
+        assert!(
+            o.status.success(),
+            "{text}\n{}",
+            String::from_utf8_lossy(&o.stderr)
+        );
+        text
+    };
+    let names = || -> Vec<String> {
+        stages(&out)
+            .iter()
+            .map(|l| l.split(',').next().unwrap().to_string())
+            .collect()
+    };
     let json = |p: PathBuf| -> serde_json::Value {
         serde_json::from_str(&std::fs::read_to_string(p).unwrap()).unwrap()
     };
-    assert_eq!(json(runs.join("ours-s0/selection.json"))["bc_end"], 400);
+
+    // Ours alone: its small files and its end of cloning go to --results (a Constant τ run of
+    // the seed has yet to fork from it).
+    ok(claim("ours"));
+    assert_eq!(
+        names(),
+        [
+            "collect Hopper-v5 a0.6",
+            "train Hopper-v5 a0.6 ours s0",
+            "eval Hopper-v5 a0.6 ours s0"
+        ]
+    );
+    let kept = results.join("runs/Hopper-v5-a0.6/ours-s0");
+    assert_eq!(json(kept.join("selection.json"))["bc_end"], 400);
+    for f in [
+        "eval.json",
+        "eval.csv",
+        "metrics.csv",
+        "policy.json",
+        "run.json",
+        "SHA256SUMS",
+    ] {
+        assert!(kept.join(f).is_file(), "{f}");
+    }
+    assert!(kept
+        .join("end-of-cloning/u0000000400/manifest.json")
+        .is_file());
+    assert!(!kept.join("checkpoints").exists());
+
+    // A fresh machine: only --results is left. Constant τ is listed first; Ours is reused from
+    // --results (not trained again), its end of cloning is restored, and the fork comes from it
+    // on the dataset collected again.
+    std::fs::remove_dir_all(&out).unwrap();
+    let text = ok(claim("constant1,ours"));
+    assert!(text.contains("restored from"), "{text}");
+    assert_eq!(
+        names(),
+        [
+            "collect Hopper-v5 a0.6",
+            "train Hopper-v5 a0.6 constant1 s0",
+            "eval Hopper-v5 a0.6 constant1 s0"
+        ]
+    );
+    let runs = out.join("runs/Hopper-v5-a0.6");
     let info = json(runs.join("constant1-s0/run.json"));
     let from = info["forked_from"].as_str().unwrap();
     assert!(from.ends_with("ours-s0/checkpoints/u0000000400"), "{from}");
-    let ups = |m: &str| -> Vec<u64> {
-        json(runs.join(format!("{m}-s0/eval.json")))["checkpoints"]
+    let ups = |run: &Path| -> Vec<u64> {
+        json(run.join("eval.json"))["checkpoints"]
             .as_array()
             .unwrap()
             .iter()
@@ -284,18 +325,26 @@ fn the_claim_preset_forks_constant_tau_from_ours_gated_end_of_cloning() {
             .collect()
     };
     // Ours: cloning to the gate's J, then 400 updates; the fork trains those same 400.
-    assert_eq!(ups("ours"), [200, 400, 600, 800]);
-    assert_eq!(ups("constant1").last(), Some(&800));
-    assert!(ups("constant1").iter().all(|&u| u >= 400));
+    assert_eq!(ups(&runs.join("ours-s0")), [200, 400, 600, 800]);
+    let c = ups(&runs.join("constant1-s0"));
+    assert_eq!(c.last(), Some(&800));
+    assert!(c.iter().all(|&u| u >= 400), "{c:?}");
+    assert!(results
+        .join("runs/Hopper-v5-a0.6/constant1-s0/eval.json")
+        .is_file());
     let report = std::fs::read_to_string(out.join("report.md")).unwrap();
     assert!(
         report.contains("# MuJoCo reproduction (claim preset)"),
         "{report}"
     );
+    assert!(
+        report.contains("| Ours (continuation) | Constant τ=1 |"),
+        "{report}"
+    );
 
     // A rerun redoes nothing; Constant τ without Ours is refused before any work.
-    let o = claim("constant1,ours");
-    assert!(o.status.success());
+    let st = stages(&out);
+    ok(claim("constant1,ours"));
     assert_eq!(stages(&out), st);
     let o = claim("constant1");
     let e = String::from_utf8_lossy(&o.stderr);

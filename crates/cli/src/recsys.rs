@@ -190,19 +190,7 @@ pub fn run(cmd: RecsysCmd) -> Result<()> {
                     100.0 * prec
                 );
                 for &k in &cfg.per_user {
-                    let rng = |tag: u64| {
-                        <rand::rngs::StdRng as rand::SeedableRng>::seed_from_u64(
-                            anneal_recsys::mix_seed(a.seed, &[tag, bi as u64, k as u64]),
-                        )
-                    };
-                    let d = anneal_recsys::train::log_dataset(
-                        &lb,
-                        &rewards,
-                        k,
-                        &split.logged,
-                        &mut rng(7),
-                        &mut rng(9),
-                    );
+                    let d = experiment::logged_dataset(&lb, &rewards, k, &split.logged, a.seed, bi);
                     print!(
                         " {k}/user: {} samples, average reward {:.3};",
                         d.len(),

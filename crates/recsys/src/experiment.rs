@@ -509,6 +509,27 @@ pub fn behavior_positives(ml: &MovieLens, n: usize, logged: &[bool], seed: u64) 
         .collect()
 }
 
+/// The logged dataset of behavior policy `bi` (`log_beta`) at `per_user` movies per logged
+/// user: [`train::log_dataset`] with the grid's seeds for its actions and its feedback.
+pub fn logged_dataset(
+    log_beta: &[f32],
+    rewards: &RewardTable,
+    per_user: usize,
+    logged: &[u32],
+    seed: u64,
+    bi: usize,
+) -> Vec<Sample> {
+    let rng = |tag: u64| StdRng::seed_from_u64(mix_seed(seed, &[tag, bi as u64, per_user as u64]));
+    train::log_dataset(
+        log_beta,
+        rewards,
+        per_user,
+        logged,
+        &mut rng(7),
+        &mut rng(9),
+    )
+}
+
 /// The `k` movies with the most positive feedback in `data` (ties to the lower index).
 pub fn most_positive(data: &[Sample], n_items: usize, k: usize) -> Vec<usize> {
     let mut score = vec![0f32; n_items];
@@ -578,10 +599,7 @@ pub fn run_table(
             test_precision: precision_at_k(pol, &cat, &rewards, &split.test, k_top),
         });
         for &k in &cfg.per_user {
-            let tags = [bi as u64, k as u64];
-            let mut actions = StdRng::seed_from_u64(mix_seed(cfg.seed, &[7, tags[0], tags[1]]));
-            let mut feedback = StdRng::seed_from_u64(mix_seed(cfg.seed, &[9, tags[0], tags[1]]));
-            let d = train::log_dataset(lb, &rewards, k, &split.logged, &mut actions, &mut feedback);
+            let d = logged_dataset(lb, &rewards, k, &split.logged, cfg.seed, bi);
             let popular = most_positive(&d, cat.n_items(), k_top);
             dataset_reports.push(DatasetReport {
                 behavior: bi,

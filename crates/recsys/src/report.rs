@@ -165,9 +165,9 @@ fn verdict_line(v: &Verdict) -> String {
     )
 }
 
-/// The rows of Table 3 (`| label | cell | ... |`), methods then the two references; `lead`
-/// is put before each label (for the ablation's protocol column).
-fn table_rows(r: &TableReport, lead: &str) -> Vec<String> {
+/// The rows of Table 3 (`| label | cell | ... |`), methods then the two references; with
+/// `mark_reused`, a method whose cells were reused from another protocol is marked †.
+fn table_rows(r: &TableReport, mark_reused: bool) -> Vec<String> {
     let rows = &r.config.rows;
     let best: Vec<f64> = (0..r.datasets.len())
         .map(|di| {
@@ -177,13 +177,10 @@ fn table_rows(r: &TableReport, lead: &str) -> Vec<String> {
         })
         .collect();
     let mut out = Vec::new();
-    for (i, &row) in rows.iter().enumerate() {
-        let first = if i == 0 { lead } else { "" };
-        let mut line = if lead.is_empty() {
-            format!("| {} |", row.label())
-        } else {
-            format!("| {first} | {} |", row.label())
-        };
+    for &row in rows {
+        let reused = mark_reused
+            && (0..r.datasets.len()).any(|di| r.cell(di, row).is_some_and(|c| c.reused));
+        let mut line = format!("| {}{} |", row.label(), if reused { " †" } else { "" });
         for (di, &b) in best.iter().enumerate() {
             match r.cell(di, row) {
                 Some(x) => {
@@ -217,11 +214,7 @@ fn table_rows(r: &TableReport, lead: &str) -> Vec<String> {
         ),
     ];
     for (label, values) in refs {
-        let mut line = if lead.is_empty() {
-            format!("| {label} |")
-        } else {
-            format!("| | {label} |")
-        };
+        let mut line = format!("| {label} |");
         for v in values {
             let _ = write!(line, " *{}* |", pct(v));
         }
@@ -262,15 +255,7 @@ pub fn ablation_markdown(entries: &[AblationEntry]) -> String {
             let _ = write!(avg, " {:.2} |", d.average_reward);
         }
         let _ = writeln!(s, "{avg}");
-        for mut line in table_rows(r, "") {
-            for &row in &r.config.rows {
-                let reused =
-                    (0..r.datasets.len()).any(|di| r.cell(di, row).is_some_and(|c| c.reused));
-                let label = format!("| {} |", row.label());
-                if reused && line.starts_with(&label) {
-                    line = line.replacen(&label, &format!("| {} † |", row.label()), 1);
-                }
-            }
+        for line in table_rows(r, true) {
             let _ = writeln!(s, "| {line}");
         }
     }
@@ -461,7 +446,7 @@ pub fn markdown(
     for line in [head, sep, avg, size] {
         let _ = writeln!(s, "{line}");
     }
-    for line in table_rows(r, "") {
+    for line in table_rows(r, false) {
         let _ = writeln!(s, "{line}");
     }
     let _ = writeln!(

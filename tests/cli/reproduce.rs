@@ -352,4 +352,76 @@ fn the_claim_preset_forks_constant_tau_from_ours_gated_end_of_cloning_and_a_fres
         !o.status.success() && e.contains("add ours to --methods"),
         "{e}"
     );
+
+    // The ablations fork from Ours' end of cloning as well (I = 40 per τ: ten stages, 400
+    // updates after J; no KL term in the target) and have a table of their own. Two seeds: a
+    // fork of seed 1 killed after its first checkpoint resumes under its own seed.
+    let ablate = || {
+        let mut c = Command::new(repo().join("scripts/reproduce-mujoco"));
+        c.env("ANNEAL", env!("CARGO_BIN_EXE_anneal"));
+        with_python(&mut c);
+        c.args([
+            "--claim",
+            "--seeds",
+            "2",
+            "--samples",
+            "2000",
+            "--episodes",
+            "2",
+        ])
+        .args(["--out", out.to_str().unwrap()])
+        .args(["--methods", "ours,ours-nokl,ours-i40"])
+        .arg("--results")
+        .arg(&results)
+        .arg("--config")
+        .arg(&cfg)
+        .output()
+        .unwrap()
+    };
+    ok(ablate());
+    for s in ["s0", "s1"] {
+        let nokl = runs.join(format!("ours-nokl-{s}"));
+        let from = json(nokl.join("run.json"))["forked_from"]
+            .as_str()
+            .unwrap()
+            .to_string();
+        assert!(
+            from.ends_with(&format!("ours-{s}/checkpoints/u0000000400")),
+            "{from}"
+        );
+        let cfg_text = std::fs::read_to_string(nokl.join("config.toml")).unwrap();
+        assert!(cfg_text.contains("target_kl = false"), "{cfg_text}");
+        let i40 = ups(&runs.join(format!("ours-i40-{s}")));
+        assert_eq!(i40.last(), Some(&800), "{i40:?}");
+    }
+    let abl = std::fs::read_to_string(out.join("ablations.md")).unwrap();
+    for col in ["Ours (continuation)", "no KL in the target", "I = 40 per τ"] {
+        assert!(abl.contains(col), "{col}: {abl}");
+    }
+    let table = std::fs::read_to_string(out.join("table.md")).unwrap();
+    assert!(!table.contains("no KL"), "{table}");
+    // Kill seed 1's fork after its first checkpoint: the rerun resumes it to the same answer.
+    let nokl1 = runs.join("ours-nokl-s1");
+    let answer = std::fs::read_to_string(nokl1.join("selection.json")).unwrap();
+    for f in ["selection.json", "eval.json", "eval.csv", "policy.json"] {
+        let _ = std::fs::remove_file(nokl1.join(f));
+        let _ = std::fs::remove_file(results.join("runs/Hopper-v5-a0.6/ours-nokl-s1").join(f));
+    }
+    let mut ckpts: Vec<PathBuf> = std::fs::read_dir(nokl1.join("checkpoints"))
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .collect();
+    ckpts.sort();
+    for c in &ckpts[1..] {
+        std::fs::remove_dir_all(c).unwrap();
+    }
+    let text = ok(ablate());
+    assert!(
+        text.contains("training ours-nokl (seed 1) on Hopper-v5 α = 0.6 (resuming)"),
+        "{text}"
+    );
+    assert_eq!(
+        std::fs::read_to_string(nokl1.join("selection.json")).unwrap(),
+        answer
+    );
 }

@@ -212,10 +212,22 @@ fn set_policy(l: &mut Learner, which: Which, mean: f32, log_std: f32) {
 
 #[test]
 fn critics_regress_to_the_soft_q_of_a_fixed_policy() {
+    critics_regress_to_the_value_of_a_fixed_policy(true);
+}
+
+#[test]
+fn without_the_kl_term_in_the_target_critics_regress_to_the_plain_q() {
+    // The ablation `target_kl = false`: V = E_π r / (1 − γ), the KL term gone (here it moves
+    // Q by γ τ KL / (1 − γ) ≈ 0.44, three times the tolerance).
+    critics_regress_to_the_value_of_a_fixed_policy(false);
+}
+
+fn critics_regress_to_the_value_of_a_fixed_policy(target_kl: bool) {
     // One state (s = 1), actions in R, r = −a², no termination, γ = 0.5, τ = 1. With π = N(μ, σ²)
     // and β = N(0, 1) fixed: V = (E_π r − τ KL(π‖β)) / (1 − γ), Q(a) = −a² + γ V.
     let (mu, sigma, gamma, tau) = (0.5f64, 0.5f64, 0.5f64, 1.0f64);
     let cfg = TrainConfig {
+        target_kl,
         bc_updates: 10,
         var_window: 10,
         total_updates: 10_000,
@@ -249,7 +261,8 @@ fn critics_regress_to_the_soft_q_of_a_fixed_policy() {
         l.update(j, &batch, &noise);
     }
     let kl = gaussian::kl_f64(&[mu], &[sigma.ln()], &[0.0], &[0.0]);
-    let v = (-(mu * mu + sigma * sigma) - tau * kl) / (1.0 - gamma);
+    let kl_weight = if target_kl { tau } else { 0.0 };
+    let v = (-(mu * mu + sigma * sigma) - kl_weight * kl) / (1.0 - gamma);
     let acts = [-1.5f32, -0.5, 0.0, 0.5, 1.0, 1.5];
     let q = l.critic.forward(
         Tensor::from_data(
@@ -390,6 +403,53 @@ fn params(l: &mut Learner) -> Vec<f32> {
 
 #[test]
 fn fused_engine_equals_burn_autodiff() {
+    fused_engine_equals_burn_autodiff_with(TrainConfig::default());
+}
+
+#[test]
+fn the_ablations_run_the_same_on_both_engines_and_hold_sigma_after_cloning() {
+    // The claim's ablations: no KL term in the critics' target, π's log-std held after J.
+    let v = -0.3466f64;
+    let burn_l = fused_engine_equals_burn_autodiff_with(TrainConfig {
+        target_kl: false,
+        actor_log_std: Some(v),
+        ..TrainConfig::default()
+    });
+    let ls: Vec<f32> = burn_l
+        .actor
+        .log_std()
+        .inner()
+        .into_data()
+        .try_into_vec()
+        .unwrap();
+    assert!(burn_l.actor.log_std_fixed());
+    assert_eq!(
+        ls,
+        vec![v as f32; ls.len()],
+        "π's log-std is held at {v} after cloning"
+    );
+    // Without the ablation the same updates move it away from its start during cloning.
+    let free = fused_engine_equals_burn_autodiff_with(TrainConfig {
+        target_kl: false,
+        ..TrainConfig::default()
+    });
+    let ls: Vec<f32> = free
+        .actor
+        .log_std()
+        .inner()
+        .into_data()
+        .try_into_vec()
+        .unwrap();
+    assert!(!free.actor.log_std_fixed());
+    assert!(
+        ls.iter().all(|&x| x != 0.0 && x != v as f32),
+        "learned log-std {ls:?}"
+    );
+}
+
+/// Runs `base` (with small shapes) on both engines across the end of behavior cloning and
+/// checks that every figure and parameter agrees; returns the burn learner.
+fn fused_engine_equals_burn_autodiff_with(base: TrainConfig) -> Learner {
     // The same learner twice, one with its critics on the fused engine, on the same batches
     // across the end of behavior cloning (τ = ∞ for the actor, then τ finite in the value).
     let (od, ad, b) = (5usize, 2usize, 16usize);
@@ -401,8 +461,9 @@ fn fused_engine_equals_burn_autodiff() {
         tau_decay: 0.5,
         critic_hidden: vec![24, 12],
         batch_size: b,
-        ..TrainConfig::default()
+        ..base
     };
+    cfg.validate().expect("a valid config");
     let mut burn_l = Learner::new(&cfg, Algo::Continuation, od, ad, 7, &dev());
     let mut fused_l = Learner::new(&cfg, Algo::Continuation, od, ad, 7, &dev());
     fused_l.use_fused();
@@ -454,4 +515,5 @@ fn fused_engine_equals_burn_autodiff() {
             "update {j}: parameters differ by up to {worst}"
         );
     }
+    burn_l
 }

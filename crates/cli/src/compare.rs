@@ -51,8 +51,12 @@ struct Evaluated {
     eval: RunEval,
 }
 
-/// The method's column name: the algorithm, with τ for the constant baseline.
+/// The method's column name: the config's `label` when it has one, else the algorithm, with
+/// τ for the constant baseline and the hyper-parameter for the others.
 fn method(info: &RunInfo, cfg: &TrainConfig) -> String {
+    if let Some(l) = &cfg.label {
+        return l.clone();
+    }
     match info.algo {
         Algo::Continuation => "Ours (continuation)".into(),
         Algo::Constant => format!("Constant τ={}", cfg.constant_tau),

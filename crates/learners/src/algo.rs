@@ -317,6 +317,7 @@ impl Learner {
             Algo::Brac => return self.update_brac(j, batch, noise),
             Algo::Continuation | Algo::Constant | Algo::Bc => {}
         }
+        self.hold_actor_log_std(j);
         if self.fused.is_some() {
             return self.update_fused(j, batch, noise);
         }
@@ -542,13 +543,26 @@ impl Learner {
         let eps2 = self.tensor2(&noise.eps_next, b, ad, &p);
         let a2 = mu2.clone() + ls2.clone().exp().unsqueeze::<2>() * eps2;
         let kl2 = match phase {
-            Phase::Regularised { tau, .. } if tau > 0.0 => Some((
+            Phase::Regularised { tau, .. } if tau > 0.0 && self.cfg.target_kl => Some((
                 tau,
                 gaussian::kl(mu2, ls2, behavior.mean(s2.clone()), behavior.log_std()),
             )),
             _ => None,
         };
         (s2, a2, kl2)
+    }
+
+    /// The ablation `TrainConfig::actor_log_std`: from the first update after behavior
+    /// cloning on, π's log-std is set to that value and held there (cloning learns it).
+    /// Idempotent, so a resumed or forked run holds it from its first update too.
+    fn hold_actor_log_std(&mut self, j: u64) {
+        if let (Some(v), Phase::Regularised { .. }) =
+            (self.cfg.actor_log_std, self.schedule.phase(j))
+        {
+            if !self.actor.log_std_fixed() {
+                self.actor = self.actor.clone().with_fixed_log_std(v);
+            }
+        }
     }
 
     /// [`Learner::next_side`] as plain numbers for the fused engine: a' and KL(π ‖ β)(s').

@@ -156,6 +156,9 @@ fn is_zero_u64(x: &u64) -> bool {
 fn is_default_gate_window(x: &u64) -> bool {
     *x == DEFAULT_GATE_WINDOW
 }
+fn is_true(x: &bool) -> bool {
+    *x
+}
 
 /// Every hyper-parameter of a run.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -163,6 +166,10 @@ fn is_default_gate_window(x: &u64) -> bool {
 pub struct TrainConfig {
     /// Algorithm when `--algo` is not given.
     pub algo: Algo,
+    /// The run's column name in `anneal compare` (an ablation's, say); unset: the
+    /// algorithm's own ("Ours (continuation)", "Constant τ=10", ...). Changes nothing else.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub label: Option<String>,
     /// The env the config is for (checked against the dataset's metadata when set).
     pub env: Option<String>,
     /// Observation and action sizes the config expects (checked against the dataset when set).
@@ -228,6 +235,18 @@ pub struct TrainConfig {
     pub var_window: usize,
     /// Stopping threshold on y / x (C.2.8: 1.5).
     pub var_threshold: f64,
+    /// Whether the critics' soft value keeps Algorithm 1's KL term after behavior cloning,
+    /// `V(s') = mean_k Q̄_k(s', a') − τ KL(π ‖ β)(s')` (`true`, the paper), or drops it
+    /// (`false`: `V(s') = mean_k Q̄_k(s', a')`, an ablation; the actor keeps its KL term).
+    #[serde(skip_serializing_if = "is_true")]
+    pub target_kl: bool,
+    /// π's log standard deviation held fixed after behavior cloning (an ablation; unset: π
+    /// learns it, as in the paper). At the end of cloning π's log-std is set to this value and
+    /// is not trained from then on; cloning itself learns it as usual, so that a fork from the
+    /// end of cloning differs from its source only after it. `−0.3466` = ln √0.5 is the
+    /// noise of the data's β, `N(μ(s), 0.5·I)`.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub actor_log_std: Option<f64>,
     /// Stop training when the stopping rule fires (the answer is fixed then). `false` keeps
     /// training to `total_updates` to draw the curves past that point, as Figure 3 does.
     pub stop_at_trigger: bool,
@@ -313,6 +332,7 @@ impl Default for TrainConfig {
     fn default() -> Self {
         TrainConfig {
             algo: Algo::Continuation,
+            label: None,
             env: None,
             obs_dim: None,
             act_dim: None,
@@ -341,6 +361,8 @@ impl Default for TrainConfig {
             polyak: 0.005,
             var_window: 1000,
             var_threshold: 1.5,
+            target_kl: true,
+            actor_log_std: None,
             stop_at_trigger: true,
             log_every: 1000,
             checkpoint_every: 10_000,
@@ -457,6 +479,9 @@ impl TrainConfig {
         let bad = |m: String| Err(LearnerError::Config(m));
         if self.batch_size == 0 {
             return bad("batch_size must be positive".into());
+        }
+        if self.label.as_deref().is_some_and(|l| l.trim().is_empty()) {
+            return bad("label must not be empty (leave it out for the algorithm's name)".into());
         }
         // Learning rates and Adam's ε: positive and finite (written so that NaN fails).
         let rates = [
@@ -602,6 +627,28 @@ impl TrainConfig {
         }
         if self.log_std_min >= self.log_std_max {
             return bad("log_std_min must be below log_std_max".into());
+        }
+        if let Some(v) = self.actor_log_std {
+            if !(v >= self.log_std_min && v <= self.log_std_max) {
+                return bad(format!(
+                    "actor_log_std = {v} must lie in [log_std_min, log_std_max] = [{}, {}]",
+                    self.log_std_min, self.log_std_max
+                ));
+            }
+            if !self.algo.uses_tau() {
+                return bad(format!(
+                    "actor_log_std is an ablation of the continuation family after behavior \
+                     cloning (continuation, constant), not of {}",
+                    self.algo.name()
+                ));
+            }
+        }
+        if !self.target_kl && !self.algo.uses_tau() {
+            return bad(format!(
+                "target_kl = false is an ablation of the continuation family's critics \
+                 (continuation, constant), not of {}",
+                self.algo.name()
+            ));
         }
         Ok(())
     }

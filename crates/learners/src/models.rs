@@ -98,6 +98,9 @@ pub struct GaussianPolicy {
     log_std_min: f64,
     #[module(skip)]
     log_std_max: f64,
+    /// The log-std is held where it is (`TrainConfig::actor_log_std`): no gradient reaches it.
+    #[module(skip)]
+    fixed: bool,
 }
 
 impl GaussianPolicy {
@@ -127,8 +130,27 @@ impl GaussianPolicy {
             log_std: Param::from_tensor(log_std),
             log_std_min: cfg.log_std_min,
             log_std_max: cfg.log_std_max,
+            fixed: false,
         };
         stable_ids(p, seed)
+    }
+
+    /// This policy with its log-std set to `v` in every dimension and held there (the same
+    /// parameter, so its id and optimiser state stay; no gradient reaches it from now on).
+    pub fn with_fixed_log_std(mut self, v: f64) -> Self {
+        let dims = self.log_std.val().dims();
+        self.log_std = self.log_std.map(|t| {
+            let device = t.device();
+            Tensor::from_data(TensorData::new(vec![v as f32; dims[0]], dims), &device)
+                .require_grad()
+        });
+        self.fixed = true;
+        self
+    }
+
+    /// Whether the log-std is held fixed ([`GaussianPolicy::with_fixed_log_std`]).
+    pub fn log_std_fixed(&self) -> bool {
+        self.fixed
     }
 
     /// The mean `[B, A]` for observations `[B, S]`.
@@ -146,7 +168,12 @@ impl GaussianPolicy {
 
     /// The log-std `[A]`, clamped to the configured range.
     pub fn log_std(&self) -> Tensor<1> {
-        self.log_std.val().clamp(self.log_std_min, self.log_std_max)
+        let ls = self.log_std.val().clamp(self.log_std_min, self.log_std_max);
+        if self.fixed {
+            ls.detach()
+        } else {
+            ls
+        }
     }
 }
 

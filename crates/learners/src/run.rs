@@ -47,8 +47,11 @@ pub struct RunOptions {
 }
 
 /// The config keys a fork may change: what only matters after behavior cloning.
-pub const FORK_KEYS: [&str; 10] = [
+pub const FORK_KEYS: [&str; 13] = [
     "algo",
+    "label",
+    "target_kl",
+    "actor_log_std",
     "total_updates",
     "tau0",
     "tau_decay",

@@ -46,5 +46,6 @@ mod cli {
     mod commands;
     mod gridworld;
     mod reproduce;
+    mod sweep;
     mod train;
 }

@@ -16,6 +16,7 @@ mod gridworld;
 mod progress;
 mod recsys;
 mod sim;
+mod sweep;
 mod table;
 mod train;
 
@@ -77,6 +78,11 @@ enum Cmd {
     Atari {
         #[command(subcommand)]
         cmd: atari::AtariCmd,
+    },
+    /// Sweeps: a grid of experiments from one file, planned and run here or on a Ray cluster.
+    Sweep {
+        #[command(subcommand)]
+        cmd: sweep::SweepCmd,
     },
     /// Benchmarks: figures and ratios against peers measured in the same run.
     Bench {
@@ -181,6 +187,7 @@ fn run(cli: Cli) -> Result<()> {
         Cmd::Gridworld { cmd } => gridworld::run(cmd),
         Cmd::Recsys { cmd } => recsys::run(cmd),
         Cmd::Atari { cmd } => atari::run(cmd),
+        Cmd::Sweep { cmd } => sweep::run(cmd),
         Cmd::Bench { cmd } => match cmd {
             BenchCmd::All(a) => bench_all::run(a),
             BenchCmd::Env(a) => bench_env::run(a),

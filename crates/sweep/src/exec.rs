@@ -1,0 +1,398 @@
+//! Running a plan: one stage ([`run_stage`], the same code whichever executor calls it) and
+//! the local executor ([`run_local`]). A stage is one `anneal` process whose output goes to
+//! `out/logs/ID.log`; a finished stage's outputs are reused (a dataset that exists, a run with
+//! its `selection.json`, an evaluation newer than the run's answer with the same episodes), a
+//! killed run resumes from its newest checkpoint, and each stage that ran appends its wall
+//! time to `out/timings.csv`.
+
+use crate::plan::{log_path, Action, Plan, Stage};
+use std::collections::BTreeMap;
+use std::io::Write;
+use std::os::unix::process::CommandExt;
+use std::path::{Path, PathBuf};
+use std::process::Command;
+use std::sync::mpsc;
+use std::time::Instant;
+
+/// What a stage did.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Outcome {
+    /// Its outputs were there already.
+    Reused,
+    /// It ran (for `seconds`), from the start or resuming a killed run.
+    Ran { seconds: f64, resumed: bool },
+}
+
+/// Runs one stage with the `anneal` binary `anneal`. A failure is the stage's own error, with
+/// the end of its log.
+pub fn run_stage(plan: &Plan, st: &Stage, anneal: &Path) -> Result<Outcome, String> {
+    let mut args: Vec<String> = Vec::new();
+    let mut resumed = false;
+    let arg = |p: &Path| p.display().to_string();
+    match &st.action {
+        Action::Collect {
+            env,
+            alpha,
+            samples,
+            seed,
+            workers,
+            envs_per_worker,
+            dataset,
+        } => {
+            if dataset.is_file() {
+                return Ok(Outcome::Reused);
+            }
+            mkdir_parent(dataset)?;
+            args.extend(
+                [
+                    "collect",
+                    "--env",
+                    env,
+                    "--alpha",
+                    &alpha.to_string(),
+                    "--samples",
+                    &samples.to_string(),
+                    "--seed",
+                    &seed.to_string(),
+                    "--workers",
+                    &workers.to_string(),
+                    "--envs-per-worker",
+                    &envs_per_worker.to_string(),
+                    "--out",
+                    &arg(dataset),
+                ]
+                .map(String::from),
+            );
+        }
+        Action::Train {
+            config,
+            dataset,
+            run,
+            algo,
+            seed,
+        } => {
+            if run.join("selection.json").is_file() {
+                return Ok(Outcome::Reused);
+            }
+            mkdir_parent(run)?;
+            args.extend(train_args(config, dataset, run, algo));
+            args.extend(["--seed".into(), seed.to_string()]);
+            if run.join("run.json").is_file() {
+                args.push("--resume".into());
+                resumed = true;
+            }
+        }
+        Action::Fork {
+            config,
+            dataset,
+            run,
+            algo,
+            seed,
+            source,
+        } => {
+            if run.join("selection.json").is_file() {
+                return Ok(Outcome::Reused);
+            }
+            mkdir_parent(run)?;
+            args.extend(train_args(config, dataset, run, algo));
+            let has_ckpt = std::fs::read_dir(run.join("checkpoints"))
+                .map(|mut d| d.next().is_some())
+                .unwrap_or(false);
+            if run.join("run.json").is_file() && has_ckpt {
+                // A killed fork resumes; its seed is named again (resume checks it).
+                args.extend(["--seed".into(), seed.to_string(), "--resume".into()]);
+                resumed = true;
+            } else {
+                if run.exists() {
+                    // Killed before its first checkpoint: fork again.
+                    std::fs::remove_dir_all(run).map_err(|e| format!("{}: {e}", run.display()))?;
+                }
+                args.extend(["--from".into(), arg(&end_of_cloning(source)?)]);
+            }
+        }
+        Action::Eval {
+            run,
+            episodes,
+            checkpoints,
+            workers,
+            envs_per_worker,
+        } => {
+            if evaluated(run, *episodes) {
+                return Ok(Outcome::Reused);
+            }
+            args.extend(
+                [
+                    "eval",
+                    "--run",
+                    &arg(run),
+                    "--checkpoints",
+                    checkpoints,
+                    "--episodes",
+                    &episodes.to_string(),
+                    "--workers",
+                    &workers.to_string(),
+                    "--envs-per-worker",
+                    &envs_per_worker.to_string(),
+                ]
+                .map(String::from),
+            );
+        }
+        Action::Table {
+            runs,
+            markdown,
+            curves,
+            best,
+        } => {
+            args.push("compare".into());
+            args.extend(runs.iter().map(|r| arg(r)));
+            args.extend([
+                "--markdown".into(),
+                arg(markdown),
+                "--curves".into(),
+                arg(curves),
+            ]);
+            if *best {
+                args.push("--best".into());
+            }
+        }
+    }
+    let log = log_path(&plan.out, &st.id);
+    mkdir_parent(&log)?;
+    // Every attempt appends to the stage's log, under a header of its own (a retry after a
+    // lost node shows as a second one).
+    let mut file = std::fs::OpenOptions::new()
+        .create(true)
+        .append(true)
+        .open(&log)
+        .map_err(|e| format!("{}: {e}", log.display()))?;
+    writeln!(
+        file,
+        "== anneal sweep stage {}: anneal {}",
+        st.id,
+        args.join(" ")
+    )
+    .map_err(|e| format!("{}: {e}", log.display()))?;
+    let err_file = file
+        .try_clone()
+        .map_err(|e| format!("{}: {e}", log.display()))?;
+    let t0 = Instant::now();
+    let mut cmd = Command::new(anneal);
+    cmd.args(&args).stdout(file).stderr(err_file);
+    // The stage's process dies with this one: when an executor (a Ray worker on a node that
+    // is lost, a killed `anneal sweep`) goes, no orphan keeps training into the run directory
+    // that the retry will take over.
+    // SAFETY: prctl is async-signal-safe and touches no memory of the parent.
+    unsafe {
+        cmd.pre_exec(|| {
+            libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGKILL as libc::c_ulong);
+            Ok(())
+        });
+    }
+    let status = cmd
+        .status()
+        .map_err(|e| format!("{}: cannot start {}: {e}", st.id, anneal.display()))?;
+    let seconds = t0.elapsed().as_secs_f64();
+    let ok = status.success() || diverged(&st.action);
+    if !ok {
+        return Err(format!(
+            "stage {} failed ({status}): anneal {}\n{}",
+            st.id,
+            args.join(" "),
+            tail(&log, 20)
+        ));
+    }
+    let timings = plan.out.join("timings.csv");
+    let new = !timings.exists();
+    let mut f = std::fs::OpenOptions::new()
+        .create(true)
+        .append(true)
+        .open(&timings)
+        .map_err(|e| format!("{}: {e}", timings.display()))?;
+    let line = format!(
+        "{}{},{seconds:.1},{}\n",
+        if new { "stage,seconds,resumed\n" } else { "" },
+        st.id,
+        if resumed { "yes" } else { "no" }
+    );
+    f.write_all(line.as_bytes())
+        .map_err(|e| format!("{}: {e}", timings.display()))?;
+    Ok(Outcome::Ran { seconds, resumed })
+}
+
+fn train_args(config: &Path, dataset: &Path, run: &Path, algo: &str) -> Vec<String> {
+    [
+        "train",
+        "--config",
+        &config.display().to_string(),
+        "--dataset",
+        &dataset.display().to_string(),
+        "--out",
+        &run.display().to_string(),
+        "--algo",
+        algo,
+    ]
+    .map(String::from)
+    .to_vec()
+}
+
+fn mkdir_parent(p: &Path) -> Result<(), String> {
+    match p.parent() {
+        Some(d) if !d.as_os_str().is_empty() => {
+            std::fs::create_dir_all(d).map_err(|e| format!("{}: {e}", d.display()))
+        }
+        _ => Ok(()),
+    }
+}
+
+fn json(p: &Path) -> Option<serde_json::Value> {
+    serde_json::from_str(&std::fs::read_to_string(p).ok()?).ok()
+}
+
+/// The checkpoint of `source`'s end of behavior cloning: the J its gate chose (`bc_end` in
+/// its `selection.json`), else its config's `bc_updates`.
+pub fn end_of_cloning(source: &Path) -> Result<PathBuf, String> {
+    let sel = json(&source.join("selection.json")).ok_or_else(|| {
+        format!(
+            "{}: no selection.json: the run to fork from has not finished",
+            source.display()
+        )
+    })?;
+    let j = match sel.get("bc_end").and_then(|v| v.as_u64()) {
+        Some(j) => j,
+        None => {
+            anneal_learners::TrainConfig::load(&source.join("config.toml"))
+                .map_err(|e| format!("{}: {e}", source.display()))?
+                .bc_updates
+        }
+    };
+    let dir = source
+        .join("checkpoints")
+        .join(anneal_learners::checkpoint::dir_name(j));
+    if !dir.is_dir() {
+        return Err(format!(
+            "{}: no end of cloning {} to fork from",
+            source.display(),
+            dir.display()
+        ));
+    }
+    Ok(dir)
+}
+
+/// Whether `run` was evaluated after it finished, on `episodes` episodes.
+fn evaluated(run: &Path, episodes: usize) -> bool {
+    let (e, s) = (run.join("eval.json"), run.join("selection.json"));
+    let newer = match (std::fs::metadata(&e), std::fs::metadata(&s)) {
+        (Ok(a), Ok(b)) => match (a.modified(), b.modified()) {
+            (Ok(x), Ok(y)) => x >= y,
+            _ => false,
+        },
+        _ => false,
+    };
+    newer
+        && json(&e)
+            .and_then(|v| v.get("episodes").and_then(|x| x.as_u64()))
+            .is_some_and(|n| n == episodes as u64)
+}
+
+/// A training stage whose run diverged has an answer (its last good checkpoint, recorded in
+/// `selection.json` with `diverged_at`): the stage succeeded, and the table marks it.
+fn diverged(a: &Action) -> bool {
+    match a {
+        Action::Train { run, .. } | Action::Fork { run, .. } => json(&run.join("selection.json"))
+            .is_some_and(|v| v.get("diverged_at").is_some_and(|d| !d.is_null())),
+        _ => false,
+    }
+}
+
+fn tail(p: &Path, n: usize) -> String {
+    let text = std::fs::read_to_string(p).unwrap_or_default();
+    let lines: Vec<&str> = text.lines().collect();
+    let from = lines.len().saturating_sub(n);
+    format!("(end of {})\n{}", p.display(), lines[from..].join("\n"))
+}
+
+/// A stage's end, as the executor reports it.
+#[derive(Debug, Clone)]
+pub struct Event<'a> {
+    pub stage: &'a Stage,
+    pub outcome: Outcome,
+    /// Stages finished so far, of all.
+    pub done: usize,
+    pub total: usize,
+}
+
+/// Runs every stage of `plan`, at most `jobs` at a time, each as soon as its dependencies are
+/// done, in plan order among those ready. The first failure stops new stages from starting;
+/// those running finish, and the failure is the result.
+pub fn run_local(
+    plan: &Plan,
+    jobs: usize,
+    anneal: &Path,
+    on_event: &mut dyn FnMut(&Event),
+) -> Result<(), String> {
+    plan.write_configs()?;
+    let n = plan.stages.len();
+    let index: BTreeMap<&str, usize> = plan
+        .stages
+        .iter()
+        .enumerate()
+        .map(|(i, s)| (s.id.as_str(), i))
+        .collect();
+    for st in &plan.stages {
+        if let Some(d) = st.deps.iter().find(|d| !index.contains_key(d.as_str())) {
+            return Err(format!(
+                "stage {} depends on {d}, which is not in the plan",
+                st.id
+            ));
+        }
+    }
+    let mut finished = vec![false; n];
+    let mut started = vec![false; n];
+    let mut running = 0usize;
+    let mut done = 0usize;
+    let mut failure: Option<String> = None;
+    let (tx, rx) = mpsc::channel::<(usize, Result<Outcome, String>)>();
+    std::thread::scope(|scope| loop {
+        if failure.is_none() {
+            for (i, st) in plan.stages.iter().enumerate() {
+                if running >= jobs.max(1) {
+                    break;
+                }
+                if started[i] || !st.deps.iter().all(|d| finished[index[d.as_str()]]) {
+                    continue;
+                }
+                started[i] = true;
+                running += 1;
+                let tx = tx.clone();
+                scope.spawn(move || {
+                    let _ = tx.send((i, run_stage(plan, st, anneal)));
+                });
+            }
+        }
+        if running == 0 {
+            break;
+        }
+        let Ok((i, r)) = rx.recv() else { break };
+        running -= 1;
+        match r {
+            Ok(outcome) => {
+                finished[i] = true;
+                done += 1;
+                on_event(&Event {
+                    stage: &plan.stages[i],
+                    outcome,
+                    done,
+                    total: n,
+                });
+            }
+            Err(e) => {
+                failure.get_or_insert(e);
+            }
+        }
+    });
+    match failure {
+        Some(e) => Err(e),
+        None if done < n => Err(format!("{} of {n} stages did not run", n - done)),
+        None => Ok(()),
+    }
+}

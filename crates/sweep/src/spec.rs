@@ -1,0 +1,355 @@
+//! The sweep file: what to run, once. Relative paths in it are relative to the directory the
+//! sweep is run from (the repository root, where `configs/` and `assets/` are).
+//!
+//! ```toml
+//! name = "claim"
+//! out = "runs/mujoco-claim"            # datasets, configs, runs, logs, tables
+//!
+//! [data]
+//! envs = ["Hopper-v5"]
+//! alphas = [0.6]
+//! samples = 1000000
+//!
+//! [train]
+//! config = "configs/claim.toml"        # the base config of every method
+//! seeds = 3                            # seeds 0, 1, 2
+//!
+//! [[method]]
+//! name = "ours"
+//! algo = "continuation"
+//!
+//! [[method]]
+//! name = "constant10"
+//! algo = "constant"
+//! fork = "ours"                        # from ours' end of cloning of the same seed
+//! set = { constant_tau = 10.0 }        # config keys replaced in the base
+//!
+//! [eval]
+//! episodes = 100
+//! ```
+
+use anneal_learners::{Algo, TrainConfig};
+use serde::{Deserialize, Serialize};
+use std::collections::{BTreeMap, BTreeSet};
+use std::path::{Path, PathBuf};
+
+/// A sweep: datasets × methods × seeds, with evaluation and tables.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Sweep {
+    /// The sweep's name (the plan's and the report's title).
+    pub name: String,
+    /// Where datasets, generated configs, runs, stage logs, timings and tables go. On a
+    /// cluster every node must see it at the same path (NFS or the like).
+    pub out: PathBuf,
+    pub data: Data,
+    pub train: Train,
+    /// The methods, in table order.
+    #[serde(rename = "method", default)]
+    pub methods: Vec<Method>,
+    #[serde(default)]
+    pub eval: Eval,
+    #[serde(default)]
+    pub table: TableOpts,
+}
+
+/// How the tables are made.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TableOpts {
+    /// Keep each baseline family's best hyper-parameter per dataset, as the paper's grid
+    /// search did (`anneal compare --best`).
+    #[serde(default)]
+    pub best: bool,
+}
+
+/// The datasets: every env × α, collected from the behavior mixture β(α).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Data {
+    pub envs: Vec<String>,
+    pub alphas: Vec<f64>,
+    /// Transitions per dataset.
+    pub samples: u64,
+    /// The collection seed.
+    #[serde(default)]
+    pub seed: u64,
+    /// Sidecars and envs per sidecar of the collection.
+    #[serde(default = "two")]
+    pub workers: usize,
+    #[serde(default = "four")]
+    pub envs_per_worker: usize,
+}
+
+/// Training: the base config, its per-env replacements, the seeds.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Train {
+    /// The base config every method's config is made from.
+    pub config: PathBuf,
+    /// A base config per env instead of `config` (appendix C.2's differ per env).
+    #[serde(default)]
+    pub env_config: BTreeMap<String, PathBuf>,
+    /// Seeds 0..seeds.
+    pub seeds: u64,
+}
+
+/// One method: an algorithm with config keys replaced, trained on every dataset and seed.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Method {
+    /// The method's name: run directories are `NAME-sSEED` (lowercase letters, digits, `.`,
+    /// `-`, `_`).
+    pub name: String,
+    /// The algorithm (`anneal train --algo`).
+    pub algo: String,
+    /// Fork every run from this method's end of behavior cloning of the same dataset and seed
+    /// (`anneal train --from`); the source method must not fork itself.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub fork: Option<String>,
+    /// Config keys replaced in the base config.
+    #[serde(default, skip_serializing_if = "toml::Table::is_empty")]
+    pub set: toml::Table,
+    /// The tables the method's runs go in (`table` is OUT/table.md; another name N is
+    /// OUT/N.md with its curves in OUT/curves-N/).
+    #[serde(default = "main_table")]
+    pub tables: Vec<String>,
+}
+
+/// Evaluation of every run's checkpoints.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Eval {
+    /// Episodes per checkpoint (seeds 0..episodes, the same for every run).
+    #[serde(default = "hundred")]
+    pub episodes: usize,
+    /// Which checkpoints: `all` or `selected`.
+    #[serde(default = "all")]
+    pub checkpoints: String,
+    #[serde(default = "two")]
+    pub workers: usize,
+    #[serde(default = "four")]
+    pub envs_per_worker: usize,
+}
+
+impl Default for Eval {
+    fn default() -> Self {
+        Eval {
+            episodes: 100,
+            checkpoints: all(),
+            workers: 2,
+            envs_per_worker: 4,
+        }
+    }
+}
+
+fn two() -> usize {
+    2
+}
+fn four() -> usize {
+    4
+}
+fn hundred() -> usize {
+    100
+}
+fn all() -> String {
+    "all".into()
+}
+fn main_table() -> Vec<String> {
+    vec![MAIN_TABLE.into()]
+}
+
+/// The name of the main table (OUT/table.md, OUT/curves/).
+pub const MAIN_TABLE: &str = "table";
+
+fn valid_name(s: &str) -> bool {
+    !s.is_empty()
+        && s.chars()
+            .all(|c| c.is_ascii_lowercase() || c.is_ascii_digit() || "._-".contains(c))
+}
+
+impl Sweep {
+    /// Reads and checks a sweep file; every error names the file and what is wrong.
+    pub fn load(path: &Path) -> Result<Sweep, String> {
+        let text = std::fs::read_to_string(path)
+            .map_err(|e| format!("sweep file {}: {e}", path.display()))?;
+        let s: Sweep =
+            toml::from_str(&text).map_err(|e| format!("sweep file {}: {e}", path.display()))?;
+        s.check()
+            .map_err(|e| format!("sweep file {}: {e}", path.display()))?;
+        Ok(s)
+    }
+
+    /// The checks of [`Sweep::load`] (the configs each method makes are checked by the plan).
+    pub fn check(&self) -> Result<(), String> {
+        if self.data.envs.is_empty() || self.data.alphas.is_empty() {
+            return Err("[data] needs at least one env and one α".into());
+        }
+        if let Some(a) = self.data.alphas.iter().find(|a| !(0.0..=1.0).contains(*a)) {
+            return Err(format!("[data] α = {a} is not in [0, 1]"));
+        }
+        if self.data.samples == 0 {
+            return Err("[data] samples must be positive".into());
+        }
+        if self.train.seeds == 0 {
+            return Err("[train] seeds must be at least 1".into());
+        }
+        if let Some(e) = self
+            .train
+            .env_config
+            .keys()
+            .find(|e| !self.data.envs.contains(e))
+        {
+            return Err(format!(
+                "[train] env_config names {e}, which is not in [data] envs"
+            ));
+        }
+        if self.methods.is_empty() {
+            return Err("no [[method]]".into());
+        }
+        if self.eval.episodes == 0 {
+            return Err("[eval] episodes must be positive".into());
+        }
+        if !["all", "selected"].contains(&self.eval.checkpoints.as_str()) {
+            return Err(format!(
+                "[eval] checkpoints = {:?}: all or selected",
+                self.eval.checkpoints
+            ));
+        }
+        let mut seen = BTreeSet::new();
+        for m in &self.methods {
+            if !valid_name(&m.name) {
+                return Err(format!(
+                    "method name {:?}: lowercase letters, digits, '.', '-' and '_' only",
+                    m.name
+                ));
+            }
+            if !seen.insert(m.name.as_str()) {
+                return Err(format!("method {} is listed twice", m.name));
+            }
+            m.algo
+                .parse::<Algo>()
+                .map_err(|e| format!("method {}: {e}", m.name))?;
+            if m.set.contains_key("algo") {
+                return Err(format!(
+                    "method {}: set the algorithm with algo, not in set",
+                    m.name
+                ));
+            }
+            if m.tables.is_empty() || m.tables.iter().any(|t| !valid_name(t)) {
+                return Err(format!(
+                    "method {}: tables must list names (lowercase letters, digits, '.', '-', '_')",
+                    m.name
+                ));
+            }
+        }
+        for m in &self.methods {
+            let Some(src) = &m.fork else { continue };
+            let Some(s) = self.methods.iter().find(|x| &x.name == src) else {
+                return Err(format!(
+                    "method {} forks from {src}, which is not a method of this sweep",
+                    m.name
+                ));
+            };
+            if s.fork.is_some() {
+                return Err(format!(
+                    "method {} forks from {src}, which forks itself: fork from a method that clones",
+                    m.name
+                ));
+            }
+            let a: Algo = m.algo.parse().map_err(|e: String| e)?;
+            let b: Algo = s.algo.parse().map_err(|e: String| e)?;
+            if !a.uses_tau() || !b.uses_tau() {
+                return Err(format!(
+                    "method {} forks from {src}: forks are for the continuation family \
+                     (continuation, constant), here {} from {}",
+                    m.name, m.algo, s.algo
+                ));
+            }
+        }
+        Ok(())
+    }
+
+    /// The base config of `env`.
+    pub fn base_config(&self, env: &str) -> &Path {
+        self.train.env_config.get(env).unwrap_or(&self.train.config)
+    }
+
+    /// The config text of `method` on `env`: the base with the method's keys replaced, and
+    /// the config it parses to (checked as the algorithm that runs).
+    pub fn method_config(&self, env: &str, m: &Method) -> Result<(String, TrainConfig), String> {
+        let base = self.base_config(env);
+        let text = std::fs::read_to_string(base)
+            .map_err(|e| format!("method {}: base config {}: {e}", m.name, base.display()))?;
+        let mut table: toml::Table = toml::from_str(&text)
+            .map_err(|e| format!("method {}: base config {}: {e}", m.name, base.display()))?;
+        table.insert("algo".into(), toml::Value::String(m.algo.clone()));
+        for (k, v) in &m.set {
+            table.insert(k.clone(), v.clone());
+        }
+        let body = toml::to_string(&table).map_err(|e| format!("method {}: {e}", m.name))?;
+        let out = format!(
+            "# generated by anneal sweep ({}) from {} for method {}\n{body}",
+            self.name,
+            base.display(),
+            m.name
+        );
+        let cfg = TrainConfig::from_toml(&out)
+            .map_err(|e| format!("method {} (from {}): {e}", m.name, base.display()))?;
+        cfg.validate()
+            .map_err(|e| format!("method {} (from {}): {e}", m.name, base.display()))?;
+        Ok((out, cfg))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn sweep(extra: &str) -> Result<Sweep, String> {
+        let text = format!(
+            "name = \"t\"\nout = \"o\"\n[data]\nenvs = [\"Hopper-v5\"]\nalphas = [0.6]\nsamples = 10\n\
+             [train]\nconfig = \"configs/quick.toml\"\nseeds = 2\n{extra}"
+        );
+        let s: Sweep = toml::from_str(&text).map_err(|e| e.to_string())?;
+        s.check()?;
+        Ok(s)
+    }
+
+    #[test]
+    fn bad_sweeps_are_refused_with_the_reason() {
+        let ours = "[[method]]\nname = \"ours\"\nalgo = \"continuation\"\n";
+        assert!(sweep(ours).is_ok());
+        for (extra, want) in [
+            ("", "no [[method]]"),
+            (
+                "[[method]]\nname = \"Ours\"\nalgo = \"continuation\"\n",
+                "lowercase",
+            ),
+            ("[[method]]\nname = \"x\"\nalgo = \"dqn2\"\n", "method x"),
+            (
+                &format!("{ours}[[method]]\nname = \"c\"\nalgo = \"constant\"\nfork = \"nope\"\n"),
+                "not a method",
+            ),
+            (
+                &format!("{ours}[[method]]\nname = \"b\"\nalgo = \"bc\"\nfork = \"ours\"\n"),
+                "continuation family",
+            ),
+            (
+                &format!("{ours}[[method]]\nname = \"ours\"\nalgo = \"bc\"\n"),
+                "twice",
+            ),
+            (
+                &format!("{ours}[eval]\ncheckpoints = \"some\"\n"),
+                "all or selected",
+            ),
+            (
+                &format!("{ours}[[method]]\nname = \"y\"\nalgo = \"bc\"\nbogus = 1\n"),
+                "bogus",
+            ),
+        ] {
+            let e = sweep(extra).unwrap_err();
+            assert!(e.contains(want), "{extra:?}: {e}");
+        }
+    }
+}

@@ -53,13 +53,13 @@ fn reproduce_mujoco_runs_every_method_writes_the_report_and_resumes() {
     assert_eq!(
         names,
         [
-            "collect Hopper-v5 a0.6",
-            "train Hopper-v5 a0.6 ours s0",
-            "eval Hopper-v5 a0.6 ours s0",
-            "train Hopper-v5 a0.6 constant1 s0",
-            "eval Hopper-v5 a0.6 constant1 s0",
-            "train Hopper-v5 a0.6 bc s0",
-            "eval Hopper-v5 a0.6 bc s0",
+            "collect/Hopper-v5-a0.6",
+            "train/Hopper-v5-a0.6/ours-s0",
+            "eval/Hopper-v5-a0.6/ours-s0",
+            "train/Hopper-v5-a0.6/constant1-s0",
+            "eval/Hopper-v5-a0.6/constant1-s0",
+            "train/Hopper-v5-a0.6/bc-s0",
+            "eval/Hopper-v5-a0.6/bc-s0",
         ]
     );
     let runs = out.join("runs/Hopper-v5-a0.6");
@@ -78,7 +78,7 @@ fn reproduce_mujoco_runs_every_method_writes_the_report_and_resumes() {
             .collect();
         assert_eq!(ups, [200, 400, 600], "{m}");
     }
-    let cfg = std::fs::read_to_string(out.join("configs/quick-constant1-u600.toml")).unwrap();
+    let cfg = std::fs::read_to_string(out.join("configs/constant1.toml")).unwrap();
     assert!(cfg.contains("algo = \"constant\"") && cfg.contains("constant_tau = 1"));
     assert!(cfg.contains("total_updates = 600") && !cfg.contains("total_updates = 1400"));
 
@@ -101,7 +101,7 @@ fn reproduce_mujoco_runs_every_method_writes_the_report_and_resumes() {
     // A rerun redoes nothing.
     let text = reproduce(&out);
     assert_eq!(stages(&out), st, "{text}");
-    assert!(text.contains("finished: reused") && text.contains("evaluation of"));
+    assert_eq!(text.matches(": reused").count(), 7, "{text}");
 
     // A run that lost its end (no selection.json) is resumed from its newest checkpoint and
     // evaluated again; the others are reused.
@@ -110,10 +110,10 @@ fn reproduce_mujoco_runs_every_method_writes_the_report_and_resumes() {
     let st2 = stages(&out);
     assert_eq!(st2.len(), st.len() + 2, "{st2:?}");
     assert!(
-        st2[st.len()].starts_with("train Hopper-v5 a0.6 ours s0,")
+        st2[st.len()].starts_with("train/Hopper-v5-a0.6/ours-s0,")
             && st2[st.len()].ends_with(",yes")
     );
-    assert!(st2[st.len() + 1].starts_with("eval Hopper-v5 a0.6 ours s0,"));
+    assert!(st2[st.len() + 1].starts_with("eval/Hopper-v5-a0.6/ours-s0,"));
     assert!(runs.join("ours-s0/selection.json").exists());
 }
 
@@ -276,9 +276,9 @@ fn the_claim_preset_forks_constant_tau_from_ours_gated_end_of_cloning_and_a_fres
     assert_eq!(
         names(),
         [
-            "collect Hopper-v5 a0.6",
-            "train Hopper-v5 a0.6 ours s0",
-            "eval Hopper-v5 a0.6 ours s0"
+            "collect/Hopper-v5-a0.6",
+            "train/Hopper-v5-a0.6/ours-s0",
+            "eval/Hopper-v5-a0.6/ours-s0"
         ]
     );
     let kept = results.join("runs/Hopper-v5-a0.6/ours-s0");
@@ -307,9 +307,9 @@ fn the_claim_preset_forks_constant_tau_from_ours_gated_end_of_cloning_and_a_fres
     assert_eq!(
         names(),
         [
-            "collect Hopper-v5 a0.6",
-            "train Hopper-v5 a0.6 constant1 s0",
-            "eval Hopper-v5 a0.6 constant1 s0"
+            "collect/Hopper-v5-a0.6",
+            "fork/Hopper-v5-a0.6/constant1-s0",
+            "eval/Hopper-v5-a0.6/constant1-s0"
         ]
     );
     let runs = out.join("runs/Hopper-v5-a0.6");
@@ -417,7 +417,7 @@ fn the_claim_preset_forks_constant_tau_from_ours_gated_end_of_cloning_and_a_fres
     }
     let text = ok(ablate());
     assert!(
-        text.contains("training ours-nokl (seed 1) on Hopper-v5 α = 0.6 (resuming)"),
+        text.contains("fork/Hopper-v5-a0.6/ours-nokl-s1: done in") && text.contains("s (resumed)"),
         "{text}"
     );
     assert_eq!(

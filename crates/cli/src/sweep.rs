@@ -105,6 +105,7 @@ fn report(st: &anneal_sweep::Stage, o: Outcome, progress: Option<(usize, usize)>
     let at = progress.map_or(String::new(), |(d, n)| format!("[{d}/{n}] "));
     match o {
         Outcome::Reused => println!("{at}{}: reused", st.id),
+        Outcome::Restored => println!("{at}{}: restored from the results folder", st.id),
         Outcome::Ran { seconds, resumed } => println!(
             "{at}{}: done in {seconds:.1} s{}",
             st.id,

@@ -19,6 +19,8 @@ use std::time::Instant;
 pub enum Outcome {
     /// Its outputs were there already.
     Reused,
+    /// Its run was restored from the sweep's `results` folder.
+    Restored,
     /// It ran (for `seconds`), from the start or resuming a killed run.
     Ran { seconds: f64, resumed: bool },
 }
@@ -74,6 +76,9 @@ pub fn run_stage(plan: &Plan, st: &Stage, anneal: &Path) -> Result<Outcome, Stri
             if run.join("selection.json").is_file() {
                 return Ok(Outcome::Reused);
             }
+            if restore(plan, run)? {
+                return Ok(Outcome::Restored);
+            }
             mkdir_parent(run)?;
             args.extend(train_args(config, dataset, run, algo));
             args.extend(["--seed".into(), seed.to_string()]);
@@ -93,6 +98,9 @@ pub fn run_stage(plan: &Plan, st: &Stage, anneal: &Path) -> Result<Outcome, Stri
             if run.join("selection.json").is_file() {
                 return Ok(Outcome::Reused);
             }
+            if restore(plan, run)? {
+                return Ok(Outcome::Restored);
+            }
             mkdir_parent(run)?;
             args.extend(train_args(config, dataset, run, algo));
             let has_ckpt = std::fs::read_dir(run.join("checkpoints"))
@@ -107,7 +115,7 @@ pub fn run_stage(plan: &Plan, st: &Stage, anneal: &Path) -> Result<Outcome, Stri
                     // Killed before its first checkpoint: fork again.
                     std::fs::remove_dir_all(run).map_err(|e| format!("{}: {e}", run.display()))?;
                 }
-                args.extend(["--from".into(), arg(&end_of_cloning(source)?)]);
+                args.extend(["--from".into(), arg(&end_of_cloning(plan, source)?)]);
             }
         }
         Action::Eval {
@@ -118,6 +126,7 @@ pub fn run_stage(plan: &Plan, st: &Stage, anneal: &Path) -> Result<Outcome, Stri
             envs_per_worker,
         } => {
             if evaluated(run, *episodes) {
+                publish(plan, run)?;
                 return Ok(Outcome::Reused);
             }
             args.extend(
@@ -201,6 +210,12 @@ pub fn run_stage(plan: &Plan, st: &Stage, anneal: &Path) -> Result<Outcome, Stri
             tail(&log, 20)
         ));
     }
+    match &st.action {
+        Action::Eval { run, .. } => publish(plan, run)?,
+        // A table is made again on every run (it is cheap): it is no stage worth timing.
+        Action::Table { .. } => return Ok(Outcome::Ran { seconds, resumed }),
+        _ => {}
+    }
     let timings = plan.out.join("timings.csv");
     let new = !timings.exists();
     let mut f = std::fs::OpenOptions::new()
@@ -248,26 +263,41 @@ fn json(p: &Path) -> Option<serde_json::Value> {
     serde_json::from_str(&std::fs::read_to_string(p).ok()?).ok()
 }
 
-/// The checkpoint of `source`'s end of behavior cloning: the J its gate chose (`bc_end` in
-/// its `selection.json`), else its config's `bc_updates`.
-pub fn end_of_cloning(source: &Path) -> Result<PathBuf, String> {
-    let sel = json(&source.join("selection.json")).ok_or_else(|| {
+/// The name of `run`'s end of behavior cloning checkpoint (`uJ`): the J its gate chose
+/// (`bc_end` in its `selection.json`), else its config's `bc_updates`.
+fn end_of_cloning_name(run: &Path) -> Result<String, String> {
+    let sel = json(&run.join("selection.json")).ok_or_else(|| {
         format!(
             "{}: no selection.json: the run to fork from has not finished",
-            source.display()
+            run.display()
         )
     })?;
     let j = match sel.get("bc_end").and_then(|v| v.as_u64()) {
         Some(j) => j,
         None => {
-            anneal_learners::TrainConfig::load(&source.join("config.toml"))
-                .map_err(|e| format!("{}: {e}", source.display()))?
+            anneal_learners::TrainConfig::load(&run.join("config.toml"))
+                .map_err(|e| format!("{}: {e}", run.display()))?
                 .bc_updates
         }
     };
-    let dir = source
-        .join("checkpoints")
-        .join(anneal_learners::checkpoint::dir_name(j));
+    Ok(anneal_learners::checkpoint::dir_name(j))
+}
+
+/// The checkpoint of `source`'s end of behavior cloning, restored from the plan's `results`
+/// when only that copy is left (a fresh machine).
+pub fn end_of_cloning(plan: &Plan, source: &Path) -> Result<PathBuf, String> {
+    let name = end_of_cloning_name(source)?;
+    let dir = source.join("checkpoints").join(&name);
+    if let (false, Some(res), Some(rel)) = (dir.is_dir(), &plan.results, rel_of(plan, source)) {
+        let kept = res
+            .join("runs")
+            .join(&rel)
+            .join("end-of-cloning")
+            .join(&name);
+        if kept.is_dir() {
+            copy_dir(&kept, &dir)?;
+        }
+    }
     if !dir.is_dir() {
         return Err(format!(
             "{}: no end of cloning {} to fork from",
@@ -276,6 +306,124 @@ pub fn end_of_cloning(source: &Path) -> Result<PathBuf, String> {
         ));
     }
     Ok(dir)
+}
+
+/// The small files of a finished run, what its table and curves need: what `results` keeps.
+pub const SMALL_FILES: [&str; 8] = [
+    "config.toml",
+    "run.json",
+    "metrics.csv",
+    "selection.json",
+    "policy.json",
+    "SHA256SUMS",
+    "eval.json",
+    "eval.csv",
+];
+
+/// `run` relative to `out/runs` (`ENV-aALPHA/METHOD-sSEED`).
+fn rel_of(plan: &Plan, run: &Path) -> Option<String> {
+    run.strip_prefix(plan.out.join("runs"))
+        .ok()
+        .map(|p| p.display().to_string())
+}
+
+fn copy_file(from: &Path, to: &Path) -> Result<(), String> {
+    std::fs::copy(from, to)
+        .map(|_| ())
+        .map_err(|e| format!("copying {} to {}: {e}", from.display(), to.display()))
+}
+
+/// Copies a directory tree, into a temporary name renamed at the end (no half copy is ever
+/// found under `to`).
+fn copy_dir(from: &Path, to: &Path) -> Result<(), String> {
+    let tmp = to.with_extension("partial");
+    if tmp.exists() {
+        std::fs::remove_dir_all(&tmp).map_err(|e| format!("{}: {e}", tmp.display()))?;
+    }
+    copy_tree(from, &tmp)?;
+    std::fs::rename(&tmp, to).map_err(|e| format!("{}: {e}", to.display()))
+}
+
+fn copy_tree(from: &Path, to: &Path) -> Result<(), String> {
+    std::fs::create_dir_all(to).map_err(|e| format!("{}: {e}", to.display()))?;
+    for e in std::fs::read_dir(from).map_err(|e| format!("{}: {e}", from.display()))? {
+        let e = e.map_err(|e| format!("{}: {e}", from.display()))?;
+        let (src, dst) = (e.path(), to.join(e.file_name()));
+        if src.is_dir() {
+            copy_tree(&src, &dst)?;
+        } else {
+            copy_file(&src, &dst)?;
+        }
+    }
+    Ok(())
+}
+
+/// Restores `run` from the plan's `results` when it finished there (evaluated on the plan's
+/// episodes) and not here: its small files, in place of anything half done.
+fn restore(plan: &Plan, run: &Path) -> Result<bool, String> {
+    let (Some(res), Some(rel)) = (&plan.results, rel_of(plan, run)) else {
+        return Ok(false);
+    };
+    let src = res.join("runs").join(&rel);
+    let episodes = json(&src.join("eval.json")).and_then(|v| v.get("episodes")?.as_u64());
+    if !src.join("selection.json").is_file() || episodes != Some(plan.episodes as u64) {
+        return Ok(false);
+    }
+    if run.exists() {
+        std::fs::remove_dir_all(run).map_err(|e| format!("{}: {e}", run.display()))?;
+    }
+    std::fs::create_dir_all(run).map_err(|e| format!("{}: {e}", run.display()))?;
+    // In this order: eval.json comes after selection.json, so it reads as newer.
+    for f in SMALL_FILES {
+        if src.join(f).is_file() {
+            copy_file(&src.join(f), &run.join(f))?;
+        }
+    }
+    Ok(true)
+}
+
+/// Copies an evaluated run's small files to the plan's `results`, then keeps or drops the
+/// end of cloning of every run it forks from or that forks from it: kept while one of its
+/// forks (`Plan::forked_by`) has no evaluation in `results`.
+fn publish(plan: &Plan, run: &Path) -> Result<(), String> {
+    let (Some(res), Some(rel)) = (&plan.results, rel_of(plan, run)) else {
+        return Ok(());
+    };
+    let dst = res.join("runs").join(&rel);
+    std::fs::create_dir_all(&dst).map_err(|e| format!("{}: {e}", dst.display()))?;
+    for f in SMALL_FILES {
+        if run.join(f).is_file() {
+            copy_file(&run.join(f), &dst.join(f))?;
+        }
+    }
+    for (src_rel, forks) in &plan.forked_by {
+        if src_rel != &rel && !forks.contains(&rel) {
+            continue;
+        }
+        let kept_run = res.join("runs").join(src_rel);
+        if !kept_run.join("selection.json").is_file() {
+            continue;
+        }
+        let name = end_of_cloning_name(&kept_run)?;
+        let kept = kept_run.join("end-of-cloning");
+        let pending = forks
+            .iter()
+            .any(|f| !res.join("runs").join(f).join("eval.json").is_file());
+        let here = plan
+            .out
+            .join("runs")
+            .join(src_rel)
+            .join("checkpoints")
+            .join(&name);
+        if pending {
+            if !kept.join(&name).is_dir() && here.is_dir() {
+                copy_dir(&here, &kept.join(&name))?;
+            }
+        } else if kept.exists() {
+            std::fs::remove_dir_all(&kept).map_err(|e| format!("{}: {e}", kept.display()))?;
+        }
+    }
+    Ok(())
 }
 
 /// Whether `run` was evaluated after it finished, on `episodes` episodes.

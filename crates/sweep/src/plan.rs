@@ -18,6 +18,17 @@ use std::path::{Path, PathBuf};
 pub struct Plan {
     pub name: String,
     pub out: PathBuf,
+    /// The sweep's `results` folder, if it has one.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub results: Option<PathBuf>,
+    /// Evaluation episodes per checkpoint (a run in `results` is restored only if it was
+    /// evaluated on as many).
+    pub episodes: usize,
+    /// For each forked-from run (relative to `out/runs`), the runs that fork from it (this
+    /// sweep's and its method's `keep_for`): its end of cloning stays in `results` until
+    /// each of them has its evaluation there.
+    #[serde(default, skip_serializing_if = "BTreeMap::is_empty")]
+    pub forked_by: BTreeMap<String, Vec<String>>,
     pub stages: Vec<Stage>,
     /// The generated config files (path → text), written before any stage runs.
     pub configs: BTreeMap<PathBuf, String>,
@@ -139,6 +150,7 @@ impl Plan {
             }
         }
         let cpus = |workers: usize, epw: usize| (workers * epw).clamp(1, 2) as u32;
+        let mut forked_by: BTreeMap<String, Vec<String>> = BTreeMap::new();
         for env in &s.data.envs {
             for &alpha in &s.data.alphas {
                 let ds_name = dataset_name(env, alpha);
@@ -180,6 +192,10 @@ impl Plan {
                             ),
                             Some(src) => {
                                 let src_rel = format!("{ds_name}/{src}-s{seed}");
+                                forked_by
+                                    .entry(src_rel.clone())
+                                    .or_default()
+                                    .push(rel.clone());
                                 (
                                     format!("fork/{rel}"),
                                     Action::Fork {
@@ -195,6 +211,13 @@ impl Plan {
                                 )
                             }
                         };
+                        for k in &m.keep_for {
+                            let r = format!("{ds_name}/{k}-s{seed}");
+                            let e = forked_by.entry(rel.clone()).or_default();
+                            if !e.contains(&r) {
+                                e.push(r);
+                            }
+                        }
                         stages.push(Stage {
                             id: train_id.clone(),
                             deps,
@@ -251,9 +274,16 @@ impl Plan {
                 },
             });
         }
+        for v in forked_by.values_mut() {
+            v.sort();
+            v.dedup();
+        }
         Ok(Plan {
             name: s.name.clone(),
             out,
+            results: s.results.clone(),
+            episodes: s.eval.episodes,
+            forked_by,
             stages,
             configs,
         })

@@ -42,6 +42,13 @@ pub struct Sweep {
     /// Where datasets, generated configs, runs, stage logs, timings and tables go. On a
     /// cluster every node must see it at the same path (NFS or the like).
     pub out: PathBuf,
+    /// A folder meant to be committed: each finished run's small files (config, run.json,
+    /// metrics, selection, policy, evaluation) are copied there once it is evaluated, and a
+    /// run found there is restored instead of trained again (a fresh machine loses nothing).
+    /// A forked-from run's end of cloning (its checkpoint at J) is kept there too while a run
+    /// forks from it has yet to be evaluated.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub results: Option<PathBuf>,
     pub data: Data,
     pub train: Train,
     /// The methods, in table order.
@@ -114,6 +121,10 @@ pub struct Method {
     /// OUT/N.md with its curves in OUT/curves-N/).
     #[serde(default = "main_table")]
     pub tables: Vec<String>,
+    /// Methods that fork from this one's end of cloning in other sweeps or later runs: with
+    /// `results`, its end of cloning stays there until they too are evaluated there.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub keep_for: Vec<String>,
 }
 
 /// Evaluation of every run's checkpoints.

@@ -64,16 +64,16 @@ fn reproduce_atari_smoke_runs_every_stage_and_reuses_them() {
     assert_eq!(
         stages(&out),
         [
-            "dqn Pong",
-            "collect Pong",
-            "train Pong ours s0",
-            "eval Pong ours s0",
-            "train Pong bcq-t0.3 s0",
-            "eval Pong bcq-t0.3 s0",
-            "train Pong rem s0",
-            "eval Pong rem s0",
-            "train Pong cql-a1 s0",
-            "eval Pong cql-a1 s0",
+            "dqn/Pong",
+            "collect/Pong",
+            "train/Pong/ours-s0",
+            "eval/Pong/ours-s0",
+            "train/Pong/bcq-t0.3-s0",
+            "eval/Pong/bcq-t0.3-s0",
+            "train/Pong/rem-s0",
+            "eval/Pong/rem-s0",
+            "train/Pong/cql-a1-s0",
+            "eval/Pong/cql-a1-s0",
         ]
     );
     let g = out.join("Pong");
@@ -175,7 +175,7 @@ fn reproduce_atari_smoke_runs_every_stage_and_reuses_them() {
         before,
         "a rerun trained or evaluated again:\n{text}"
     );
-    assert!(text.contains("finished: reused"), "{text}");
+    assert_eq!(text.matches(": reused").count(), 10, "{text}");
 
     // A training run killed midway (its newest checkpoint kept, the rest of the run gone)
     // resumes from that checkpoint and finishes.

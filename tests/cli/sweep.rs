@@ -158,6 +158,10 @@ fn the_shipped_sweeps_plan_the_papers_grid_the_claim_and_the_reduced_preset() {
             "sweeps/reduced.toml",
             "12 stages: 1 collect, 5 train, 5 eval, 1 table; 250,000 training updates",
         ),
+        (
+            "sweeps/atari-reduced.toml",
+            "21 stages: 2 dqn, 2 collect, 8 train, 8 eval, 1 table; 24,000 training updates",
+        ),
     ] {
         let o = anneal()
             .current_dir(repo())
@@ -171,11 +175,15 @@ fn the_shipped_sweeps_plan_the_papers_grid_the_claim_and_the_reduced_preset() {
     // A bad file is refused by name, with the reason.
     let dir = tempfile::tempdir().unwrap();
     let f = dir.path().join("bad.toml");
-    std::fs::write(&f, "name = \"x\"\nout = \"o\"\n").unwrap();
+    std::fs::write(
+        &f,
+        "name = \"x\"\nout = \"o\"\n[train]\nconfig = \"configs/quick.toml\"\nseeds = 1\n",
+    )
+    .unwrap();
     let o = anneal().args(["sweep", "plan"]).arg(&f).output().unwrap();
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(
-        !o.status.success() && err.contains("bad.toml") && err.contains("data"),
+        !o.status.success() && err.contains("bad.toml") && err.contains("missing [data]"),
         "{err}"
     );
 }

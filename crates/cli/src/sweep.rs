@@ -69,7 +69,7 @@ pub fn run(cmd: SweepCmd) -> Result<()> {
             plan.write_configs().map_err(anyhow::Error::msg)?;
             report(
                 st,
-                exec::run_stage(&plan, st, &anneal).map_err(anyhow::Error::msg)?,
+                exec::run_stage(&plan, st, &anneal, false).map_err(anyhow::Error::msg)?,
                 None,
             );
             Ok(())

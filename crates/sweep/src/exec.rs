@@ -10,7 +10,7 @@ use std::collections::BTreeMap;
 use std::io::Write;
 use std::os::unix::process::CommandExt;
 use std::path::{Path, PathBuf};
-use std::process::Command;
+use std::process::{Command, Stdio};
 use std::sync::mpsc;
 use std::time::Instant;
 
@@ -27,7 +27,10 @@ pub enum Outcome {
 
 /// Runs one stage with the `anneal` binary `anneal`. A failure is the stage's own error, with
 /// the end of its log.
-pub fn run_stage(plan: &Plan, st: &Stage, anneal: &Path) -> Result<Outcome, String> {
+///
+/// With `echo`, the stage's output also comes to this process's stdout and stderr as it is
+/// written (one stage at a time: the local executor with one job).
+pub fn run_stage(plan: &Plan, st: &Stage, anneal: &Path, echo: bool) -> Result<Outcome, String> {
     let mut args: Vec<String> = Vec::new();
     let mut resumed = false;
     let arg = |p: &Path| p.display().to_string();
@@ -164,6 +167,138 @@ pub fn run_stage(plan: &Plan, st: &Stage, anneal: &Path) -> Result<Outcome, Stri
                 args.push("--best".into());
             }
         }
+        Action::AtariDqn {
+            env,
+            config,
+            steps,
+            env_kwargs,
+            dir,
+        } => {
+            // A DQN is reused only when its run says it completed (`dqn.json`); a partial
+            // one starts over, as `anneal atari dqn` does not resume.
+            let complete = json(&dir.join("dqn.json")).is_some_and(|v| {
+                v.pointer("/summary/complete").and_then(|c| c.as_bool()) == Some(true)
+            });
+            if complete {
+                return Ok(Outcome::Reused);
+            }
+            if dir.exists() {
+                std::fs::remove_dir_all(dir).map_err(|e| format!("{}: {e}", dir.display()))?;
+            }
+            mkdir_parent(dir)?;
+            args.extend(
+                [
+                    "atari",
+                    "dqn",
+                    "--env",
+                    env,
+                    "--config",
+                    &arg(config),
+                    "--out",
+                    &arg(dir),
+                ]
+                .map(String::from),
+            );
+            if let Some(n) = steps {
+                args.extend(["--steps".into(), n.to_string()]);
+            }
+            push_kwargs(&mut args, env_kwargs);
+        }
+        Action::AtariCollect {
+            dqn,
+            samples,
+            workers,
+            envs_per_worker,
+            env_kwargs,
+            dataset,
+        } => {
+            if dataset.is_file() {
+                return Ok(Outcome::Reused);
+            }
+            args.extend(
+                [
+                    "atari",
+                    "collect",
+                    "--dqn",
+                    &arg(dqn),
+                    "--samples",
+                    &samples.to_string(),
+                    "--seed",
+                    "0",
+                    "--workers",
+                    &workers.to_string(),
+                    "--envs-per-worker",
+                    &envs_per_worker.to_string(),
+                    "--out",
+                    &arg(dataset),
+                ]
+                .map(String::from),
+            );
+            push_kwargs(&mut args, env_kwargs);
+        }
+        Action::AtariTrain {
+            config,
+            dataset,
+            run,
+            seed,
+        } => {
+            if run.join("selection.json").is_file() {
+                return Ok(Outcome::Reused);
+            }
+            mkdir_parent(run)?;
+            args.extend(
+                [
+                    "atari",
+                    "train",
+                    "--config",
+                    &arg(config),
+                    "--dataset",
+                    &arg(dataset),
+                    "--out",
+                    &arg(run),
+                    "--seed",
+                    &seed.to_string(),
+                ]
+                .map(String::from),
+            );
+            if run.join("run.json").is_file() {
+                args.push("--resume".into());
+                resumed = true;
+            }
+        }
+        Action::AtariEval {
+            run,
+            episodes,
+            workers,
+            envs_per_worker,
+            env_kwargs,
+        } => {
+            if evaluated(run, *episodes) {
+                return Ok(Outcome::Reused);
+            }
+            args.extend(
+                [
+                    "atari",
+                    "eval",
+                    "--run",
+                    &arg(run),
+                    "--episodes",
+                    &episodes.to_string(),
+                    "--workers",
+                    &workers.to_string(),
+                    "--envs-per-worker",
+                    &envs_per_worker.to_string(),
+                ]
+                .map(String::from),
+            );
+            push_kwargs(&mut args, env_kwargs);
+        }
+        Action::AtariTable { root, best } => {
+            args.extend(["atari".into(), "table".into(), "--root".into(), arg(root)]);
+            if *best {
+                args.push("--best".into());
+            }
+        }
     }
     let log = log_path(&plan.out, &st.id);
     mkdir_parent(&log)?;
@@ -186,7 +321,20 @@ pub fn run_stage(plan: &Plan, st: &Stage, anneal: &Path) -> Result<Outcome, Stri
         .map_err(|e| format!("{}: {e}", log.display()))?;
     let t0 = Instant::now();
     let mut cmd = Command::new(anneal);
-    cmd.args(&args).stdout(file).stderr(err_file);
+    cmd.args(&args);
+    if echo {
+        cmd.stdout(Stdio::piped()).stderr(Stdio::piped());
+    } else {
+        cmd.stdout(
+            file.try_clone()
+                .map_err(|e| format!("{}: {e}", log.display()))?,
+        )
+        .stderr(
+            err_file
+                .try_clone()
+                .map_err(|e| format!("{}: {e}", log.display()))?,
+        );
+    }
     // The stage's process dies with this one: when an executor (a Ray worker on a node that
     // is lost, a killed `anneal sweep`) goes, no orphan keeps training into the run directory
     // that the retry will take over.
@@ -197,9 +345,20 @@ pub fn run_stage(plan: &Plan, st: &Stage, anneal: &Path) -> Result<Outcome, Stri
             Ok(())
         });
     }
-    let status = cmd
-        .status()
+    let mut child = cmd
+        .spawn()
         .map_err(|e| format!("{}: cannot start {}: {e}", st.id, anneal.display()))?;
+    if echo {
+        // Both streams to the log and to ours, each copied by its own thread.
+        let out = child.stdout.take().map(|r| tee(r, file, false));
+        let err = child.stderr.take().map(|r| tee(r, err_file, true));
+        for t in [out, err].into_iter().flatten() {
+            let _ = t.join();
+        }
+    }
+    let status = child
+        .wait()
+        .map_err(|e| format!("{}: waiting for {}: {e}", st.id, anneal.display()))?;
     let seconds = t0.elapsed().as_secs_f64();
     let ok = status.success() || diverged(&st.action);
     if !ok {
@@ -213,7 +372,9 @@ pub fn run_stage(plan: &Plan, st: &Stage, anneal: &Path) -> Result<Outcome, Stri
     match &st.action {
         Action::Eval { run, .. } => publish(plan, run)?,
         // A table is made again on every run (it is cheap): it is no stage worth timing.
-        Action::Table { .. } => return Ok(Outcome::Ran { seconds, resumed }),
+        Action::Table { .. } | Action::AtariTable { .. } => {
+            return Ok(Outcome::Ran { seconds, resumed })
+        }
         _ => {}
     }
     let timings = plan.out.join("timings.csv");
@@ -232,6 +393,34 @@ pub fn run_stage(plan: &Plan, st: &Stage, anneal: &Path) -> Result<Outcome, Stri
     f.write_all(line.as_bytes())
         .map_err(|e| format!("{}: {e}", timings.display()))?;
     Ok(Outcome::Ran { seconds, resumed })
+}
+
+/// Copies `r` to `log` and to this process's stderr (`to_err`) or stdout, line by line.
+fn tee(
+    r: impl std::io::Read + Send + 'static,
+    mut log: std::fs::File,
+    to_err: bool,
+) -> std::thread::JoinHandle<()> {
+    std::thread::spawn(move || {
+        use std::io::BufRead;
+        let mut r = std::io::BufReader::new(r);
+        let mut line = Vec::new();
+        while r.read_until(b'\n', &mut line).is_ok_and(|n| n > 0) {
+            let _ = log.write_all(&line);
+            let _ = if to_err {
+                std::io::stderr().write_all(&line)
+            } else {
+                std::io::stdout().write_all(&line)
+            };
+            line.clear();
+        }
+    })
+}
+
+fn push_kwargs(args: &mut Vec<String>, kw: &Option<String>) {
+    if let Some(k) = kw {
+        args.extend(["--env-kwargs".into(), k.clone()]);
+    }
 }
 
 fn train_args(config: &Path, dataset: &Path, run: &Path, algo: &str) -> Vec<String> {
@@ -513,7 +702,7 @@ pub fn run_local(
                 running += 1;
                 let tx = tx.clone();
                 scope.spawn(move || {
-                    let _ = tx.send((i, run_stage(plan, st, anneal)));
+                    let _ = tx.send((i, run_stage(plan, st, anneal, jobs <= 1)));
                 });
             }
         }

@@ -97,11 +97,50 @@ pub enum Action {
         #[serde(default)]
         best: bool,
     },
+    /// `anneal atari dqn`: the online DQN behavior agent of a game (section 4.2).
+    AtariDqn {
+        env: String,
+        config: PathBuf,
+        steps: Option<u64>,
+        env_kwargs: Option<String>,
+        dir: PathBuf,
+    },
+    /// `anneal atari collect`: the game's dataset from its DQN (C.3).
+    AtariCollect {
+        dqn: PathBuf,
+        samples: u64,
+        workers: usize,
+        envs_per_worker: usize,
+        env_kwargs: Option<String>,
+        dataset: PathBuf,
+    },
+    /// `anneal atari train`: one discrete learner's run.
+    AtariTrain {
+        config: PathBuf,
+        dataset: PathBuf,
+        run: PathBuf,
+        seed: u64,
+    },
+    /// `anneal atari eval`: every checkpoint of a run (ε = 0.001).
+    AtariEval {
+        run: PathBuf,
+        episodes: usize,
+        workers: usize,
+        envs_per_worker: usize,
+        env_kwargs: Option<String>,
+    },
+    /// `anneal atari table`: Table 2 over the sweep's games.
+    AtariTable { root: PathBuf, best: bool },
 }
 
 impl Action {
     pub fn kind(&self) -> &'static str {
         match self {
+            Action::AtariDqn { .. } => "dqn",
+            Action::AtariCollect { .. } => "collect",
+            Action::AtariTrain { .. } => "train",
+            Action::AtariEval { .. } => "eval",
+            Action::AtariTable { .. } => "table",
             Action::Collect { .. } => "collect",
             Action::Train { .. } => "train",
             Action::Fork { .. } => "fork",
@@ -130,13 +169,20 @@ impl Plan {
     /// Expands a checked sweep. Reads the base configs (to write each method's) and refuses a
     /// method whose config is invalid, naming it.
     pub fn expand(s: &Sweep) -> Result<Plan, String> {
+        let d = match (&s.data, &s.atari) {
+            (Some(d), _) => d,
+            (None, Some(a)) => return Plan::expand_atari(s, a),
+            (None, None) => {
+                return Err("missing [data] (MuJoCo datasets) or [atari] (games)".into())
+            }
+        };
         let out = s.out.clone();
         let mut stages = Vec::new();
         let mut configs = BTreeMap::new();
         let mut tables: BTreeMap<String, (Vec<PathBuf>, Vec<String>)> = BTreeMap::new();
         // The configs, one per method and env (per env only when the base differs by env).
         let mut method_cfg: BTreeMap<(String, String), (PathBuf, TrainConfig)> = BTreeMap::new();
-        for env in &s.data.envs {
+        for env in &d.envs {
             for m in &s.methods {
                 let (text, cfg) = s.method_config(env, m)?;
                 let stem = if s.train.env_config.is_empty() {
@@ -151,23 +197,23 @@ impl Plan {
         }
         let cpus = |workers: usize, epw: usize| (workers * epw).clamp(1, 2) as u32;
         let mut forked_by: BTreeMap<String, Vec<String>> = BTreeMap::new();
-        for env in &s.data.envs {
-            for &alpha in &s.data.alphas {
+        for env in &d.envs {
+            for &alpha in &d.alphas {
                 let ds_name = dataset_name(env, alpha);
                 let dataset = out.join("data").join(format!("{ds_name}.anneal"));
                 let collect_id = format!("collect/{ds_name}");
                 stages.push(Stage {
                     id: collect_id.clone(),
                     deps: vec![],
-                    cpus: cpus(s.data.workers, s.data.envs_per_worker),
+                    cpus: cpus(d.workers, d.envs_per_worker),
                     updates: 0,
                     action: Action::Collect {
                         env: env.clone(),
                         alpha,
-                        samples: s.data.samples,
-                        seed: s.data.seed,
-                        workers: s.data.workers,
-                        envs_per_worker: s.data.envs_per_worker,
+                        samples: d.samples,
+                        seed: d.seed,
+                        workers: d.workers,
+                        envs_per_worker: d.envs_per_worker,
                         dataset: dataset.clone(),
                     },
                 });
@@ -284,6 +330,108 @@ impl Plan {
             results: s.results.clone(),
             episodes: s.eval.episodes,
             forked_by,
+            stages,
+            configs,
+        })
+    }
+
+    /// The plan of an Atari sweep, in the layout `anneal atari table` reads:
+    /// `out/GAME/{dqn, data.frames, runs/METHOD-sSEED}`, the table in `out/table.md`.
+    fn expand_atari(s: &Sweep, a: &crate::spec::Atari) -> Result<Plan, String> {
+        let out = s.out.clone();
+        let mut stages = Vec::new();
+        let mut configs = BTreeMap::new();
+        let mut method_cfg = BTreeMap::new();
+        for m in &s.methods {
+            let (text, updates) = s.atari_method_config(m)?;
+            let path = out.join("configs").join(format!("{}.toml", m.name));
+            configs.insert(path.clone(), text);
+            method_cfg.insert(m.name.clone(), (path, updates));
+        }
+        let kw = a.env_kwargs();
+        let mut evals = Vec::new();
+        for game in &a.games {
+            let name = crate::spec::game_name(game);
+            let gdir = out.join(&name);
+            let (dqn_id, collect_id) = (format!("dqn/{name}"), format!("collect/{name}"));
+            stages.push(Stage {
+                id: dqn_id.clone(),
+                deps: vec![],
+                cpus: 2,
+                updates: 0,
+                action: Action::AtariDqn {
+                    env: game.clone(),
+                    config: a.dqn_config.clone(),
+                    steps: a.dqn_steps,
+                    env_kwargs: kw.clone(),
+                    dir: gdir.join("dqn"),
+                },
+            });
+            let dataset = gdir.join("data.frames");
+            stages.push(Stage {
+                id: collect_id.clone(),
+                deps: vec![dqn_id],
+                cpus: 2,
+                updates: 0,
+                action: Action::AtariCollect {
+                    dqn: gdir.join("dqn"),
+                    samples: a.samples,
+                    workers: a.workers,
+                    envs_per_worker: a.envs_per_worker,
+                    env_kwargs: kw.clone(),
+                    dataset: dataset.clone(),
+                },
+            });
+            for m in &s.methods {
+                let (config, updates) = &method_cfg[&m.name];
+                for seed in 0..s.train.seeds {
+                    let rel = format!("{name}/{}-s{seed}", m.name);
+                    let run = gdir.join("runs").join(format!("{}-s{seed}", m.name));
+                    stages.push(Stage {
+                        id: format!("train/{rel}"),
+                        deps: vec![collect_id.clone()],
+                        cpus: 2,
+                        updates: *updates,
+                        action: Action::AtariTrain {
+                            config: config.clone(),
+                            dataset: dataset.clone(),
+                            run: run.clone(),
+                            seed,
+                        },
+                    });
+                    stages.push(Stage {
+                        id: format!("eval/{rel}"),
+                        deps: vec![format!("train/{rel}")],
+                        cpus: 2,
+                        updates: 0,
+                        action: Action::AtariEval {
+                            run,
+                            episodes: s.eval.episodes,
+                            workers: s.eval.workers,
+                            envs_per_worker: s.eval.envs_per_worker,
+                            env_kwargs: kw.clone(),
+                        },
+                    });
+                    evals.push(format!("eval/{rel}"));
+                }
+            }
+        }
+        stages.push(Stage {
+            id: "table/table".into(),
+            deps: evals,
+            cpus: 1,
+            updates: 0,
+            action: Action::AtariTable {
+                root: out.clone(),
+                best: s.table.best,
+            },
+        });
+        Ok(Plan {
+            name: s.name.clone(),
+            out,
+            results: None,
+            episodes: s.eval.episodes,
+            forked_by: BTreeMap::new(),
             stages,
             configs,
         })

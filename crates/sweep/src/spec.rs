@@ -49,7 +49,13 @@ pub struct Sweep {
     /// forks from it has yet to be evaluated.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub results: Option<PathBuf>,
-    pub data: Data,
+    /// MuJoCo datasets (section 4.1) — or `atari`, not both.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub data: Option<Data>,
+    /// Atari games (section 4.2): per game the online DQN behavior agent, its dataset (C.3),
+    /// then the discrete learners.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub atari: Option<Atari>,
     pub train: Train,
     /// The methods, in table order.
     #[serde(rename = "method", default)]
@@ -86,6 +92,47 @@ pub struct Data {
     pub workers: usize,
     #[serde(default = "four")]
     pub envs_per_worker: usize,
+}
+
+/// The Atari games: the DQN behavior agent of each and its dataset (`anneal atari dqn`,
+/// `anneal atari collect`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Atari {
+    /// ALE ids, e.g. `ALE/SpaceInvaders-v5`.
+    pub games: Vec<String>,
+    /// The DQN's config (configs/atari-dqn-*.toml).
+    pub dqn_config: PathBuf,
+    /// Env steps of the online DQN (the config's when not given).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub dqn_steps: Option<u64>,
+    /// Transitions per dataset.
+    pub samples: u64,
+    /// Emulator frames per episode (ALE's `max_num_frames_per_episode`; ALE's own when not
+    /// given).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub max_frames: Option<u64>,
+    #[serde(default = "two")]
+    pub workers: usize,
+    #[serde(default = "four")]
+    pub envs_per_worker: usize,
+}
+
+impl Atari {
+    /// The env kwargs every Atari command gets (`--env-kwargs`), if any.
+    pub fn env_kwargs(&self) -> Option<String> {
+        self.max_frames
+            .map(|f| format!("{{\"max_num_frames_per_episode\": {f}}}"))
+    }
+}
+
+/// A game's short name: `ALE/SpaceInvaders-v5` → `SpaceInvaders`.
+pub fn game_name(id: &str) -> String {
+    let n = id.strip_prefix("ALE/").unwrap_or(id);
+    match n.rsplit_once("-v") {
+        Some((a, v)) if v.chars().all(|c| c.is_ascii_digit()) => a.to_string(),
+        _ => n.to_string(),
+    }
 }
 
 /// Training: the base config, its per-env replacements, the seeds.
@@ -193,24 +240,48 @@ impl Sweep {
 
     /// The checks of [`Sweep::load`] (the configs each method makes are checked by the plan).
     pub fn check(&self) -> Result<(), String> {
-        if self.data.envs.is_empty() || self.data.alphas.is_empty() {
-            return Err("[data] needs at least one env and one α".into());
-        }
-        if let Some(a) = self.data.alphas.iter().find(|a| !(0.0..=1.0).contains(*a)) {
-            return Err(format!("[data] α = {a} is not in [0, 1]"));
-        }
-        if self.data.samples == 0 {
-            return Err("[data] samples must be positive".into());
+        match (&self.data, &self.atari) {
+            (Some(d), None) => {
+                if d.envs.is_empty() || d.alphas.is_empty() {
+                    return Err("[data] needs at least one env and one α".into());
+                }
+                if let Some(a) = d.alphas.iter().find(|a| !(0.0..=1.0).contains(*a)) {
+                    return Err(format!("[data] α = {a} is not in [0, 1]"));
+                }
+                if d.samples == 0 {
+                    return Err("[data] samples must be positive".into());
+                }
+            }
+            (None, Some(a)) => {
+                if a.games.is_empty() || a.samples == 0 {
+                    return Err("[atari] needs at least one game and positive samples".into());
+                }
+                if let Some(g) = a.games.iter().find(|g| !g.starts_with("ALE/")) {
+                    return Err(format!("[atari] {g:?} is not an ALE id (e.g. ALE/Pong-v5)"));
+                }
+                if let Some(m) = self.methods.iter().find(|m| m.fork.is_some()) {
+                    return Err(format!(
+                        "method {}: forks are for the MuJoCo learners",
+                        m.name
+                    ));
+                }
+            }
+            (Some(_), Some(_)) => {
+                return Err("a sweep has [data] (MuJoCo) or [atari], not both".into())
+            }
+            (None, None) => {
+                return Err("missing [data] (MuJoCo datasets) or [atari] (games)".into())
+            }
         }
         if self.train.seeds == 0 {
             return Err("[train] seeds must be at least 1".into());
         }
-        if let Some(e) = self
-            .train
-            .env_config
-            .keys()
-            .find(|e| !self.data.envs.contains(e))
-        {
+        let envs: Vec<String> = match (&self.data, &self.atari) {
+            (Some(d), _) => d.envs.clone(),
+            (_, Some(a)) => a.games.clone(),
+            _ => vec![],
+        };
+        if let Some(e) = self.train.env_config.keys().find(|e| !envs.contains(e)) {
             return Err(format!(
                 "[train] env_config names {e}, which is not in [data] envs"
             ));
@@ -238,9 +309,15 @@ impl Sweep {
             if !seen.insert(m.name.as_str()) {
                 return Err(format!("method {} is listed twice", m.name));
             }
-            m.algo
-                .parse::<Algo>()
-                .map_err(|e| format!("method {}: {e}", m.name))?;
+            if self.atari.is_some() {
+                m.algo
+                    .parse::<anneal_learners::discrete::DiscreteAlgo>()
+                    .map_err(|e| format!("method {}: {e}", m.name))?;
+            } else {
+                m.algo
+                    .parse::<Algo>()
+                    .map_err(|e| format!("method {}: {e}", m.name))?;
+            }
             if m.set.contains_key("algo") {
                 return Err(format!(
                     "method {}: set the algorithm with algo, not in set",
@@ -310,6 +387,31 @@ impl Sweep {
         cfg.validate()
             .map_err(|e| format!("method {} (from {}): {e}", m.name, base.display()))?;
         Ok((out, cfg))
+    }
+
+    /// [`Sweep::method_config`] for the discrete learners of an Atari sweep.
+    pub fn atari_method_config(&self, m: &Method) -> Result<(String, u64), String> {
+        let base = &self.train.config;
+        let text = std::fs::read_to_string(base)
+            .map_err(|e| format!("method {}: base config {}: {e}", m.name, base.display()))?;
+        let mut table: toml::Table = toml::from_str(&text)
+            .map_err(|e| format!("method {}: base config {}: {e}", m.name, base.display()))?;
+        table.insert("algo".into(), toml::Value::String(m.algo.clone()));
+        for (k, v) in &m.set {
+            table.insert(k.clone(), v.clone());
+        }
+        let body = toml::to_string(&table).map_err(|e| format!("method {}: {e}", m.name))?;
+        let out = format!(
+            "# generated by anneal sweep ({}) from {} for method {}\n{body}",
+            self.name,
+            base.display(),
+            m.name
+        );
+        let cfg = anneal_learners::discrete::DiscreteConfig::from_toml_str(&out)
+            .map_err(|e| format!("method {} (from {}): {e}", m.name, base.display()))?;
+        cfg.validate()
+            .map_err(|e| format!("method {} (from {}): {e}", m.name, base.display()))?;
+        Ok((out, cfg.total_updates))
     }
 }
 

@@ -1,5 +1,5 @@
 //! `anneal eval --policy FILE`: evaluate a shipped expert or a behavior mixture through a pool;
-//! `anneal eval --run runs/NAME`: evaluate a run's checkpoints (see `eval_run`).
+//! `anneal eval --run runs/NAME`: evaluate a run's checkpoints (`anneal_evaluators::runs`).
 
 use anneal_datasets::policy::ExpertFile;
 use anneal_evaluators::{evaluate, EvalConfig, LinearGaussian};
@@ -49,7 +49,7 @@ pub struct EvalArgs {
 
 pub fn run(a: EvalArgs) -> Result<()> {
     if let Some(run) = &a.run {
-        return crate::eval_run::run(crate::eval_run::RunArgs {
+        let args = anneal_evaluators::runs::RunArgs {
             run,
             checkpoints: &a.checkpoints,
             episodes: a.episodes,
@@ -59,7 +59,9 @@ pub fn run(a: EvalArgs) -> Result<()> {
             deterministic: !a.stochastic,
             seed: a.seed,
             json: a.json.as_deref(),
-        });
+        };
+        anneal_evaluators::runs::evaluate_run(&args, &mut |l| println!("{l}"))?;
+        return Ok(());
     }
     let policy_path = a.policy.clone().expect("clap requires --policy or --run");
     if !(0.0..=1.0).contains(&a.alpha) {

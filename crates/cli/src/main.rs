@@ -10,14 +10,13 @@ mod bench_train;
 mod compare;
 mod data;
 mod eval;
-mod eval_run;
 mod expert;
 mod gridworld;
 mod progress;
 mod recsys;
 mod sim;
 mod sweep;
-mod table;
+use anneal_evaluators::table;
 mod train;
 
 use anyhow::Result;

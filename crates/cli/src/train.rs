@@ -97,7 +97,7 @@ pub fn run(args: TrainArgs) -> Result<()> {
     let background = match args.eval_every {
         Some(0) => anyhow::bail!("--eval-every must be positive"),
         Some(_) => Some(
-            crate::eval_run::Background::start(
+            anneal_evaluators::runs::Background::start(
                 &ds.meta.env_id,
                 (ds.obs_dim, ds.act_dim),
                 args.eval_episodes,

@@ -4,14 +4,20 @@
 //! spread over all envs of all workers, each episode seeded from (evaluation seed, episode
 //! index) so that the result does not depend on how many workers or envs run it.
 //!
-//! Not for: training, or choosing which checkpoint to evaluate (that is the run directory's
-//! business).
+//! [`runs`] evaluates a run directory's checkpoints (and π during training) with it;
+//! [`report`] compares evaluated runs (the tables, the statistics of [`stats`], the curves).
+//!
+//! Not for: training, or choosing which checkpoint is a run's answer (that is the run's
+//! `selection.json`).
 //!
 //! A sidecar that dies mid-evaluation fails the evaluation with the bridge's error (naming the
 //! worker and its last stderr lines); a partial average is never reported.
 
 pub mod behavior;
+pub mod report;
+pub mod runs;
 pub mod stats;
+pub mod table;
 
 use anneal_datasets::collect::episode_seed;
 use anneal_datasets::policy::LinearPolicy;

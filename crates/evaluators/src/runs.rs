@@ -1,9 +1,11 @@
-//! `anneal eval --run runs/NAME`: batch-evaluates a run's checkpoints through one pool of
-//! sidecars. Every checkpoint plays the same episodes (same reset seeds, same noise streams),
-//! so their differences are the policies', not the luck of the draw. Writes `eval.csv`,
-//! `eval.json` and `eval.png` into the run.
+//! Evaluation of runs: every (or the selected) checkpoint of a run directory batch-evaluated
+//! through one pool of sidecars ([`evaluate_run`], what `anneal eval --run` does), and π
+//! evaluated in the background while a run trains ([`Background`], `anneal train
+//! --eval-every`). Every checkpoint plays the same episodes (same reset seeds, same noise
+//! streams), so their differences are the policies', not the luck of the draw. A run's
+//! evaluation is `eval.json` ([`RunEval`]), `eval.csv` and `eval.png` in the run.
 
-use anneal_evaluators::{evaluate, EvalConfig, EvalReport, GaussianPolicy};
+use crate::{evaluate, EvalConfig, EvalReport, GaussianPolicy};
 use anneal_learners::algo::PolicyExport;
 use anneal_learners::checkpoint::{self, Kind};
 use anneal_learners::run::{RunInfo, Selection};
@@ -119,6 +121,7 @@ impl RunEval {
     }
 }
 
+/// What to evaluate, and how.
 pub struct RunArgs<'a> {
     pub run: &'a Path,
     pub checkpoints: &'a str,
@@ -138,7 +141,10 @@ fn kind_name(k: Kind) -> &'static str {
     }
 }
 
-pub fn run(a: RunArgs) -> Result<()> {
+/// Evaluates the chosen checkpoints of a run (`checkpoints`: `all`, `selected` or a list of
+/// updates) and writes `eval.json`, `eval.csv` and `eval.png` into it; `say` gets the lines a
+/// person follows it by (one per checkpoint).
+pub fn evaluate_run(a: &RunArgs, say: &mut dyn FnMut(&str)) -> Result<RunEval> {
     let info = RunInfo::load(a.run)?;
     let sel = Selection::load(a.run)?;
     let cfg = TrainConfig::load(&a.run.join("config.toml"))?;
@@ -205,7 +211,7 @@ pub fn run(a: RunArgs) -> Result<()> {
         seed: a.seed,
         deterministic: a.deterministic,
     };
-    println!(
+    say(&format!(
         "{}: {} {} checkpoints × {} episodes ({}), {} × {} envs",
         a.run.display(),
         info.algo,
@@ -218,7 +224,7 @@ pub fn run(a: RunArgs) -> Result<()> {
         },
         a.workers,
         a.envs_per_worker
-    );
+    ));
     let t0 = Instant::now();
     let mut rows = Vec::new();
     for (dir, m) in &chosen {
@@ -230,7 +236,7 @@ pub fn run(a: RunArgs) -> Result<()> {
             .tau_trained
             .map(|t| format!("{t:.4}"))
             .unwrap_or_else(|| if info.algo.is_baseline() { "-" } else { "∞" }.into());
-        println!(
+        say(&format!(
             "  u{:>8}  τ {tau:>9}  return {:>8.1} ± {:>6.1}  (min {:>7.1}, max {:>7.1})  length {:>6.1}{}{}",
             m.update,
             r.mean,
@@ -242,7 +248,7 @@ pub fn run(a: RunArgs) -> Result<()> {
                 .map(|(n, _)| format!("  D4RL {n:.1}"))
                 .unwrap_or_default(),
             if selected { "  ← selected" } else { "" }
-        );
+        ));
         rows.push(CheckpointEval {
             update: m.update,
             kind: kind_name(m.kind).into(),
@@ -258,7 +264,7 @@ pub fn run(a: RunArgs) -> Result<()> {
         });
     }
     pool.close()?;
-    println!("  {:.1} s", t0.elapsed().as_secs_f64());
+    say(&format!("  {:.1} s", t0.elapsed().as_secs_f64()));
     let doc = RunEval {
         run: a.run.display().to_string(),
         env_id: info.env_id.clone(),
@@ -300,13 +306,13 @@ pub fn run(a: RunArgs) -> Result<()> {
     anneal_datasets::atomic_write(&a.run.join("eval.csv"), csv.as_bytes())?;
     let png = a.run.join("eval.png");
     plot(&doc, &png).with_context(|| format!("drawing {}", png.display()))?;
-    println!(
+    say(&format!(
         "wrote {}, {} and {}",
         a.run.join("eval.csv").display(),
         a.run.join("eval.json").display(),
         png.display()
-    );
-    Ok(())
+    ));
+    Ok(doc)
 }
 
 /// Return against update, τ on the second axis, the selected checkpoint marked.

@@ -28,6 +28,7 @@ mod learners {
     mod cql;
     mod crr_abm;
     mod discrete;
+    mod equality;
 }
 /// anneal-recsys: the MovieLens loader, gradients and learning.
 mod recsys {

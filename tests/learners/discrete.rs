@@ -858,3 +858,53 @@ fn timing_per_update_at_batch_32() {
         );
     }
 }
+
+/// The numbers of every discrete learner, pinned (issue 22's "same numbers" target, as
+/// `learners::equality` pins the continuous ones): 24 updates from a fixed seed across the end
+/// of behavior cloning (J = 20), then the scores (π's logits or the Q-values it acts on) of fixed probe
+/// frames, hashed bit for bit. A restructuring of the learners must leave every hash as
+/// recorded; a change meant to change the numbers records new ones and says why.
+#[test]
+fn a_short_run_of_every_discrete_learner_gives_the_recorded_scores() {
+    use sha2::{Digest, Sha256};
+    // Recorded at commit 2a4d182, before issue 22's restructuring.
+    let recorded: [(DiscreteAlgo, &str); 6] = [
+        (DiscreteAlgo::Continuation, "ca8be032696435da"),
+        (DiscreteAlgo::Constant, "335a9583ac629513"),
+        (DiscreteAlgo::Bc, "6280a88c77392fc8"),
+        (DiscreteAlgo::Bcq, "e0f7a30b2c1280f8"),
+        (DiscreteAlgo::Rem, "1dff18a77ae25c87"),
+        (DiscreteAlgo::Cql, "9f1d94060be4d933"),
+    ];
+    let d = misleading();
+    let probe = data(12, [1.0, 0.0, 0.0], 5);
+    // τ0 = 1 (not the Constant's 0.1), so the two policy learners part after cloning.
+    let cfg = DiscreteConfig {
+        batch_size: 4,
+        tau0: 1.0,
+        ..small_cfg()
+    };
+    let got: Vec<(DiscreteAlgo, String)> = recorded
+        .iter()
+        .map(|(algo, _)| {
+            let (learner, _) = train(&cfg, *algo, &d, 24, 3);
+            let mut h = Sha256::new();
+            for x in learner.scores(&probe.obs) {
+                h.update(x.to_bits().to_le_bytes());
+            }
+            (*algo, format!("{:x}", h.finalize())[..16].to_string())
+        })
+        .collect();
+    let table: Vec<String> = got
+        .iter()
+        .map(|(a, h)| format!("(DiscreteAlgo::{a:?}, \"{h}\"),"))
+        .collect();
+    for ((a, want), (_, h)) in recorded.iter().zip(&got) {
+        assert_eq!(
+            h,
+            want,
+            "{a}: the scores after its short run changed; every hash now:\n{}",
+            table.join("\n")
+        );
+    }
+}

@@ -411,6 +411,38 @@ fn bad_input_is_refused_with_a_clear_error() {
     );
     assert!(sel["selected_update"].as_u64().unwrap() <= at);
     assert!(out.join("policy.json").exists());
+
+    // A continuation run whose stopping rule fired before it diverged keeps the rule's pick
+    // as its answer, and the J its gate chose (forks from its end of cloning need it): τ = 0
+    // after a gated cloning of J = 100 lets π drift from β until the KL passes the (here
+    // tiny) divergence limit of 5, and a threshold of 1e-9 fires the rule at the first update
+    // after J.
+    let cfg = dir.path().join("fire-then-diverge.toml");
+    std::fs::write(
+        &cfg,
+        "total_updates = 3000\nbc_updates = 50\nbc_gate_tol = 1e-12\nbc_gate_window = 50\n\
+         bc_gate_max = 100\nvar_window = 50\ntau_every = 100\ncritic_hidden = [32, 32]\n\
+         actor_lr = 0.5\ntau0 = 0.0\nmax_abs_loss = 5.0\ncheckpoint_every = 10\n\
+         var_threshold = 1e-9\nstop_at_trigger = false\n",
+    )
+    .unwrap();
+    let out = dir.path().join("r5");
+    let e = err(&train(&cfg, &ds, &out, &[]));
+    assert!(e.contains("diverged at update"), "{e}");
+    let sel: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("selection.json")).unwrap())
+            .unwrap();
+    assert!(sel["diverged_at"].as_u64().unwrap() > 100, "{sel}");
+    assert_eq!(sel["stop"]["triggered_at"], 100, "{sel}");
+    assert_eq!(sel["selected_update"], 100, "{sel}");
+    assert_eq!(sel["bc_end"], 100, "{sel}");
+    assert!(
+        sel["reason"]
+            .as_str()
+            .unwrap()
+            .contains("its pick u100 is the answer"),
+        "{sel}"
+    );
 }
 
 #[test]

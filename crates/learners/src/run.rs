@@ -632,7 +632,13 @@ pub fn train(
         if let Err(e) = check_finite(&stats, j, cfg.max_abs_loss, &last_good) {
             // The outcome of a diverged run is recorded like any other: its answer is the
             // last good checkpoint (a table can show it, marked), then the error goes up.
-            record_divergence(out, &ckpt_root, cfg, ds, &learner, j, &e)?;
+            let answer = Answered {
+                rule: (opts.algo == Algo::Continuation)
+                    .then_some(monitor.decision.as_ref())
+                    .flatten(),
+                bc_end: gate.as_ref().and_then(|g| g.decided),
+            };
+            record_divergence(out, &ckpt_root, cfg, ds, &learner, j, &e, &answer)?;
             return Err(e);
         }
         last = stats;
@@ -884,6 +890,17 @@ fn write_policy_file(
 
 /// `selection.json` and `policy.json` of a run that diverged at update `j`: the newest
 /// checkpoint written before it is the answer. Nothing is written when there is none.
+/// What a run had decided before it diverged: the continuation method's stopping rule, if it
+/// had fired, and the J its cloning gate chose.
+struct Answered<'a> {
+    rule: Option<&'a StopDecision>,
+    bc_end: Option<u64>,
+}
+
+/// The outcome of a diverged run: the stopping rule's pick if it had fired before (the
+/// method's answer does not depend on what training did after it), else the last good
+/// checkpoint; with the gate's J, so that forks from its end of cloning still find it.
+#[allow(clippy::too_many_arguments)]
 fn record_divergence(
     out: &Path,
     ckpt_root: &Path,
@@ -892,23 +909,44 @@ fn record_divergence(
     learner: &Learner,
     j: u64,
     err: &LearnerError,
+    answered: &Answered,
 ) -> Result<(), LearnerError> {
     let all = checkpoint::list(ckpt_root)?;
-    let Some((dir, m)) = all.iter().rev().find(|(_, m)| m.update <= j) else {
-        return Ok(());
+    let picked = answered
+        .rule
+        .and_then(|d| all.iter().find(|(_, m)| m.update == d.selected_update));
+    let (dir, m, reason) = match (picked, answered.rule) {
+        (Some((dir, m)), Some(d)) => (
+            dir,
+            m,
+            format!(
+                "{err}; the stopping rule had fired before (y/x = {:.4} > {} at update {}, τ = {}): its pick u{} is the answer",
+                d.ratio, cfg.var_threshold, d.triggered_at, d.tau, m.update
+            ),
+        ),
+        _ => {
+            let Some((dir, m)) = all.iter().rev().find(|(_, m)| m.update <= j) else {
+                return Ok(());
+            };
+            (
+                dir,
+                m,
+                format!(
+                    "{err}; its last good checkpoint (u{}) is the answer",
+                    m.update
+                ),
+            )
+        }
     };
     write_policy_file(out, dir, m.update, cfg, ds, learner)?;
     let sel = Selection {
         selected_update: m.update,
         checkpoint: dir.display().to_string(),
-        reason: format!(
-            "{err}; its last good checkpoint (u{}) is the answer",
-            m.update
-        ),
-        stop: None,
+        reason,
+        stop: answered.rule.cloned(),
         final_update: j,
         diverged_at: Some(j),
-        bc_end: None,
+        bc_end: answered.bc_end,
     };
     write(&out.join("selection.json"), &sel)?;
     record_sums(out, &RUN_FILES)

@@ -546,7 +546,10 @@ pub fn train(
         None => cfg.total_updates,
     };
     let is_cont = opts.algo == Algo::Continuation;
-    let mut last_good = String::from("(none yet)");
+    // The newest checkpoint known good: the one a resumed run or a fork started from.
+    let mut last_good = continue_from
+        .as_ref()
+        .map_or_else(|| String::from("(none yet)"), |d| d.display().to_string());
     let manifest =
         |update: u64, kind: Kind, monitor: &VarianceMonitor, schedule: &TauSchedule| Manifest {
             update,

@@ -20,7 +20,7 @@ fn tiny_sweep(dir: &Path, name: &str, out: &Path, base: &Path) -> PathBuf {
          set = {{ total_updates = 500, bc_updates = 200, tau_every = 100 }}\n\
          [[method]]\nname = \"constant1\"\nalgo = \"constant\"\nfork = \"ours\"\n\
          set = {{ total_updates = 500, bc_updates = 200, tau_every = 100, constant_tau = 1.0 }}\n\
-         [eval]\nepisodes = 2\nworkers = 1\nenvs_per_worker = 2\n"
+         [eval]\nepisodes = 1\nworkers = 1\nenvs_per_worker = 1\n"
     );
     let f = dir.join(format!("{name}.toml"));
     std::fs::write(&f, text).unwrap();

@@ -41,12 +41,14 @@ def _die_with_parent() -> None:
         pass
 
 
-def run_stage(anneal: str, sweep: str, cwd: str, stage_id: str) -> tuple[str, str, float]:
-    """Runs one stage as its own process; returns (id, its last output line, seconds)."""
+def run_stage(anneal: str, sweep: str, cwd: str, stage_id: str, env: dict[str, str]) -> tuple[str, str, float]:
+    """Runs one stage as its own process, with the driver's `env` on top of the node's; returns
+    (id, its last output line, seconds)."""
     t0 = time.monotonic()
     r = subprocess.run(
         [anneal, "sweep", "stage", sweep, stage_id],
         cwd=cwd,
+        env={**os.environ, **env},
         capture_output=True,
         text=True,
         preexec_fn=_die_with_parent,
@@ -81,11 +83,13 @@ def main(argv: list[str] | None = None) -> int:
     with open(a.plan) as f:
         plan = json.load(f)
     stages: list[dict[str, Any]] = plan["stages"]
+    # The driver's settings the stages need, passed with each task (not as a runtime env, whose
+    # workers Ray would have to start anew instead of taking the idle ones it keeps).
     env = {k: v for k, v in os.environ.items() if k in ("ANNEAL_PYTHON", "RUST_LOG", "PATH")}
     if a.address == "local":
-        ray.init(runtime_env={"env_vars": env}, log_to_driver=False)
+        ray.init(log_to_driver=False)
     else:
-        ray.init(address=a.address, runtime_env={"env_vars": env}, log_to_driver=False)
+        ray.init(address=a.address, log_to_driver=False)
     max_cpus = max(int(n["Resources"].get("CPU", 0)) for n in ray.nodes() if n["Alive"])
     print(
         f"sweep {plan['name']}: {len(stages)} stages on Ray ({len([n for n in ray.nodes() if n['Alive']])} nodes)",
@@ -93,7 +97,7 @@ def main(argv: list[str] | None = None) -> int:
     )
 
     task = ray.remote(max_retries=a.retries, retry_exceptions=False)(
-        lambda sid, *deps: run_stage(a.anneal, a.sweep, a.cwd, sid)
+        lambda sid, *deps: run_stage(a.anneal, a.sweep, a.cwd, sid, env)
     )
     refs: dict[str, Any] = {}
     for st in stages:

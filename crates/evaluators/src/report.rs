@@ -265,7 +265,7 @@ pub fn compare(a: &CompareArgs, say: &mut dyn FnMut(&str)) -> Result<()> {
         for (m, ups) in row {
             let n = cells.get(ds).and_then(|r| r.get(m)).map_or(0, |v| v.len());
             notes.push_str(&format!(
-                "† {ds}, {m}: training diverged in {} of {n} seed(s) (at update {}); those seeds count with their last good checkpoint.\n",
+                "† {ds}, {m}: training diverged in {} of {n} seed(s) (at update {}); those seeds count with their answer (the stopping rule's pick if it had fired before, else the last good checkpoint).\n",
                 ups.len(),
                 ups.iter().map(|u| u.to_string()).collect::<Vec<_>>().join(", ")
             ));

@@ -142,7 +142,6 @@ impl GaussianPolicy {
         self.log_std = self.log_std.map(|t| {
             let device = t.device();
             Tensor::from_data(TensorData::new(vec![v as f32; dims[0]], dims), &device)
-                .require_grad()
         });
         self.fixed = true;
         self
@@ -168,12 +167,12 @@ impl GaussianPolicy {
 
     /// The log-std `[A]`, clamped to the configured range.
     pub fn log_std(&self) -> Tensor<1> {
-        let ls = self.log_std.val().clamp(self.log_std_min, self.log_std_max);
         if self.fixed {
-            ls.detach()
-        } else {
-            ls
+            // Detached before anything is computed from it: a node on the parameter that no
+            // backward pass reaches would pile up in the graph and slow every later update.
+            return self.log_std.val().detach();
         }
+        self.log_std.val().clamp(self.log_std_min, self.log_std_max)
     }
 }
 

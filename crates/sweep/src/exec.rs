@@ -76,11 +76,8 @@ pub fn run_stage(plan: &Plan, st: &Stage, anneal: &Path, echo: bool) -> Result<O
             algo,
             seed,
         } => {
-            if run.join("selection.json").is_file() {
-                return Ok(Outcome::Reused);
-            }
-            if restore(plan, run)? {
-                return Ok(Outcome::Restored);
+            if let Some(o) = finished_or_restored(plan, run)? {
+                return Ok(o);
             }
             mkdir_parent(run)?;
             args.extend(train_args(config, dataset, run, algo));
@@ -98,11 +95,8 @@ pub fn run_stage(plan: &Plan, st: &Stage, anneal: &Path, echo: bool) -> Result<O
             seed,
             source,
         } => {
-            if run.join("selection.json").is_file() {
-                return Ok(Outcome::Reused);
-            }
-            if restore(plan, run)? {
-                return Ok(Outcome::Restored);
+            if let Some(o) = finished_or_restored(plan, run)? {
+                return Ok(o);
             }
             mkdir_parent(run)?;
             args.extend(train_args(config, dataset, run, algo));
@@ -415,6 +409,14 @@ fn tee(
             line.clear();
         }
     })
+}
+
+/// A training run that needs no work: finished here, or restored from the plan's `results`.
+fn finished_or_restored(plan: &Plan, run: &Path) -> Result<Option<Outcome>, String> {
+    if run.join("selection.json").is_file() {
+        return Ok(Some(Outcome::Reused));
+    }
+    Ok(restore(plan, run)?.then_some(Outcome::Restored))
 }
 
 fn push_kwargs(args: &mut Vec<String>, kw: &Option<String>) {

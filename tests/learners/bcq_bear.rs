@@ -5,12 +5,15 @@
 
 use crate::util::learners as common;
 
-use anneal_learners::algo::{Learner, Which};
-use anneal_learners::baselines::{Mlp, Vae};
+use anneal_learners::algorithm::Algorithm;
+use anneal_learners::bcq::Bcq;
 use anneal_learners::bcq::{perturb, perturbation, soft_clipped_max, BcqPolicy};
-use anneal_learners::bear::{mmd, LOG_ALPHA};
+use anneal_learners::bear::mmd;
+use anneal_learners::bear::Bear;
 use anneal_learners::checkpoint::{self, Kind, LoopState, Manifest};
+use anneal_learners::models::{Mlp, Vae};
 use anneal_learners::monitor::VarianceMonitor;
+use anneal_learners::parts::Ctx;
 use anneal_learners::{Algo, MmdKernel, TrainConfig};
 use burn::prelude::*;
 use rand::{Rng, SeedableRng};
@@ -236,9 +239,9 @@ fn bear_lagrange_multiplier_rises_above_the_threshold_and_falls_below() {
             bear_warmup: 5,
             ..small(Algo::Bear)
         };
-        let mut l = Learner::new(&cfg, Algo::Bear, common::OBS, common::ACT, 1, &dev());
+        let mut l = Bear::new(Ctx::new(&cfg, common::OBS, common::ACT, &dev()), 1);
         toy.train(&mut l, 20, 1);
-        let la = l.extra.scalar_value(LOG_ALPHA, 0.0);
+        let la = l.log_alpha.adam.value;
         assert!(
             if rises { la > 0.0 } else { la < 0.0 },
             "ε = {eps}: log α = {la}"
@@ -274,7 +277,7 @@ fn bcq_policy_from_a_checkpoint_acts_as_the_learner_and_per_state() {
         bcq_phi: 0.5,
         ..small(Algo::Bcq)
     };
-    let mut l = Learner::new(&cfg, Algo::Bcq, common::OBS, common::ACT, 2, &dev());
+    let mut l = Bcq::new(Ctx::new(&cfg, common::OBS, common::ACT, &dev()), 2);
     let root = tempfile::tempdir().unwrap();
     let mut rng = rand::rngs::StdRng::seed_from_u64(3);
     let rows = 50;
@@ -296,7 +299,7 @@ fn bcq_policy_from_a_checkpoint_acts_as_the_learner_and_per_state() {
     let (m, st) = manifest(&cfg, 10);
     let dir10 = checkpoint::save(root.path(), &l, &m, &st).unwrap();
     // The older checkpoint loses its training state but keeps what BCQ acts with.
-    checkpoint::prune(root.path()).unwrap();
+    checkpoint::prune(root.path(), l.acting_files()).unwrap();
 
     for (dir, live) in [(&dir5, &live5), (&dir10, &live10)] {
         let loaded = BcqPolicy::load(dir, &cfg, common::OBS, common::ACT).unwrap();
@@ -334,7 +337,7 @@ fn bcq_learns_a_policy_clearly_better_than_the_data_on_a_known_task() {
         total_updates: 1500,
         ..small(Algo::Bcq)
     };
-    let mut l = Learner::new(&cfg, Algo::Bcq, common::OBS, common::ACT, 3, &dev());
+    let mut l = Bcq::new(Ctx::new(&cfg, common::OBS, common::ACT, &dev()), 3);
     let t = Instant::now();
     toy.train(&mut l, cfg.total_updates, 3);
     let secs = t.elapsed().as_secs_f64();
@@ -364,7 +367,7 @@ fn bear_learns_a_policy_clearly_better_than_the_data_on_a_known_task() {
         total_updates: 1500,
         ..small(Algo::Bear)
     };
-    let mut l = Learner::new(&cfg, Algo::Bear, common::OBS, common::ACT, 3, &dev());
+    let mut l = Bear::new(Ctx::new(&cfg, common::OBS, common::ACT, &dev()), 3);
     let t = Instant::now();
     toy.train(&mut l, cfg.total_updates, 3);
     let secs = t.elapsed().as_secs_f64();
@@ -372,9 +375,9 @@ fn bear_learns_a_policy_clearly_better_than_the_data_on_a_known_task() {
         "BEAR: {} updates in {secs:.1} s ({:.0} updates/s), log α = {:.3}",
         cfg.total_updates,
         cfg.total_updates as f64 / secs,
-        l.extra.scalar_value(LOG_ALPHA, 0.0)
+        l.log_alpha.adam.value
     );
-    let p = l.policy_export(Which::Actor);
+    let p = l.actor().unwrap();
     let starts = toy.starts();
     let learned = common::rollout(
         |s| {

@@ -4,9 +4,11 @@
 
 use crate::util::learners as common;
 
-use anneal_learners::algo::{export, Learner, Which};
+use anneal_learners::algorithm::Algorithm;
+use anneal_learners::brac::Brac;
 use anneal_learners::brac::{alpha_dual_grad, sampled_kl};
 use anneal_learners::gaussian::log_prob_f64;
+use anneal_learners::parts::Ctx;
 use anneal_learners::{Algo, BracVariant, TrainConfig};
 use burn::prelude::*;
 
@@ -74,10 +76,10 @@ fn phase_one_fits_beta_alone_then_beta_is_frozen() {
         brac_behavior_updates: 50,
         ..small(100)
     };
-    let mut l = Learner::new(&cfg, Algo::Brac, common::OBS, common::ACT, 2, &dev());
-    let (pi0, beta0) = (export(&l.actor), export(&l.behavior));
+    let mut l = Brac::new(Ctx::new(&cfg, common::OBS, common::ACT, &dev()), 2);
+    let (pi0, beta0) = (l.actor(), l.behavior());
     toy.train(&mut l, 50, 2);
-    let (pi1, beta1) = (export(&l.actor), export(&l.behavior));
+    let (pi1, beta1) = (l.actor(), l.behavior());
     assert_eq!(pi0, pi1, "π must wait during phase 1");
     assert_ne!(beta0, beta1, "β is fitted in phase 1");
     // Phase 2 (updates 50..100): β stays, π moves.
@@ -94,8 +96,8 @@ fn phase_one_fits_beta_alone_then_beta_is_frozen() {
         let st = l.update(j, &batch, &noise);
         assert!(st.critic_loss > 0.0 && st.critic_loss.is_finite(), "{st:?}");
     }
-    assert_eq!(export(&l.behavior), beta1, "β is frozen in phase 2");
-    assert_ne!(export(&l.actor), pi1, "π trains in phase 2");
+    assert_eq!(l.behavior(), beta1, "β is frozen in phase 2");
+    assert_ne!(l.actor(), pi1, "π trains in phase 2");
 }
 
 fn learns(variant: BracVariant) {
@@ -108,9 +110,9 @@ fn learns(variant: BracVariant) {
         brac_behavior_updates: 300,
         ..small(1_500)
     };
-    let mut l = Learner::new(&cfg, Algo::Brac, common::OBS, common::ACT, 3, &dev());
+    let mut l = Brac::new(Ctx::new(&cfg, common::OBS, common::ACT, &dev()), 3);
     toy.train(&mut l, cfg.total_updates, 3);
-    let p = l.policy_export(Which::Actor);
+    let p = l.actor().unwrap();
     let starts = toy.starts();
     let learned = common::rollout(
         |s| {
@@ -121,7 +123,7 @@ fn learns(variant: BracVariant) {
     );
     eprintln!(
         "BRAC {variant:?}: α = {}, W = {:?}",
-        l.brac_alpha(),
+        l.alpha(),
         p.linear().map(|l| l.w)
     );
     common::assert_clearly_better(&format!("BRAC {variant:?}"), learned, &toy, &starts);

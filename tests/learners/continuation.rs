@@ -2,9 +2,11 @@
 //! and stopping rule, behavior cloning, bad input. Fast: small networks, the quick profile.
 
 use anneal_datasets::sample::Batch;
-use anneal_learners::algo::{Learner, Noise, Which};
+use anneal_learners::algorithm::{Algorithm, Noise};
+use anneal_learners::continuation::Continuation;
 use anneal_learners::gaussian;
 use anneal_learners::monitor::{Phase, TauSchedule, VarianceMonitor};
+use anneal_learners::parts::Ctx;
 use anneal_learners::{Algo, TrainConfig};
 use burn::module::Param;
 use burn::prelude::*;
@@ -198,11 +200,29 @@ fn stopping_rule_selects_the_checkpoint_before_the_current_tau() {
     }
 }
 
-fn set_policy(l: &mut Learner, which: Which, mean: f32, log_std: f32) {
-    let d = l.device.clone();
+/// π or β of the family's learner.
+#[derive(Debug, Clone, Copy)]
+enum Which {
+    Actor,
+    Behavior,
+}
+
+fn learner(
+    cfg: &TrainConfig,
+    algo: Algo,
+    od: usize,
+    ad: usize,
+    seed: u64,
+    fused: bool,
+) -> Continuation {
+    Continuation::new(Ctx::new(cfg, od, ad, &dev()), algo, seed, fused)
+}
+
+fn set_policy(l: &mut Continuation, which: Which, mean: f32, log_std: f32) {
+    let d = l.ctx.device.clone();
     let p = match which {
-        Which::Actor => &mut l.actor,
-        Which::Behavior => &mut l.behavior,
+        Which::Actor => &mut l.pol.actor.module,
+        Which::Behavior => &mut l.pol.behavior.module,
     };
     p.layers[0].w =
         Param::from_tensor(Tensor::from_data(TensorData::new(vec![0.0f32], [1, 1]), &d));
@@ -241,7 +261,7 @@ fn critics_regress_to_the_value_of_a_fixed_policy(target_kl: bool) {
         polyak: 0.05,
         ..TrainConfig::default()
     };
-    let mut l = Learner::new(&cfg, Algo::Continuation, 1, 1, 3, &dev());
+    let mut l = learner(&cfg, Algo::Continuation, 1, 1, 3, false);
     set_policy(&mut l, Which::Actor, mu as f32, sigma.ln() as f32);
     set_policy(&mut l, Which::Behavior, 0.0, 0.0);
     let mut rng = rand::rngs::StdRng::seed_from_u64(5);
@@ -264,12 +284,13 @@ fn critics_regress_to_the_value_of_a_fixed_policy(target_kl: bool) {
     let kl_weight = if target_kl { tau } else { 0.0 };
     let v = (-(mu * mu + sigma * sigma) - kl_weight * kl) / (1.0 - gamma);
     let acts = [-1.5f32, -0.5, 0.0, 0.5, 1.0, 1.5];
-    let q = l.critic.forward(
+    let d = l.ctx.device.clone();
+    let q = l.critic_modules().unwrap().0.forward(
         Tensor::from_data(
             TensorData::new(vec![1.0f32; acts.len()], [acts.len(), 1]),
-            &l.device,
+            &d,
         ),
-        Tensor::from_data(TensorData::new(acts.to_vec(), [acts.len(), 1]), &l.device),
+        Tensor::from_data(TensorData::new(acts.to_vec(), [acts.len(), 1]), &d),
     );
     let q: Vec<f32> = q.inner().into_data().try_into_vec().unwrap();
     let k = cfg.num_critics;
@@ -299,7 +320,7 @@ fn behavior_cloning_recovers_a_linear_gaussian_behavior() {
         behavior_lr: 1e-2,
         ..TrainConfig::default()
     };
-    let mut l = Learner::new(&cfg, Algo::Bc, od, ad, 1, &dev());
+    let mut l = learner(&cfg, Algo::Bc, od, ad, 1, false);
     let mut rng = rand::rngs::StdRng::seed_from_u64(9);
     let mut batch = Batch::new(100, od, ad);
     let noise = Noise::new(100, ad);
@@ -320,7 +341,11 @@ fn behavior_cloning_recovers_a_linear_gaussian_behavior() {
         l.update(j, &batch, &noise);
     }
     for which in [Which::Actor, Which::Behavior] {
-        let p = l.policy_export(which).linear().unwrap();
+        let export = match which {
+            Which::Actor => l.actor().unwrap(),
+            Which::Behavior => l.behavior(),
+        };
+        let p = export.linear().unwrap();
         for (g, t) in p.w.iter().zip(&w) {
             assert!(
                 (*g - *t as f64).abs() < 0.05,
@@ -331,7 +356,7 @@ fn behavior_cloning_recovers_a_linear_gaussian_behavior() {
         for (g, t) in p.b.iter().zip(&bias) {
             assert!((*g - *t as f64).abs() < 0.05, "{which:?}: b {:?}", p.b);
         }
-        for ls in l.policy_export(which).log_std {
+        for ls in export.log_std {
             assert!(
                 (ls as f64 - 0.5f64.ln()).abs() < 0.05,
                 "{which:?}: log σ {ls}"
@@ -371,34 +396,8 @@ fn unknown_config_keys_are_refused_by_name() {
     );
 }
 
-fn params(l: &mut Learner) -> Vec<f32> {
-    l.sync_critics();
-    let mut out = Vec::new();
-    for p in l
-        .critic
-        .w
-        .iter()
-        .chain(&l.critic.b)
-        .chain(&l.target.w)
-        .chain(&l.target.b)
-    {
-        out.extend(p.val().inner().into_data().try_into_vec::<f32>().unwrap());
-    }
-    for pol in [&l.actor, &l.behavior] {
-        for d in &pol.layers {
-            out.extend(d.w.val().inner().into_data().try_into_vec::<f32>().unwrap());
-            out.extend(d.b.val().inner().into_data().try_into_vec::<f32>().unwrap());
-        }
-        out.extend(
-            pol.log_std
-                .val()
-                .inner()
-                .into_data()
-                .try_into_vec::<f32>()
-                .unwrap(),
-        );
-    }
-    out
+fn params(l: &Continuation) -> Vec<f32> {
+    l.content().floats
 }
 
 #[test]
@@ -416,13 +415,15 @@ fn the_ablations_run_the_same_on_both_engines_and_hold_sigma_after_cloning() {
         ..TrainConfig::default()
     });
     let ls: Vec<f32> = burn_l
+        .pol
         .actor
+        .module
         .log_std()
         .inner()
         .into_data()
         .try_into_vec()
         .unwrap();
-    assert!(burn_l.actor.log_std_fixed());
+    assert!(burn_l.pol.actor.module.log_std_fixed());
     assert_eq!(
         ls,
         vec![v as f32; ls.len()],
@@ -434,13 +435,15 @@ fn the_ablations_run_the_same_on_both_engines_and_hold_sigma_after_cloning() {
         ..TrainConfig::default()
     });
     let ls: Vec<f32> = free
+        .pol
         .actor
+        .module
         .log_std()
         .inner()
         .into_data()
         .try_into_vec()
         .unwrap();
-    assert!(!free.actor.log_std_fixed());
+    assert!(!free.pol.actor.module.log_std_fixed());
     assert!(
         ls.iter().all(|&x| x != 0.0 && x != v as f32),
         "learned log-std {ls:?}"
@@ -449,7 +452,7 @@ fn the_ablations_run_the_same_on_both_engines_and_hold_sigma_after_cloning() {
 
 /// Runs `base` (with small shapes) on both engines across the end of behavior cloning and
 /// checks that every figure and parameter agrees; returns the burn learner.
-fn fused_engine_equals_burn_autodiff_with(base: TrainConfig) -> Learner {
+fn fused_engine_equals_burn_autodiff_with(base: TrainConfig) -> Continuation {
     // The same learner twice, one with its critics on the fused engine, on the same batches
     // across the end of behavior cloning (τ = ∞ for the actor, then τ finite in the value).
     let (od, ad, b) = (5usize, 2usize, 16usize);
@@ -464,10 +467,9 @@ fn fused_engine_equals_burn_autodiff_with(base: TrainConfig) -> Learner {
         ..base
     };
     cfg.validate().expect("a valid config");
-    let mut burn_l = Learner::new(&cfg, Algo::Continuation, od, ad, 7, &dev());
-    let mut fused_l = Learner::new(&cfg, Algo::Continuation, od, ad, 7, &dev());
-    fused_l.use_fused();
-    assert_eq!(params(&mut burn_l), params(&mut fused_l), "same start");
+    let mut burn_l = learner(&cfg, Algo::Continuation, od, ad, 7, false);
+    let mut fused_l = learner(&cfg, Algo::Continuation, od, ad, 7, true);
+    assert_eq!(params(&burn_l), params(&fused_l), "same start");
     let mut rng = rand::rngs::StdRng::seed_from_u64(3);
     let mut batch = Batch::new(b, od, ad);
     let mut noise = Noise::new(b, ad);
@@ -504,7 +506,7 @@ fn fused_engine_equals_burn_autodiff_with(base: TrainConfig) -> Learner {
                 "update {j}: {name} {u} (burn) vs {v} (fused)"
             );
         }
-        let (p, q) = (params(&mut burn_l), params(&mut fused_l));
+        let (p, q) = (params(&burn_l), params(&fused_l));
         let worst = p
             .iter()
             .zip(&q)

@@ -4,8 +4,8 @@
 
 use crate::util::learners as common;
 
-use anneal_learners::algo::{Learner, Which};
 use anneal_learners::cql::{cql_h_regulariser, cql_rho_regulariser, logsumexp3, ScalarAdam};
+use anneal_learners::registry;
 use anneal_learners::{Algo, CqlVariant, TrainConfig};
 use burn::prelude::*;
 
@@ -104,9 +104,9 @@ fn cql_learns_a_policy_clearly_better_than_the_data_on_a_known_task() {
         total_updates: 1500,
         ..TrainConfig::default()
     };
-    let mut l = Learner::new(&cfg, Algo::Cql, common::OBS, common::ACT, 3, &dev());
-    toy.train(&mut l, cfg.total_updates, 3);
-    let p = l.policy_export(Which::Actor);
+    let mut l = registry::build(&cfg, Algo::Cql, common::OBS, common::ACT, 3, &dev(), false);
+    toy.train(l.as_mut(), cfg.total_updates, 3);
+    let p = l.actor().unwrap();
     let starts = toy.starts();
     let learned = common::rollout(
         |s| {

@@ -5,9 +5,10 @@
 use crate::util::learners as common;
 
 use anneal_learners::abm::{abm_prior_loss, abm_weights, eta_dual_step, LOG_ETA};
-use anneal_learners::algo::{Learner, Which};
+use anneal_learners::algorithm::Algorithm;
 use anneal_learners::cql::ScalarAdam;
 use anneal_learners::crr::{advantages, crr_weights};
+use anneal_learners::registry;
 use anneal_learners::{Algo, TrainConfig};
 use burn::prelude::*;
 use std::time::Instant;
@@ -109,17 +110,17 @@ fn toy_cfg(algo: Algo) -> TrainConfig {
 }
 
 /// Trains `cfg` on the toy task and checks the learned mean action against the data.
-fn learns(name: &str, cfg: &TrainConfig, updates: u64) -> Learner {
+fn learns(name: &str, cfg: &TrainConfig, updates: u64) -> Box<dyn Algorithm> {
     let mut toy = common::Toy::new(20_000, 5);
-    let mut l = Learner::new(cfg, cfg.algo, common::OBS, common::ACT, 3, &dev());
+    let mut l = registry::build(cfg, cfg.algo, common::OBS, common::ACT, 3, &dev(), false);
     let t = Instant::now();
-    toy.train(&mut l, updates, 3);
+    toy.train(l.as_mut(), updates, 3);
     let secs = t.elapsed().as_secs_f64();
     eprintln!(
         "{name}: {updates} updates in {secs:.1} s ({:.0} updates/s)",
         updates as f64 / secs
     );
-    let p = l.policy_export(Which::Actor);
+    let p = l.actor().unwrap();
     let starts = toy.starts();
     let learned = common::rollout(
         |s| {
@@ -157,8 +158,7 @@ fn crr_learns_a_policy_clearly_better_than_the_data_on_a_known_task() {
 fn abm_learns_a_policy_clearly_better_than_the_data_on_a_known_task() {
     let cfg = toy_cfg(Algo::Abm);
     let l = learns("ABM+SVG", &cfg, 2000);
-    eprintln!(
-        "ABM+SVG: η = {:.3}",
-        l.extra.scalar_value(LOG_ETA, 0.0).exp()
-    );
+    let log_eta = l.content().scalars[0];
+    assert_eq!(log_eta.0, LOG_ETA);
+    eprintln!("ABM+SVG: η = {:.3}", log_eta.1.exp());
 }

@@ -6,53 +6,24 @@
 //! ones and says why.
 
 use crate::util::learners::{Toy, ACT, OBS};
-use anneal_learners::algo::Learner;
-use anneal_learners::{Algo, TrainConfig};
-use burn::module::{Module, ModuleVisitor, Param};
+use anneal_learners::{registry, Algo, TrainConfig};
 use burn::prelude::*;
 use sha2::{Digest, Sha256};
 
-struct Floats(Vec<f32>);
-
-impl ModuleVisitor for Floats {
-    fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
-        let v: Vec<f32> = param.val().inner().into_data().try_into_vec().unwrap();
-        self.0.extend(v);
-    }
-}
-
-/// SHA-256 over the learner's networks (π, β, the critics and their targets, each baseline's
-/// own modules) and learned scalars, in that order.
-fn content_hash(l: &mut Learner) -> String {
-    l.sync_critics();
-    let mut f = Floats(Vec::new());
-    l.actor.visit(&mut f);
-    l.behavior.visit(&mut f);
-    l.critic.visit(&mut f);
-    l.target.visit(&mut f);
-    if let Some(m) = &l.extra.vae {
-        m.visit(&mut f);
-    }
-    if let Some(m) = &l.extra.perturb {
-        m.visit(&mut f);
-    }
-    if let Some(m) = &l.extra.perturb_target {
-        m.visit(&mut f);
-    }
-    if let Some(m) = &l.extra.prior {
-        m.visit(&mut f);
-    }
+/// SHA-256 over the learner's state (`Algorithm::content`: its networks in its fixed order,
+/// then its learned scalars, each by name and value; CQL's two by value alone, as they were
+/// recorded).
+fn content_hash(algo: Algo, l: &dyn anneal_learners::algorithm::Algorithm) -> String {
+    let c = l.content();
     let mut h = Sha256::new();
-    for x in &f.0 {
+    for x in &c.floats {
         h.update(x.to_bits().to_le_bytes());
     }
-    for (name, s) in &l.extra.scalars {
-        h.update(name.as_bytes());
-        h.update(s.value.to_bits().to_le_bytes());
-    }
-    if let Some(c) = &l.cql {
-        h.update(c.log_alpha.value.to_bits().to_le_bytes());
-        h.update(c.log_alpha_prime.value.to_bits().to_le_bytes());
+    for (name, v) in &c.scalars {
+        if algo != Algo::Cql {
+            h.update(name.as_bytes());
+        }
+        h.update(v.to_bits().to_le_bytes());
     }
     format!("{:x}", h.finalize())[..16].to_string()
 }
@@ -76,23 +47,24 @@ fn short_run(algo: Algo) -> String {
         batch_size: 32,
         ..TrainConfig::default()
     };
-    let mut l = Learner::new(&cfg, algo, OBS, ACT, 11, &Device::flex());
-    l.use_fused();
+    let mut l = registry::build(&cfg, algo, OBS, ACT, 11, &Device::flex(), true);
     let mut toy = Toy::new(2000, 5);
-    toy.train(&mut l, cfg.total_updates, 7);
-    content_hash(&mut l)
+    toy.train(l.as_mut(), cfg.total_updates, 7);
+    content_hash(algo, l.as_ref())
 }
 
 #[test]
 fn a_short_run_of_every_learner_gives_the_recorded_weights() {
     // Recorded at commit 2a4d182 (before issue 22's restructuring), the same with 1 and 2
-    // threads.
+    // threads; BC's and BCQ's at 63fada6 without the networks they never trained (BC's
+    // critics, BCQ's π: the restructured learners do not hold them), by the hash of that
+    // commit over the rest.
     let recorded: [(Algo, &str); 9] = [
         (Algo::Continuation, "6d2483cad690ab3e"),
         (Algo::Constant, "ed7cae0b5a1b779b"),
-        (Algo::Bc, "32f4ab998feca84e"),
+        (Algo::Bc, "9d133bc0376ad7f8"),
         (Algo::Cql, "e2abc7433bc6c363"),
-        (Algo::Bcq, "509ea260883ab3a7"),
+        (Algo::Bcq, "0aa77ed62f3424be"),
         (Algo::Bear, "45a24eac3f6dccbd"),
         (Algo::Crr, "54054ead00101c27"),
         (Algo::Abm, "c887c2051c3e15a9"),

@@ -6,7 +6,7 @@
 #![allow(dead_code)]
 
 use anneal_datasets::sample::Batch;
-use anneal_learners::algo::Learner;
+use anneal_learners::algorithm::Algorithm;
 use rand::{Rng, SeedableRng};
 use rand_distr::{Distribution, StandardNormal};
 
@@ -75,10 +75,11 @@ impl Toy {
     }
 
     /// `updates` updates of `l` on uniformly drawn mini-batches; every loss must stay finite.
-    pub fn train(&mut self, l: &mut Learner, updates: u64, seed: u64) {
-        let (od, ad, bs) = (OBS, ACT, l.cfg.batch_size);
-        let n = self.rew.len();
+    pub fn train(&mut self, l: &mut dyn Algorithm, updates: u64, seed: u64) {
         let mut noise = l.noise();
+        let (od, ad) = (OBS, ACT);
+        let bs = noise.eps.len() / ad;
+        let n = self.rew.len();
         let mut batch = Batch::new(bs, od, ad);
         for j in 0..updates {
             for k in 0..bs {

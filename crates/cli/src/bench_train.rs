@@ -4,7 +4,6 @@
 //! the same run with the same thread count. Prints a table; `--json FILE` writes the figures.
 
 use anneal_datasets::sample::Batch;
-use anneal_learners::algo::Learner;
 use anneal_learners::{Algo, Backend, TrainConfig};
 use anyhow::{Context, Result};
 use clap::Args;
@@ -84,10 +83,7 @@ fn measure(
     n: u64,
 ) -> Result<f64> {
     let device = backend.device()?;
-    let mut l = Learner::new(cfg, algo, obs, act, 0, &device);
-    if backend.fused() {
-        l.use_fused();
-    }
+    let mut l = anneal_learners::registry::build(cfg, algo, obs, act, 0, &device, backend.fused());
     let mut rng = rand::rngs::StdRng::seed_from_u64(1);
     let mut batch = Batch::new(cfg.batch_size, obs, act);
     for v in batch
@@ -105,7 +101,7 @@ fn measure(
     // Updates past J (past a baseline's warm-up), so every part of the update runs (τ
     // finite, KL in the value; CQL's and BEAR's actors on the critics, BRAC past its
     // behavior phase).
-    let j0 = l.schedule.bc_updates;
+    let j0 = l.schedule().bc_updates;
     for j in 0..warmup {
         noise.fill(0, j0 + j);
         l.update(j0 + j, &batch, &noise);

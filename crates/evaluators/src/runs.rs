@@ -6,8 +6,9 @@
 //! evaluation is `eval.json` ([`RunEval`]), `eval.csv` and `eval.png` in the run.
 
 use crate::{evaluate, EvalConfig, EvalReport, GaussianPolicy};
-use anneal_learners::algo::PolicyExport;
 use anneal_learners::checkpoint::{self, Kind};
+use anneal_learners::models::PolicyExport;
+use anneal_learners::registry::{self, ActingPolicy};
 use anneal_learners::run::{RunInfo, Selection};
 use anneal_learners::TrainConfig;
 use anyhow::{bail, Context, Result};
@@ -31,9 +32,10 @@ impl GaussianPolicy for Exported {
     }
 }
 
-/// What a checkpoint acts with: π (every algorithm with a policy network), or BCQ's
-/// VAE + perturbation + first critic (BCQ has no policy network; its action is a function of
-/// the state, so "mean action" and "sampled" are the same for it).
+/// What a checkpoint acts with (`anneal_learners::registry::acting_policy`): π (every
+/// algorithm with a policy network), or BCQ's VAE + perturbation + first critic (BCQ has no
+/// policy network; its action is a function of the state, so "mean action" and "sampled" are
+/// the same for it).
 pub enum CheckpointPolicy {
     Gaussian(Exported),
     Bcq(Box<anneal_learners::bcq::BcqPolicy>),
@@ -45,17 +47,12 @@ impl CheckpointPolicy {
         info: &RunInfo,
         cfg: &TrainConfig,
     ) -> Result<CheckpointPolicy, anneal_learners::LearnerError> {
-        Ok(match info.algo {
-            anneal_learners::Algo::Bcq => CheckpointPolicy::Bcq(Box::new(
-                anneal_learners::bcq::BcqPolicy::load(dir, cfg, info.obs_dim, info.act_dim)?,
-            )),
-            _ => CheckpointPolicy::Gaussian(Exported(checkpoint::load_policy(
-                dir,
-                cfg,
-                info.obs_dim,
-                info.act_dim,
-            )?)),
-        })
+        Ok(
+            match registry::acting_policy(info.algo, dir, cfg, info.obs_dim, info.act_dim)? {
+                ActingPolicy::Gaussian(p) => CheckpointPolicy::Gaussian(Exported(p)),
+                ActingPolicy::Bcq(p) => CheckpointPolicy::Bcq(p),
+            },
+        )
     }
 }
 
@@ -182,7 +179,7 @@ pub fn evaluate_run(a: &RunArgs, say: &mut dyn FnMut(&str)) -> Result<RunEval> {
     if chosen.is_empty() {
         bail!("{}: no checkpoint to evaluate", a.run.display());
     }
-    if info.algo == anneal_learners::Algo::Bcq && !a.deterministic {
+    if !registry::has_policy_network(info.algo) && !a.deterministic {
         bail!(
             "{}: BCQ has no Gaussian policy to sample from (it acts with the best of its \
              perturbed VAE samples); evaluate it without --sampled",

@@ -6,7 +6,7 @@
 //! - β_ψ by maximum likelihood, as in every algorithm here (it only feeds the KL figure).
 //! - Critics: `Σ_k mean (Q_k(s, a) − y)²` with `y = r + γ (1 − terminal) mean_k Q̄_k(s', a')`,
 //!   `a' ~ π(·|s')`, on plain tensors (as CRR, `crate::crr`).
-//! - The prior π_prior (`Extra::prior`, π's linear Gaussian family): advantage-weighted
+//! - The prior π_prior ([`Abm::prior`], π's linear Gaussian family): advantage-weighted
 //!   maximum likelihood with ABM's binary weight `f = 1[A(s, a) ≥ 0]`,
 //!   loss `−Σ_b f_b log π_prior(a_b | s_b) / max(1, Σ_b f_b)` ([`abm_prior_loss`]): the mean
 //!   over the kept transitions, so the prior's step does not shrink with the fraction the
@@ -24,24 +24,29 @@
 //!   stepped after the update by Adam at `actor_lr` on `η (ε − mean KL)` ([`eta_dual_step`]):
 //!   η grows while the KL exceeds ε = `abm_epsilon`.
 //! - Target critics: Polyak (update period 1). One backward pass over
-//!   `bc_loss + critic_loss + prior_loss + actor_loss` serves all optimisers
-//!   (`Learner::step_burn`).
+//!   `bc_loss + critic_loss + prior_loss + actor_loss` serves all optimisers.
 //!
 //! Where this differs from the ABM paper besides the advantage: the K = 4 critics of the
 //! ensemble, their mean everywhere (the paper has one critic), and the linear Gaussian policy
 //! and prior of C.2 (the paper's are MLPs). `UpdateStats::kl` is KL(π ‖ β), the figure every
 //! algorithm reports, not the trust region's KL(π ‖ prior).
 
-use crate::algo::{read_figures, update_figures, Learner, Noise, UpdateStats};
-use crate::config::TrainConfig;
-use crate::cql::ScalarAdam;
-use crate::crr::advantages;
+use crate::algorithm::{baseline_phase, warmup_schedule, Algorithm, Content, Noise, UpdateStats};
+use crate::config::{Algo, TrainConfig};
+use crate::crr::{advantages, critic_side};
 use crate::gaussian;
+use crate::models::{export, GaussianPolicy, PolicyExport};
+use crate::monitor::{Phase, TauSchedule};
+use crate::parts::{
+    floats_of, init_policy, policy_terms, read_figures, update_figures, BurnCritics, Ctx,
+    NamedScalar, Policies, ScalarAdam, Trained, POLICY_FILES,
+};
+use crate::LearnerError;
 use anneal_datasets::sample::Batch;
-use burn::module::Module;
 use burn::prelude::*;
+use std::path::Path;
 
-/// The name of log η in `Extra::scalars`.
+/// The name of log η in `scalars.json`.
 pub const LOG_ETA: &str = "abm_log_eta";
 /// The range log η is kept in.
 pub const LOG_ETA_RANGE: (f64, f64) = (-10.0, 10.0);
@@ -75,15 +80,48 @@ pub fn eta_dual_step(log_eta: &mut ScalarAdam, mean_kl: f64, epsilon: f64, lr: f
     log_eta.step_within(eta * (epsilon - mean_kl), lr, adam_eps, lo, hi);
 }
 
-impl Learner {
+/// ABM+SVG: π, β, the critic ensemble, the prior and log η.
+pub struct Abm {
+    pub ctx: Ctx,
+    pub pol: Policies,
+    pub critics: BurnCritics,
+    /// π_prior, trained at `abm_prior_lr`.
+    pub prior: Trained<GaussianPolicy>,
+    pub log_eta: NamedScalar,
+    pub schedule: TauSchedule,
+}
+
+impl Abm {
+    /// The prior from seed + 17.
+    pub fn new(ctx: Ctx, seed: u64) -> Self {
+        let prior = init_policy(&ctx, seed.wrapping_add(17));
+        Abm {
+            pol: Policies::init(&ctx, seed),
+            critics: BurnCritics::init(&ctx, seed),
+            prior: Trained::new(&ctx, prior, ctx.cfg.abm_prior_lr),
+            log_eta: NamedScalar::new(LOG_ETA, 0.0),
+            schedule: warmup_schedule(0, ctx.cfg.tau_every),
+            ctx,
+        }
+    }
+
     /// One ABM+SVG update (module doc).
-    pub(crate) fn update_abm(&mut self, _j: u64, batch: &Batch, noise: &Noise) -> UpdateStats {
-        let terms = self.policy_terms(batch, noise);
-        let side = self.crr_critic_side(batch, noise, &terms, false);
+    fn step(&mut self, batch: &Batch, noise: &Noise) -> UpdateStats {
+        let (ctx, pol, critics) = (&self.ctx, &mut self.pol, &mut self.critics);
+        let cfg = &ctx.cfg;
+        let terms = policy_terms(
+            ctx,
+            &pol.actor.module,
+            &pol.behavior.module,
+            batch,
+            noise,
+            true,
+        );
+        let side = critic_side(ctx, pol, critics, batch, noise, &terms, false);
         let w = abm_weights(side.q_data, side.q_samples);
 
         // ── The prior: maximum likelihood on the transitions with A ≥ 0. ──
-        let prior = self.extra.prior.as_ref().expect("ABM has a prior");
+        let prior = &self.prior.module;
         let prior_mu = prior.mean(terms.s.clone());
         let prior_ls = prior.log_std();
         let lp_prior = gaussian::log_prob(prior_mu.clone(), prior_ls.clone(), terms.a.clone());
@@ -91,13 +129,12 @@ impl Learner {
 
         // ── The policy: SVG(0) with η KL(π ‖ prior), prior detached. ──
         let log_eta = self
-            .extra
-            .scalar_value(LOG_ETA, 0.0)
+            .log_eta
+            .adam
+            .value
             .clamp(LOG_ETA_RANGE.0, LOG_ETA_RANGE.1);
         let eta = log_eta.exp();
-        let q_pi = self
-            .critic
-            .clone()
+        let q_pi = critics
             .no_grad()
             .forward(terms.s.clone(), terms.a_pi.clone()); // [K, B]
         let kl_prior = gaussian::kl(
@@ -118,21 +155,71 @@ impl Learner {
             terms.kl.clone(),
             vec![kl_prior.detach().mean()],
         );
-        self.step_burn(
-            terms.bc_loss + side.critic_loss + prior_loss + actor_loss,
-            true,
-        );
-        let (stats, f) = read_figures(figures);
+        let mut grads = (terms.bc_loss + side.critic_loss + prior_loss + actor_loss).backward();
+        pol.step(&mut grads);
+        critics.step(&mut grads, cfg.polyak);
+        self.prior.step(&mut grads);
+        let (stats, [kl_to_prior]) = read_figures::<1>(figures);
 
         // ── η's dual step on this update's KL(π ‖ prior). ──
-        let (eps, lr, adam_eps) = (self.cfg.abm_epsilon, self.cfg.actor_lr, self.cfg.adam_eps);
-        eta_dual_step(
-            self.extra.scalar(LOG_ETA, 0.0),
-            f[6] as f64,
-            eps,
-            lr,
-            adam_eps,
-        );
+        let (eps, lr, adam_eps) = (cfg.abm_epsilon, cfg.actor_lr, cfg.adam_eps);
+        eta_dual_step(&mut self.log_eta.adam, kl_to_prior, eps, lr, adam_eps);
         stats
+    }
+}
+
+impl Algorithm for Abm {
+    fn algo(&self) -> Algo {
+        Algo::Abm
+    }
+    fn noise(&self) -> Noise {
+        let cfg = &self.ctx.cfg;
+        let ad = self.ctx.act_dim;
+        Noise::with_extra(cfg.batch_size, ad, noise_len(cfg, cfg.batch_size, ad))
+    }
+    fn update(&mut self, _j: u64, batch: &Batch, noise: &Noise) -> UpdateStats {
+        self.step(batch, noise)
+    }
+    fn schedule(&self) -> &TauSchedule {
+        &self.schedule
+    }
+    fn schedule_mut(&mut self) -> &mut TauSchedule {
+        &mut self.schedule
+    }
+    fn phase_name(&self, phase: Phase) -> String {
+        baseline_phase(Algo::Abm, phase)
+    }
+    fn save(&self, dir: &Path) -> Result<(), LearnerError> {
+        self.pol.save(dir)?;
+        self.critics.save(dir)?;
+        self.prior.save(dir, "prior")?;
+        self.log_eta.save(dir)
+    }
+    fn load(&mut self, dir: &Path) -> Result<(), LearnerError> {
+        self.pol.load(dir)?;
+        self.critics.load(dir)?;
+        self.prior.load(dir, "prior")?;
+        self.log_eta.load(dir)
+    }
+    fn acting_files(&self) -> &'static [&'static str] {
+        &POLICY_FILES
+    }
+    fn actor(&self) -> Option<PolicyExport> {
+        Some(export(&self.pol.actor.module))
+    }
+    fn behavior(&self) -> PolicyExport {
+        export(&self.pol.behavior.module)
+    }
+    fn content(&self) -> Content {
+        let mut floats = Vec::new();
+        floats_of(&self.pol.actor.module, &mut floats);
+        floats_of(&self.pol.behavior.module, &mut floats);
+        floats_of(self.critics.q(), &mut floats);
+        floats_of(&self.critics.target, &mut floats);
+        floats_of(&self.prior.module, &mut floats);
+        Content {
+            floats,
+            scalars: vec![(LOG_ETA, self.log_eta.adam.value)],
+        }
     }
 }

@@ -14,7 +14,7 @@
 //! 3. The perturbation model ξ_φ: `−mean Q_1(s, ξ_φ(s, D(s, z)))` with the decoded action
 //!    detached, through a no-grad view of the first critic (the official `critic.q1`).
 //! 4. β_ψ by maximum likelihood, as in every algorithm here (it only feeds the KL figure,
-//!    which is reported as 0: BCQ has no π); π (`Learner::actor`) is not used.
+//!    which is reported as 0: BCQ has no π, and [`Bcq`] holds none).
 //! 5. One backward pass over the sum of the four losses; Adam steps of β, the critics (then
 //!    their Polyak target), the VAE (`vae_lr`) and ξ_φ (`actor_lr`, then its Polyak target).
 //!
@@ -34,16 +34,24 @@
 //! VAE, then the critics, then the actor in turn, each on the networks the previous step left),
 //! so the actor sees the critics before, not after, this update's critic step.
 
-use crate::algo::{behavior_loss, read_figures, update_figures, Learner, Noise, UpdateStats};
-use crate::baselines::{clipped_latent, repeat_rows, Draws, Mlp, Vae};
-use crate::config::TrainConfig;
-use crate::models::CriticEnsemble;
+use crate::algorithm::{baseline_phase, warmup_schedule, Algorithm, Content, Noise, UpdateStats};
+use crate::config::{Algo, TrainConfig};
+use crate::models::{
+    clipped_latent, export, CriticEnsemble, GaussianPolicy, Mlp, PolicyExport, Vae,
+};
+use crate::monitor::{Phase, TauSchedule};
+pub use crate::parts::soft_clipped_max;
+use crate::parts::{
+    behavior_loss, floats_of, init_behavior, load_module, read_figures, repeat_rows, save_module,
+    update_figures, BurnCritics, Ctx, Draws, Trained,
+};
 use crate::LearnerError;
 use anneal_datasets::sample::Batch;
 use burn::module::Module;
 use burn::prelude::*;
 use rand::SeedableRng;
 use rand_distr::{Distribution, StandardNormal};
+use std::path::Path;
 
 /// How many extra standard normals one update draws: the VAE's ε `[B, L]`, the latents of
 /// the N target samples at s' `[B·N, L]` and of the N candidates at s `[B·N, L]` (L = 2·dim A).
@@ -64,16 +72,6 @@ pub fn perturbation(model: &Mlp, s: Tensor<2>, a: Tensor<2>, phi: f64, bound: f6
 pub fn perturb(model: &Mlp, s: Tensor<2>, a: Tensor<2>, phi: f64, bound: f64) -> Tensor<2> {
     let xi = perturbation(model, s, a.clone(), phi, bound);
     (a + xi).clamp(-bound, bound)
-}
-
-/// The value of each state from the critics at N sampled actions (BCQ's and BEAR's target):
-/// `max_j [λ min_k q_{k,(i,j)} + (1 − λ) max_k q_{k,(i,j)}]` for `q [K, B·N]` whose column
-/// `i·N + j` is sample j of state i (the layout of [`repeat_rows`]); `[B]`.
-pub fn soft_clipped_max(q: Tensor<2>, lambda: f64, n: usize) -> Tensor<1> {
-    let [_, bn] = q.dims();
-    assert!(n > 0 && bn % n == 0, "{bn} columns are not B groups of {n}");
-    let mixed = q.clone().min_dim(0).mul_scalar(lambda) + q.max_dim(0).mul_scalar(1.0 - lambda);
-    mixed.reshape([bn / n, n]).max_dim(1).squeeze_dim::<1>(1)
 }
 
 /// The ensemble's first critic alone (K = 1), sharing its weights' values: Q_1, the critic
@@ -117,44 +115,75 @@ fn perturb_sizes(cfg: &TrainConfig, obs_dim: usize, act_dim: usize) -> Vec<usize
     sizes
 }
 
-impl Learner {
-    /// One BCQ update (module doc).
-    pub(crate) fn update_bcq(&mut self, _j: u64, batch: &Batch, noise: &Noise) -> UpdateStats {
-        let (b, od, ad) = (batch.size, self.obs_dim, self.act_dim);
-        let n = self.cfg.bcq_samples;
-        let (phi, bound) = (self.cfg.bcq_phi, self.cfg.action_bound);
-        let p = self.plain.clone();
-        let dev = self.device.clone();
-        // β's loss alone, not `policy_terms`: π takes no part in BCQ (see `behavior_loss`).
-        let s = self.tensor2(&batch.obs, b, od, &dev);
-        let a = self.tensor2(&batch.actions, b, ad, &dev);
-        let bc_loss = behavior_loss(
-            self.behavior.mean(s.clone()),
-            self.behavior.log_std(),
-            a.clone(),
+/// BCQ: β_ψ (for the KL figure), the critic ensemble, the VAE of the data's actions, and the
+/// perturbation model ξ_φ with its Polyak target. No policy network.
+pub struct Bcq {
+    pub ctx: Ctx,
+    pub behavior: Trained<GaussianPolicy>,
+    pub critics: BurnCritics,
+    pub vae: Trained<Vae>,
+    pub perturb: Trained<Mlp>,
+    /// ξ̄, plain.
+    pub perturb_target: Mlp,
+    pub schedule: TauSchedule,
+}
+
+/// What every checkpoint of a BCQ run keeps: what [`BcqPolicy`] acts through (and β).
+pub const ACTING_FILES: [&str; 4] = ["behavior.bpk", "vae.bpk", "perturb.bpk", "critic.bpk"];
+
+impl Bcq {
+    /// β from seed + 2, the critics from seed + 3, the VAE from seed + 11, ξ_φ from seed + 13.
+    pub fn new(ctx: Ctx, seed: u64) -> Self {
+        let cfg = &ctx.cfg;
+        let vae = Vae::init(
+            cfg,
+            ctx.obs_dim,
+            ctx.act_dim,
+            seed.wrapping_add(11),
+            &ctx.device,
         );
-        let vae = self.extra.vae.as_ref().expect("BCQ has a VAE");
-        let perturb_model = self
-            .extra
-            .perturb
-            .as_ref()
-            .expect("BCQ has a perturbation model");
-        let perturb_target = self
-            .extra
-            .perturb_target
-            .as_ref()
-            .expect("BCQ has a perturbation target");
+        let perturb = Mlp::init(
+            &perturb_sizes(cfg, ctx.obs_dim, ctx.act_dim),
+            seed.wrapping_add(13),
+            &ctx.device,
+        );
+        Bcq {
+            behavior: init_behavior(&ctx, seed),
+            critics: BurnCritics::init(&ctx, seed),
+            vae: Trained::new(&ctx, vae, cfg.vae_lr),
+            perturb_target: perturb.valid(),
+            perturb: Trained::new(&ctx, perturb, cfg.actor_lr),
+            schedule: warmup_schedule(0, cfg.tau_every),
+            ctx,
+        }
+    }
+
+    /// One BCQ update (module doc).
+    fn step(&mut self, batch: &Batch, noise: &Noise) -> UpdateStats {
+        let ctx = &self.ctx;
+        let (b, od, ad) = (batch.size, ctx.obs_dim, ctx.act_dim);
+        let n = ctx.cfg.bcq_samples;
+        let (phi, bound) = (ctx.cfg.bcq_phi, ctx.cfg.action_bound);
+        let p = ctx.plain.clone();
+        let dev = ctx.device.clone();
+        // β's loss alone (BCQ has no π).
+        let (s, a) = ctx.states_actions(batch);
+        let beta = &self.behavior.module;
+        let bc_loss = behavior_loss(beta.mean(s.clone()), beta.log_std(), a.clone());
+        let vae = &self.vae.module;
+        let perturb_model = &self.perturb.module;
+        let perturb_target = &self.perturb_target;
         let lat = vae.latent;
         let mut d = Draws::new(&noise.extra);
 
         // ── 1. The VAE of the data's actions. ──
-        let eps = self.tensor2(d.take(b * lat), b, lat, &dev);
+        let eps = ctx.tensor2(d.take(b * lat), b, lat, &dev);
         let vae_loss = vae.loss(s.clone(), a.clone(), eps);
 
         // ── 2. Critics: y = r + γ (1 − terminal) max_j soft-clipped Q̄(s', ξ̄(s', D(s', z_j))). ──
         let vae_p = vae.valid();
-        let s2_rep = repeat_rows(self.tensor2(&batch.next_obs, b, od, &p), n);
-        let z2 = self.tensor2(&clipped_latent(d.take(b * n * lat)), b * n, lat, &p);
+        let s2_rep = repeat_rows(ctx.tensor2(&batch.next_obs, b, od, &p), n);
+        let z2 = ctx.tensor2(&clipped_latent(d.take(b * n * lat)), b * n, lat, &p);
         let a2 = perturb(
             perturb_target,
             s2_rep.clone(),
@@ -162,15 +191,14 @@ impl Learner {
             phi,
             bound,
         );
-        let q2 = self.target.forward(s2_rep, a2); // [K, B·N]
-        let y = self.bootstrap(batch, soft_clipped_max(q2, self.cfg.target_lambda, n));
-        let q = self.critic.forward(s.clone(), a.clone()); // [K, B]
-        let critic_loss = (q - y.unsqueeze::<2>()).square().mean_dim(1).sum();
+        let q2 = self.critics.target.forward(s2_rep, a2); // [K, B·N]
+        let y = ctx.bootstrap(batch, soft_clipped_max(q2, ctx.cfg.target_lambda, n));
+        let (critic_loss, _) = self.critics.td_loss(s.clone(), a.clone(), y);
 
         // ── N decoded candidates per state at s (plain: constants for ξ_φ and the critics). ──
-        let s_p = self.tensor2(&batch.obs, b, od, &p);
+        let s_p = ctx.tensor2(&batch.obs, b, od, &p);
         let s_rep = repeat_rows(s_p.clone(), n);
-        let z = self.tensor2(&clipped_latent(d.take(b * n * lat)), b * n, lat, &p);
+        let z = ctx.tensor2(&clipped_latent(d.take(b * n * lat)), b * n, lat, &p);
         let cand = vae_p.decode(s_rep.clone(), z); // [B·N, A]
 
         // ── 3. ξ_φ: −mean Q_1(s, ξ_φ(s, D(s, z))), one decoded sample per state (detached). ──
@@ -186,11 +214,11 @@ impl Learner {
             phi,
             bound,
         );
-        let q1_view = first_critic(&self.critic.clone().no_grad());
+        let q1_view = first_critic(&self.critics.no_grad());
         let actor_loss = q1_view.forward(s.clone(), a_actor).mean().neg();
 
         // ── The figures at BCQ's chosen actions (the argmax of Q_1 over the N candidates). ──
-        let critic_p = self.critic.valid();
+        let critic_p = self.critics.q().valid();
         let chosen = choose(
             &first_critic(&critic_p),
             &perturb_model.valid(),
@@ -212,9 +240,16 @@ impl Learner {
         );
 
         // ── 4–5. One backward pass over the sum; each loss reaches only its own parameters. ──
-        self.step_burn(bc_loss + vae_loss + critic_loss + actor_loss, true);
+        let mut grads = (bc_loss + vae_loss + critic_loss + actor_loss).backward();
+        let polyak = ctx.cfg.polyak;
+        self.behavior.step(&mut grads);
+        self.critics.step(&mut grads, polyak);
+        self.vae.step(&mut grads);
+        self.perturb.step(&mut grads);
+        let target = std::mem::replace(&mut self.perturb_target, self.perturb.module.valid());
+        self.perturb_target = crate::models::polyak(target, &self.perturb.module, polyak);
 
-        read_figures(figures).0
+        read_figures::<0>(figures).0
     }
 }
 
@@ -234,8 +269,8 @@ pub struct BcqPolicy {
 }
 
 impl BcqPolicy {
-    /// From a checkpoint directory (files vae.bpk, perturb.bpk, critic.bpk; `Extra::save` and
-    /// checkpoint.rs write them and keep them in every checkpoint of a BCQ run).
+    /// From a checkpoint directory (files vae.bpk, perturb.bpk, critic.bpk: [`ACTING_FILES`],
+    /// kept in every checkpoint of a BCQ run).
     pub fn load(
         dir: &std::path::Path,
         cfg: &TrainConfig,
@@ -279,23 +314,18 @@ impl BcqPolicy {
     }
 
     /// From a live learner (for tests).
-    pub fn from_learner(l: &Learner) -> BcqPolicy {
+    pub fn from_learner(l: &Bcq) -> BcqPolicy {
         let device = Device::flex();
-        let vae = l.extra.vae.as_ref().expect("a BCQ learner has a VAE");
-        let perturb = l
-            .extra
-            .perturb
-            .as_ref()
-            .expect("a BCQ learner has a perturbation model");
+        let cfg = &l.ctx.cfg;
         BcqPolicy {
-            vae: vae.valid().to_device(&device),
-            perturb: perturb.valid().to_device(&device),
-            q1: first_critic(&l.critic.valid()).to_device(&device),
-            phi: l.cfg.bcq_phi,
-            bound: l.cfg.action_bound,
-            samples: l.cfg.bcq_samples,
-            obs_dim: l.obs_dim,
-            act_dim: l.act_dim,
+            vae: l.vae.module.valid().to_device(&device),
+            perturb: l.perturb.module.valid().to_device(&device),
+            q1: first_critic(&l.critics.q().valid()).to_device(&device),
+            phi: cfg.bcq_phi,
+            bound: cfg.action_bound,
+            samples: cfg.bcq_samples,
+            obs_dim: l.ctx.obs_dim,
+            act_dim: l.ctx.act_dim,
             device,
         }
     }
@@ -351,4 +381,64 @@ fn obs_seed(obs: &[f32]) -> u64 {
     h ^= h >> 27;
     h = h.wrapping_mul(0x94d0_49bb_1331_11eb);
     h ^ (h >> 31)
+}
+
+impl Algorithm for Bcq {
+    fn algo(&self) -> Algo {
+        Algo::Bcq
+    }
+    fn noise(&self) -> Noise {
+        let cfg = &self.ctx.cfg;
+        let ad = self.ctx.act_dim;
+        Noise::with_extra(cfg.batch_size, ad, noise_len(cfg, cfg.batch_size, ad))
+    }
+    fn update(&mut self, _j: u64, batch: &Batch, noise: &Noise) -> UpdateStats {
+        self.step(batch, noise)
+    }
+    fn schedule(&self) -> &TauSchedule {
+        &self.schedule
+    }
+    fn schedule_mut(&mut self) -> &mut TauSchedule {
+        &mut self.schedule
+    }
+    fn phase_name(&self, phase: Phase) -> String {
+        baseline_phase(Algo::Bcq, phase)
+    }
+    fn save(&self, dir: &Path) -> Result<(), LearnerError> {
+        self.behavior.save(dir, "behavior")?;
+        self.critics.save(dir)?;
+        self.vae.save(dir, "vae")?;
+        self.perturb.save(dir, "perturb")?;
+        save_module(&self.perturb_target, dir, "perturb-target")
+    }
+    fn load(&mut self, dir: &Path) -> Result<(), LearnerError> {
+        self.behavior.load(dir, "behavior")?;
+        self.critics.load(dir)?;
+        self.vae.load(dir, "vae")?;
+        self.perturb.load(dir, "perturb")?;
+        self.perturb_target = load_module(self.perturb_target.clone(), dir, "perturb-target")?;
+        Ok(())
+    }
+    fn acting_files(&self) -> &'static [&'static str] {
+        &ACTING_FILES
+    }
+    fn actor(&self) -> Option<PolicyExport> {
+        None
+    }
+    fn behavior(&self) -> PolicyExport {
+        export(&self.behavior.module)
+    }
+    fn content(&self) -> Content {
+        let mut floats = Vec::new();
+        floats_of(&self.behavior.module, &mut floats);
+        floats_of(self.critics.q(), &mut floats);
+        floats_of(&self.critics.target, &mut floats);
+        floats_of(&self.vae.module, &mut floats);
+        floats_of(&self.perturb.module, &mut floats);
+        floats_of(&self.perturb_target, &mut floats);
+        Content {
+            floats,
+            scalars: Vec::new(),
+        }
+    }
 }

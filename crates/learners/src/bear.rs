@@ -3,7 +3,7 @@
 //!
 //! One update (after the official `BEAR.train`, github.com/aviralkumar2907/BEAR, `mode='auto'`,
 //! `version='0'`):
-//! 1. The VAE of the data's actions (`crate::baselines::Vae`), as in BCQ.
+//! 1. The VAE of the data's actions (`crate::models::Vae`), as in BCQ.
 //! 2. Critics: N = `bcq_samples` actions `a'_j = μ(s') + σ ε_j` of π per next state,
 //!    `y = r + γ (1 − terminal) max_j [λ min_k Q̄_k(s', a'_j) + (1 − λ) max_k Q̄_k(s', a'_j)]`
 //!    (`crate::bcq::soft_clipped_max`, λ = `target_lambda`), on plain tensors; loss
@@ -39,16 +39,21 @@
 //! pass on this update's networks (the official code steps the VAE, the critics and the actor
 //! in turn).
 
-use crate::algo::{read_figures, update_figures, Learner, Noise, UpdateStats};
-use crate::baselines::{clipped_latent, repeat_rows, Draws};
-use crate::bcq::soft_clipped_max;
-use crate::config::{MmdKernel, TrainConfig};
-use crate::monitor::Phase;
+use crate::algorithm::{baseline_phase, warmup_schedule, Algorithm, Content, Noise, UpdateStats};
+use crate::config::{Algo, MmdKernel, TrainConfig};
+use crate::models::{clipped_latent, export, PolicyExport, Vae};
+use crate::monitor::{Phase, TauSchedule};
+use crate::parts::{
+    floats_of, policy_terms, read_figures, repeat_rows, soft_clipped_max, update_figures,
+    BurnCritics, Ctx, Draws, NamedScalar, Policies, Trained, POLICY_FILES,
+};
+use crate::LearnerError;
 use anneal_datasets::sample::Batch;
 use burn::module::Module;
 use burn::prelude::*;
+use std::path::Path;
 
-/// The name of log α in `Extra::scalars`.
+/// The name of log α in `scalars.json`.
 pub const LOG_ALPHA: &str = "bear_log_alpha";
 
 /// How many extra standard normals one update draws: the VAE's ε `[B, L]`, π's N target
@@ -89,56 +94,88 @@ pub fn mmd(x: Tensor<3>, y: Tensor<3>, kernel: MmdKernel, sigma: f64) -> Tensor<
     (kxx + kyy - kxy.mul_scalar(2.0)).add_scalar(1e-6).sqrt()
 }
 
-impl Learner {
+/// BEAR: π, β, the critic ensemble, the VAE of the data's actions and log α.
+pub struct Bear {
+    pub ctx: Ctx,
+    pub pol: Policies,
+    pub critics: BurnCritics,
+    pub vae: Trained<Vae>,
+    pub log_alpha: NamedScalar,
+    /// The warm-up of `bear_warmup` updates (the actor on the MMD alone).
+    pub schedule: TauSchedule,
+}
+
+impl Bear {
+    /// The VAE from seed + 11.
+    pub fn new(ctx: Ctx, seed: u64) -> Self {
+        let cfg = &ctx.cfg;
+        let vae = Vae::init(
+            cfg,
+            ctx.obs_dim,
+            ctx.act_dim,
+            seed.wrapping_add(11),
+            &ctx.device,
+        );
+        Bear {
+            pol: Policies::init(&ctx, seed),
+            critics: BurnCritics::init(&ctx, seed),
+            vae: Trained::new(&ctx, vae, cfg.vae_lr),
+            log_alpha: NamedScalar::new(LOG_ALPHA, 0.0),
+            schedule: warmup_schedule(cfg.bear_warmup, cfg.tau_every),
+            ctx,
+        }
+    }
+
     /// One BEAR update (module doc).
-    pub(crate) fn update_bear(&mut self, j: u64, batch: &Batch, noise: &Noise) -> UpdateStats {
-        let (b, od, ad) = (batch.size, self.obs_dim, self.act_dim);
-        let (n, m) = (self.cfg.bcq_samples, self.cfg.bear_mmd_samples);
-        let k = self.cfg.num_critics;
-        let p = self.plain.clone();
-        let dev = self.device.clone();
-        let terms = self.policy_terms(batch, noise);
-        let vae = self.extra.vae.as_ref().expect("BEAR has a VAE");
+    fn step(&mut self, j: u64, batch: &Batch, noise: &Noise) -> UpdateStats {
+        let (ctx, pol, critics) = (&self.ctx, &mut self.pol, &mut self.critics);
+        let cfg = &ctx.cfg;
+        let (b, od, ad) = (batch.size, ctx.obs_dim, ctx.act_dim);
+        let (n, m) = (cfg.bcq_samples, cfg.bear_mmd_samples);
+        let k = cfg.num_critics;
+        let p = ctx.plain.clone();
+        let dev = ctx.device.clone();
+        let terms = policy_terms(
+            ctx,
+            &pol.actor.module,
+            &pol.behavior.module,
+            batch,
+            noise,
+            true,
+        );
+        let vae = &self.vae.module;
         let lat = vae.latent;
         let mut d = Draws::new(&noise.extra);
-        let log_alpha = self.extra.scalar_value(LOG_ALPHA, 0.0).clamp(-5.0, 10.0);
+        let log_alpha = self.log_alpha.adam.value.clamp(-5.0, 10.0);
         let alpha = log_alpha.exp();
 
         // ── 1. The VAE of the data's actions. ──
-        let eps = self.tensor2(d.take(b * lat), b, lat, &dev);
+        let eps = ctx.tensor2(d.take(b * lat), b, lat, &dev);
         let vae_loss = vae.loss(terms.s.clone(), terms.a.clone(), eps);
 
         // ── 2. Critics: y = r + γ (1 − terminal) max_j soft-clipped Q̄(s', a'_j), a'_j ~ π. ──
-        let actor_p = self.actor.valid();
-        let s2_rep = repeat_rows(self.tensor2(&batch.next_obs, b, od, &p), n);
-        let e2 = self.tensor2(d.take(b * n * ad), b * n, ad, &p);
+        let actor_p = pol.actor.module.valid();
+        let s2_rep = repeat_rows(ctx.tensor2(&batch.next_obs, b, od, &p), n);
+        let e2 = ctx.tensor2(d.take(b * n * ad), b * n, ad, &p);
         let a2 = actor_p.mean(s2_rep.clone()) + actor_p.log_std().exp().unsqueeze::<2>() * e2;
-        let q2 = self.target.forward(s2_rep, a2); // [K, B·N]
-        let y = self.bootstrap(batch, soft_clipped_max(q2, self.cfg.target_lambda, n));
-        let q = self.critic.forward(terms.s.clone(), terms.a.clone()); // [K, B]
-        let critic_loss = (q - y.unsqueeze::<2>()).square().mean_dim(1).sum();
+        let q2 = critics.target.forward(s2_rep, a2); // [K, B·N]
+        let y = ctx.bootstrap(batch, soft_clipped_max(q2, cfg.target_lambda, n));
+        let (critic_loss, _) = critics.td_loss(terms.s.clone(), terms.a.clone(), y);
 
         // ── 3. The actor: M samples of π (the first is terms.a_pi) against M of the VAE. ──
-        let mut e = vec![self.tensor2(&noise.eps, b, ad, &dev).reshape([b, 1, ad])];
+        let mut e = vec![ctx.tensor2(&noise.eps, b, ad, &dev).reshape([b, 1, ad])];
         if m > 1 {
-            let rest = self.tensor2(d.take(b * (m - 1) * ad), b, (m - 1) * ad, &dev);
+            let rest = ctx.tensor2(d.take(b * (m - 1) * ad), b, (m - 1) * ad, &dev);
             e.push(rest.reshape([b, m - 1, ad]));
         }
         let e = Tensor::cat(e, 1); // [B, M, A]
         let y_pi = terms.mu.clone().unsqueeze_dim::<3>(1)
             + terms.log_std.clone().exp().reshape([1, 1, ad]) * e; // [B, M, A]
-        let s_rep_p = repeat_rows(self.tensor2(&batch.obs, b, od, &p), m);
-        let z = self.tensor2(&clipped_latent(d.take(b * m * lat)), b * m, lat, &p);
+        let s_rep_p = repeat_rows(ctx.tensor2(&batch.obs, b, od, &p), m);
+        let z = ctx.tensor2(&clipped_latent(d.take(b * m * lat)), b * m, lat, &p);
         let x_vae = Tensor::<3>::from_inner(vae.valid().decode(s_rep_p, z).reshape([b, m, ad]));
-        let mmd_s = mmd(
-            x_vae,
-            y_pi.clone(),
-            self.cfg.bear_kernel,
-            self.cfg.bear_mmd_sigma,
-        ); // [B]
-        let q_pi = self
-            .critic
-            .clone()
+        let mmd_s = mmd(x_vae, y_pi.clone(), cfg.bear_kernel, cfg.bear_mmd_sigma); // [B]
+        let q_pi = critics
             .no_grad()
             .forward(repeat_rows(terms.s.clone(), m), y_pi.reshape([b * m, ad]))
             .reshape([k, b, m]);
@@ -164,13 +201,72 @@ impl Learner {
         );
 
         // ── 4–5. One backward pass over the sum; each loss reaches only its own parameters. ──
-        self.step_burn(terms.bc_loss + vae_loss + critic_loss + actor_loss, true);
+        let mut grads = (terms.bc_loss + vae_loss + critic_loss + actor_loss).backward();
+        pol.step(&mut grads);
+        critics.step(&mut grads, cfg.polyak);
+        self.vae.step(&mut grads);
 
-        let (stats, f) = read_figures(figures);
+        let (stats, [mmd_mean]) = read_figures::<1>(figures);
         // ── 6. The dual step: d(−lagrange_loss)/d log α = −α (mean mmd − ε). ──
-        let (lr, adam_eps, thr) = (self.cfg.actor_lr, self.cfg.adam_eps, self.cfg.bear_epsilon);
-        let la = self.extra.scalar(LOG_ALPHA, 0.0);
-        la.step_within(-alpha * (f[6] as f64 - thr), lr, adam_eps, -5.0, 10.0);
+        let (lr, adam_eps, thr) = (cfg.actor_lr, cfg.adam_eps, cfg.bear_epsilon);
+        let la = &mut self.log_alpha.adam;
+        la.step_within(-alpha * (mmd_mean - thr), lr, adam_eps, -5.0, 10.0);
         stats
+    }
+}
+
+impl Algorithm for Bear {
+    fn algo(&self) -> Algo {
+        Algo::Bear
+    }
+    fn noise(&self) -> Noise {
+        let cfg = &self.ctx.cfg;
+        let ad = self.ctx.act_dim;
+        Noise::with_extra(cfg.batch_size, ad, noise_len(cfg, cfg.batch_size, ad))
+    }
+    fn update(&mut self, j: u64, batch: &Batch, noise: &Noise) -> UpdateStats {
+        self.step(j, batch, noise)
+    }
+    fn schedule(&self) -> &TauSchedule {
+        &self.schedule
+    }
+    fn schedule_mut(&mut self) -> &mut TauSchedule {
+        &mut self.schedule
+    }
+    fn phase_name(&self, phase: Phase) -> String {
+        baseline_phase(Algo::Bear, phase)
+    }
+    fn save(&self, dir: &Path) -> Result<(), LearnerError> {
+        self.pol.save(dir)?;
+        self.critics.save(dir)?;
+        self.vae.save(dir, "vae")?;
+        self.log_alpha.save(dir)
+    }
+    fn load(&mut self, dir: &Path) -> Result<(), LearnerError> {
+        self.pol.load(dir)?;
+        self.critics.load(dir)?;
+        self.vae.load(dir, "vae")?;
+        self.log_alpha.load(dir)
+    }
+    fn acting_files(&self) -> &'static [&'static str] {
+        &POLICY_FILES
+    }
+    fn actor(&self) -> Option<PolicyExport> {
+        Some(export(&self.pol.actor.module))
+    }
+    fn behavior(&self) -> PolicyExport {
+        export(&self.pol.behavior.module)
+    }
+    fn content(&self) -> Content {
+        let mut floats = Vec::new();
+        floats_of(&self.pol.actor.module, &mut floats);
+        floats_of(&self.pol.behavior.module, &mut floats);
+        floats_of(self.critics.q(), &mut floats);
+        floats_of(&self.critics.target, &mut floats);
+        floats_of(&self.vae.module, &mut floats);
+        Content {
+            floats,
+            scalars: vec![(LOG_ALPHA, self.log_alpha.adam.value)],
+        }
     }
 }

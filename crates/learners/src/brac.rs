@@ -22,14 +22,20 @@
 //! critics where the official code has 2. The closed-form KL(π ‖ β) is still reported in
 //! `metrics.csv`, as for every algorithm.
 
-use crate::algo::{behavior_loss, read_figures, update_figures, Learner, Noise, UpdateStats};
-use crate::baselines::{mean_groups, repeat_rows, Draws};
-use crate::config::{BracVariant, TrainConfig};
+use crate::algorithm::{baseline_phase, warmup_schedule, Algorithm, Content, Noise, UpdateStats};
+use crate::config::{Algo, BracVariant, TrainConfig};
 use crate::gaussian;
-use crate::monitor::Phase;
+use crate::models::{export, PolicyExport};
+use crate::monitor::{Phase, TauSchedule};
+use crate::parts::{
+    behavior_loss, floats_of, mean_groups, next_side, policy_terms, read_figures, repeat_rows,
+    update_figures, BurnCritics, Ctx, Draws, NamedScalar, Policies, POLICY_FILES,
+};
+use crate::LearnerError;
 use anneal_datasets::sample::Batch;
 use burn::module::Module;
 use burn::prelude::*;
+use std::path::Path;
 
 /// How many extra standard normals one update draws: n samples of π at s' and at s.
 pub fn noise_len(cfg: &TrainConfig, batch: usize, act_dim: usize) -> usize {
@@ -47,76 +53,97 @@ pub fn alpha_dual_grad(alpha: f64, epsilon: f64, divergence: f64) -> f64 {
     alpha * (epsilon - divergence)
 }
 
-const LOG_ALPHA: &str = "brac_log_alpha";
+/// The name of log α in `scalars.json` (the adaptive variant).
+pub const LOG_ALPHA: &str = "brac_log_alpha";
 
-impl Learner {
+/// BRAC: π, β (fitted first, then frozen), the critic ensemble and, in the adaptive variant,
+/// log α.
+pub struct Brac {
+    pub ctx: Ctx,
+    pub pol: Policies,
+    pub critics: BurnCritics,
+    /// log α, for `BracVariant::Adaptive` (from ln `brac_alpha`).
+    pub log_alpha: Option<NamedScalar>,
+    /// Phase 1: `brac_behavior_updates` updates of β alone.
+    pub schedule: TauSchedule,
+}
+
+impl Brac {
+    pub fn new(ctx: Ctx, seed: u64) -> Self {
+        let cfg = &ctx.cfg;
+        Brac {
+            pol: Policies::init(&ctx, seed),
+            critics: BurnCritics::init(&ctx, seed),
+            log_alpha: (cfg.brac_variant == BracVariant::Adaptive)
+                .then(|| NamedScalar::new(LOG_ALPHA, cfg.brac_alpha.max(1e-8).ln())),
+            schedule: warmup_schedule(cfg.brac_behavior_updates, cfg.tau_every),
+            ctx,
+        }
+    }
+
     /// BRAC's current α (fixed, or the adaptive multiplier).
-    pub fn brac_alpha(&self) -> f64 {
-        match self.cfg.brac_variant {
-            BracVariant::Fixed => self.cfg.brac_alpha,
-            BracVariant::Adaptive => self
-                .extra
-                .scalar_value(LOG_ALPHA, self.cfg.brac_alpha.max(1e-8).ln())
-                .exp(),
+    pub fn alpha(&self) -> f64 {
+        match &self.log_alpha {
+            None => self.ctx.cfg.brac_alpha,
+            Some(s) => s.adam.value.exp(),
         }
     }
 
     /// One BRAC update (module doc).
-    pub(crate) fn update_brac(&mut self, j: u64, batch: &Batch, noise: &Noise) -> UpdateStats {
-        let (b, ad) = (batch.size, self.act_dim);
-        let n = self.cfg.brac_kl_samples;
+    fn step(&mut self, j: u64, batch: &Batch, noise: &Noise) -> UpdateStats {
         if self.schedule.phase(j) == Phase::BehaviorCloning {
-            // ── Phase 1: β_ψ alone (π takes no gradient: no `policy_terms`, see
-            // `behavior_loss`; the KL figure on plain tensors). ──
-            let (od, dev, p) = (self.obs_dim, self.device.clone(), self.plain.clone());
-            let s = self.tensor2(&batch.obs, b, od, &dev);
-            let a = self.tensor2(&batch.actions, b, ad, &dev);
-            let bc_loss = behavior_loss(self.behavior.mean(s), self.behavior.log_std(), a);
-            let s = self.tensor2(&batch.obs, b, od, &p);
-            let (pi, beta) = (self.actor.valid(), self.behavior.valid());
-            let kl = gaussian::kl(
-                pi.mean(s.clone()),
-                pi.log_std(),
-                beta.mean(s),
-                beta.log_std(),
-            );
-            let figures = Tensor::cat(vec![bc_loss.clone().detach().inner(), kl.mean()], 0);
-            self.step_burn(bc_loss, false);
-            let f: Vec<f32> = figures.into_data().try_into_vec::<f32>().expect("f32");
-            return UpdateStats {
-                bc_loss: f[0] as f64,
-                kl: f[1] as f64,
-                ..UpdateStats::default()
-            };
+            return self.fit_behavior(batch);
         }
+        let alpha = self.alpha();
+        let (ctx, pol, critics) = (&self.ctx, &mut self.pol, &mut self.critics);
+        let cfg = &ctx.cfg;
+        let (b, ad) = (batch.size, ctx.act_dim);
+        let n = cfg.brac_kl_samples;
         // β is frozen now: a constant, with no autodiff nodes on its parameters.
-        let terms = self.policy_terms_with(batch, noise, false);
-        let alpha = self.brac_alpha();
-        let p = self.plain.clone();
+        let terms = policy_terms(
+            ctx,
+            &pol.actor.module,
+            &pol.behavior.module,
+            batch,
+            noise,
+            false,
+        );
+        let p = ctx.plain.clone();
         let mut draws = Draws::new(&noise.extra);
         let (eps_next, eps_now) = (draws.take(b * n * ad), draws.take(b * n * ad));
 
         // ── Critics: the value penalty at s', on plain tensors. ──
-        let (s2, a2, _) = self.next_side(batch, noise, Phase::BehaviorCloning);
-        let (actor, behavior) = (self.actor.valid(), self.behavior.valid());
+        let next = next_side(
+            ctx,
+            &pol.actor.module,
+            &pol.behavior.module,
+            batch,
+            noise,
+            Phase::BehaviorCloning,
+        );
+        let (s2, a2) = (next.s2, next.a2);
+        let (actor, behavior) = (pol.actor.module.valid(), pol.behavior.module.valid());
         let s2_rep = repeat_rows(s2.clone(), n);
         let (mu2, ls2) = (actor.mean(s2_rep.clone()), actor.log_std());
-        let a2_n = mu2.clone()
-            + ls2.clone().exp().unsqueeze::<2>() * self.tensor2(eps_next, b * n, ad, &p);
+        let a2_n =
+            mu2.clone() + ls2.clone().exp().unsqueeze::<2>() * ctx.tensor2(eps_next, b * n, ad, &p);
         let d2 = sampled_kl(
             gaussian::log_prob(mu2, ls2, a2_n.clone()),
             gaussian::log_prob(behavior.mean(s2_rep), behavior.log_std(), a2_n),
             n,
         );
-        let q2 = self.target.forward(s2, a2).min_dim(0).squeeze_dim::<1>(0);
-        let y = self.bootstrap(batch, q2 - d2.mul_scalar(alpha));
-        let q = self.critic.forward(terms.s.clone(), terms.a.clone());
-        let critic_loss = (q - y.unsqueeze::<2>()).square().mean_dim(1).sum();
+        let q2 = critics
+            .target
+            .forward(s2, a2)
+            .min_dim(0)
+            .squeeze_dim::<1>(0);
+        let y = ctx.bootstrap(batch, q2 - d2.mul_scalar(alpha));
+        let (critic_loss, _) = critics.td_loss(terms.s.clone(), terms.a.clone(), y);
 
         // ── Actor: policy regularisation with D̂(s) from reparameterised samples. ──
         let s_rep = repeat_rows(terms.s.clone(), n);
         let mu_rep = repeat_rows(terms.mu.clone(), n);
-        let e = self.tensor2(eps_now, b * n, ad, &self.device);
+        let e = ctx.tensor2(eps_now, b * n, ad, &ctx.device);
         let a_n = mu_rep.clone() + terms.log_std.clone().exp().unsqueeze::<2>() * e;
         let beta_mean = Tensor::from_inner(behavior.mean(s_rep.inner()));
         let beta_ls = Tensor::from_inner(behavior.log_std());
@@ -125,9 +152,7 @@ impl Learner {
             gaussian::log_prob(beta_mean, beta_ls, a_n),
             n,
         );
-        let q_pi = self
-            .critic
-            .clone()
+        let q_pi = critics
             .no_grad()
             .forward(terms.s.clone(), terms.a_pi.clone()); // [K, B]
         let actor_loss = (q_pi.clone().min_dim(0).squeeze_dim::<1>(0).neg()
@@ -143,15 +168,105 @@ impl Learner {
             vec![d.detach().mean()],
         );
         // β is frozen now: its loss (a figure here) is left out of the sum; it takes no step.
-        self.step_burn(critic_loss + actor_loss, true);
-        let (stats, f) = read_figures(figures);
-        if self.cfg.brac_variant == BracVariant::Adaptive {
-            let init = self.cfg.brac_alpha.max(1e-8).ln();
-            let (lr, eps) = (self.cfg.actor_lr, self.cfg.adam_eps);
-            let g = alpha_dual_grad(alpha, self.cfg.brac_epsilon, f[6] as f64);
-            let s = self.extra.scalar(LOG_ALPHA, init);
-            s.step_within(g, lr, eps, -10.0, 10.0);
+        let mut grads = (critic_loss + actor_loss).backward();
+        pol.step(&mut grads);
+        critics.step(&mut grads, cfg.polyak);
+        let (stats, [divergence]) = read_figures::<1>(figures);
+        if let Some(s) = self.log_alpha.as_mut() {
+            let g = alpha_dual_grad(alpha, cfg.brac_epsilon, divergence);
+            s.adam
+                .step_within(g, cfg.actor_lr, cfg.adam_eps, -10.0, 10.0);
         }
         stats
+    }
+
+    /// Phase 1: β_ψ alone (π takes no gradient: no `policy_terms`, see `behavior_loss`; the
+    /// KL figure on plain tensors).
+    fn fit_behavior(&mut self, batch: &Batch) -> UpdateStats {
+        let (ctx, pol) = (&self.ctx, &mut self.pol);
+        let (b, od) = (batch.size, ctx.obs_dim);
+        let (s, a) = ctx.states_actions(batch);
+        let beta = &pol.behavior.module;
+        let bc_loss = behavior_loss(beta.mean(s), beta.log_std(), a);
+        let s = ctx.tensor2(&batch.obs, b, od, &ctx.plain);
+        let (pi, beta) = (pol.actor.module.valid(), beta.valid());
+        let kl = gaussian::kl(
+            pi.mean(s.clone()),
+            pi.log_std(),
+            beta.mean(s),
+            beta.log_std(),
+        );
+        let figures = Tensor::cat(vec![bc_loss.clone().detach().inner(), kl.mean()], 0);
+        let mut grads = bc_loss.backward();
+        pol.step(&mut grads);
+        let f: Vec<f32> = figures.into_data().try_into_vec::<f32>().expect("f32");
+        UpdateStats {
+            bc_loss: f[0] as f64,
+            kl: f[1] as f64,
+            ..UpdateStats::default()
+        }
+    }
+}
+
+impl Algorithm for Brac {
+    fn algo(&self) -> Algo {
+        Algo::Brac
+    }
+    fn noise(&self) -> Noise {
+        let cfg = &self.ctx.cfg;
+        let ad = self.ctx.act_dim;
+        Noise::with_extra(cfg.batch_size, ad, noise_len(cfg, cfg.batch_size, ad))
+    }
+    fn update(&mut self, j: u64, batch: &Batch, noise: &Noise) -> UpdateStats {
+        self.step(j, batch, noise)
+    }
+    fn schedule(&self) -> &TauSchedule {
+        &self.schedule
+    }
+    fn schedule_mut(&mut self) -> &mut TauSchedule {
+        &mut self.schedule
+    }
+    fn phase_name(&self, phase: Phase) -> String {
+        baseline_phase(Algo::Brac, phase)
+    }
+    fn save(&self, dir: &Path) -> Result<(), LearnerError> {
+        self.pol.save(dir)?;
+        self.critics.save(dir)?;
+        match &self.log_alpha {
+            Some(s) => s.save(dir),
+            None => Ok(()),
+        }
+    }
+    fn load(&mut self, dir: &Path) -> Result<(), LearnerError> {
+        self.pol.load(dir)?;
+        self.critics.load(dir)?;
+        match &mut self.log_alpha {
+            Some(s) => s.load(dir),
+            None => Ok(()),
+        }
+    }
+    fn acting_files(&self) -> &'static [&'static str] {
+        &POLICY_FILES
+    }
+    fn actor(&self) -> Option<PolicyExport> {
+        Some(export(&self.pol.actor.module))
+    }
+    fn behavior(&self) -> PolicyExport {
+        export(&self.pol.behavior.module)
+    }
+    fn content(&self) -> Content {
+        let mut floats = Vec::new();
+        floats_of(&self.pol.actor.module, &mut floats);
+        floats_of(&self.pol.behavior.module, &mut floats);
+        floats_of(self.critics.q(), &mut floats);
+        floats_of(&self.critics.target, &mut floats);
+        Content {
+            floats,
+            scalars: self
+                .log_alpha
+                .iter()
+                .map(|s| (LOG_ALPHA, s.adam.value))
+                .collect(),
+        }
     }
 }

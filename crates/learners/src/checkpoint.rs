@@ -1,23 +1,25 @@
-//! Checkpoints: burn records (burnpack files) of π, β, the critics, the target critics and the
-//! three optimisers, the loop's own state (`state.json`) and a small manifest
-//! (`manifest.json`: update, τ, var ratio, config hash).
+//! Checkpoints: the algorithm's own files (`crate::algorithm::Algorithm::save`: burn records
+//! (burnpack files) of its networks and optimisers, its learned scalars), the loop's own state
+//! (`state.json`) and a small manifest (`manifest.json`: update, τ, var ratio, config hash).
 //!
 //! Written atomically: everything goes to a hidden temporary directory that is renamed into
 //! place once complete, so `checkpoints/` never holds a partial checkpoint. Every checkpoint
 //! directory ends with `SHA256SUMS` (`anneal_datasets::sums`), checked before anything is
 //! loaded from it; parameter ids are stable (`crate::models::stable_ids`) and optimiser
 //! states are written in name order, so the same run writes the same bytes twice. Older checkpoints
-//! keep their policy (π and β) and manifest; their training state is pruned once a newer full
-//! checkpoint exists, so a million-update run holds one resumable checkpoint plus the policies
+//! keep what their algorithm acts with (`Algorithm::acting_files`: π and β; BCQ's VAE,
+//! perturbation model, first critic and β) and their manifest; their training state is pruned
+//! once a newer full checkpoint exists, so a million-update run holds one resumable checkpoint plus the policies
 //! of every τ change and every periodic checkpoint (the learning curves of `anneal eval --run`,
 //! for the baselines as well, whose τ never changes).
 
-use crate::algo::Learner;
+use crate::algorithm::Algorithm;
 use crate::monitor::VarianceMonitor;
+pub use crate::parts::save_optimizer;
+use crate::parts::{read_json, write_json};
 use crate::LearnerError;
 use anneal_datasets::sums;
 use burn::module::Module;
-use burn::optim::ModuleOptimizer;
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
 
@@ -63,30 +65,8 @@ pub struct LoopState {
     pub gate: Option<crate::monitor::BcGate>,
 }
 
-const POLICY_FILES: [&str; 2] = ["actor.bpk", "behavior.bpk"];
-const STATE_FILES: [&str; 7] = [
-    "critic.bpk",
-    "target.bpk",
-    "actor-opt.bpk",
-    "behavior-opt.bpk",
-    "critic-opt.bpk",
-    "state.json",
-    "manifest.json",
-];
-
-/// The fused engine's Adam state (`crate::fused`), present when the run used it.
-const FUSED_STATE: &str = "critic-fused.bin";
-
-/// CQL's scalars (`crate::cql::CqlState`), present for CQL runs.
-const CQL_STATE: &str = "cql.json";
-
 pub fn dir_name(update: u64) -> String {
     format!("u{update:010}")
-}
-
-fn write_json<T: Serialize>(path: &Path, v: &T) -> Result<(), LearnerError> {
-    let text = serde_json::to_string_pretty(v).expect("serialises");
-    anneal_datasets::atomic_write(path, text.as_bytes()).map_err(|e| LearnerError::ckpt(path, e))
 }
 
 /// Writes the directory `dst` atomically: `write` fills a hidden temporary directory beside
@@ -178,23 +158,6 @@ pub fn verify(dir: &Path) -> Result<(), LearnerError> {
     }
 }
 
-/// Writes an optimiser's state to `path` with its tensors in name order: burn keeps the
-/// states in a hash map whose order changes from process to process, which would make the
-/// same state a different file each time.
-pub fn save_optimizer(opt: &ModuleOptimizer, path: &Path) -> Result<(), burn::store::RecordError> {
-    let reader = burn_pack::Reader::from_bytes(opt.into_bytes()?)?;
-    let (metadata, scalars) = (reader.metadata().clone(), reader.scalars().clone());
-    let mut w = burn_pack::Writer::new(reader.into_tensors()?);
-    for (k, v) in &metadata {
-        w = w.with_metadata(k, v);
-    }
-    for (k, v) in &scalars {
-        w = w.with_scalar(k, *v);
-    }
-    w.write_to_file(path)?;
-    Ok(())
-}
-
 /// Rewrites the checkpoint directory `dir` without the files `drop` names, atomically (a
 /// pruned copy replaces it, with its own `SHA256SUMS`), and with `replace`'s files written
 /// over the kept ones. The kept files are checked first, so a damaged file is never given a
@@ -231,45 +194,17 @@ pub fn rewrite_without(
     })
 }
 
-/// Writes a full checkpoint into `root/u<update>/`, atomically; replaces one already there.
+/// Writes a full checkpoint of `alg` into `root/u<update>/`, atomically; replaces one
+/// already there.
 pub fn save(
     root: &Path,
-    learner: &Learner,
+    alg: &dyn Algorithm,
     manifest: &Manifest,
     state: &LoopState,
 ) -> Result<PathBuf, LearnerError> {
     let dst = root.join(dir_name(manifest.update));
     write_dir_atomically(&dst, |tmp| {
-        let err = |e: burn::store::RecordError| LearnerError::ckpt(tmp, e);
-        learner
-            .actor
-            .clone()
-            .save_file(tmp.join("actor.bpk"))
-            .map_err(err)?;
-        learner
-            .behavior
-            .clone()
-            .save_file(tmp.join("behavior.bpk"))
-            .map_err(err)?;
-        let (critic, target) = match &learner.fused {
-            // The fused engine owns the critics: the records are written from its weights, and
-            // its Adam state goes beside them (the burn critic optimiser is then unused).
-            Some(f) => {
-                let p = tmp.join(FUSED_STATE);
-                std::fs::write(&p, f.save_state()).map_err(|e| LearnerError::io(&p, e))?;
-                f.to_modules(&learner.device)
-            }
-            None => (learner.critic.clone(), learner.target.clone()),
-        };
-        critic.save_file(tmp.join("critic.bpk")).map_err(err)?;
-        target.save_file(tmp.join("target.bpk")).map_err(err)?;
-        save_optimizer(&learner.actor_opt, &tmp.join("actor-opt.bpk")).map_err(err)?;
-        save_optimizer(&learner.behavior_opt, &tmp.join("behavior-opt.bpk")).map_err(err)?;
-        save_optimizer(&learner.critic_opt, &tmp.join("critic-opt.bpk")).map_err(err)?;
-        if let Some(c) = &learner.cql {
-            write_json(&tmp.join(CQL_STATE), c)?;
-        }
-        learner.extra.save(tmp)?;
+        alg.save(tmp)?;
         write_json(&tmp.join("state.json"), state)?;
         write_json(&tmp.join("manifest.json"), manifest)
     })?;
@@ -309,8 +244,9 @@ pub fn is_end_of_cloning(m: &Manifest) -> bool {
 }
 
 /// Drops the training state of every checkpoint but the newest resumable one and the end of
-/// behavior cloning (kept whole, so other runs can fork from it).
-pub fn prune(root: &Path) -> Result<(), LearnerError> {
+/// behavior cloning (kept whole, so other runs can fork from it): each keeps only `acting`
+/// (the files its algorithm acts with, `Algorithm::acting_files`) and its manifest.
+pub fn prune(root: &Path, acting: &[&str]) -> Result<(), LearnerError> {
     let all = list(root)?;
     let Some(newest) = all.iter().rposition(|(_, m)| m.resumable) else {
         return Ok(());
@@ -322,112 +258,38 @@ pub fn prune(root: &Path) -> Result<(), LearnerError> {
         let mut m2 = m.clone();
         m2.resumable = false;
         let manifest = serde_json::to_string_pretty(&m2).expect("serialises");
-        // BCQ acts through its first critic: its checkpoints keep the critics.
-        let keep_critic = m.algo == crate::Algo::Bcq.name();
-        let drop = |f: &str| {
-            (STATE_FILES.contains(&f)
-                && f != "manifest.json"
-                && !(keep_critic && f == "critic.bpk"))
-                || crate::baselines::EXTRA_STATE_FILES.contains(&f)
-                || f == FUSED_STATE
-                || f == CQL_STATE
-        };
+        let drop = |f: &str| f != "manifest.json" && !acting.contains(&f);
         rewrite_without(p, &drop, &[("manifest.json", manifest.into_bytes())])?;
     }
     Ok(())
 }
 
-/// Loads the weights, optimiser states and loop state of a full checkpoint into `learner`.
-pub fn load(dir: &Path, learner: &mut Learner) -> Result<LoopState, LearnerError> {
+/// Loads a full checkpoint into `alg` (its networks, optimiser states and scalars) and
+/// returns the loop's state.
+pub fn load(dir: &Path, alg: &mut dyn Algorithm) -> Result<LoopState, LearnerError> {
     verify(dir)?;
-    let err = |e: burn::store::RecordError| LearnerError::ckpt(dir, e);
-    for f in POLICY_FILES.iter().chain(&STATE_FILES) {
-        if !dir.join(f).exists() {
-            return Err(LearnerError::ckpt(
-                dir,
-                format!("{f} is missing: not a resumable checkpoint"),
-            ));
-        }
+    if !dir.join("state.json").exists() {
+        return Err(LearnerError::ckpt(
+            dir,
+            "state.json is missing: not a resumable checkpoint",
+        ));
     }
-    learner.actor = learner
-        .actor
-        .clone()
-        .try_load_file(dir.join("actor.bpk"))
-        .map_err(err)?;
-    learner.behavior = learner
-        .behavior
-        .clone()
-        .try_load_file(dir.join("behavior.bpk"))
-        .map_err(err)?;
-    learner.critic = learner
-        .critic
-        .clone()
-        .try_load_file(dir.join("critic.bpk"))
-        .map_err(err)?;
-    learner.target = learner
-        .target
-        .clone()
-        .try_load_file(dir.join("target.bpk"))
-        .map_err(err)?;
-    learner.actor_opt = std::mem::replace(
-        &mut learner.actor_opt,
-        burn::optim::AdamConfig::new().init(),
-    )
-    .load(dir.join("actor-opt.bpk"))
-    .map_err(err)?;
-    learner.behavior_opt = std::mem::replace(
-        &mut learner.behavior_opt,
-        burn::optim::AdamConfig::new().init(),
-    )
-    .load(dir.join("behavior-opt.bpk"))
-    .map_err(err)?;
-    learner.critic_opt = std::mem::replace(
-        &mut learner.critic_opt,
-        burn::optim::AdamConfig::new().init(),
-    )
-    .load(dir.join("critic-opt.bpk"))
-    .map_err(err)?;
-    if learner.fused.is_some() {
-        let p = dir.join(FUSED_STATE);
-        let bytes = std::fs::read(&p).map_err(|e| {
-            LearnerError::ckpt(
-                dir,
-                format!("{FUSED_STATE}: {e} (was the run trained with another --backend?)"),
-            )
-        })?;
-        let mut f = crate::fused::FusedCritics::from_modules(
-            &learner.critic,
-            &learner.target,
-            learner.cfg.batch_size,
-        );
-        f.load_state(&bytes)
-            .map_err(|e| LearnerError::ckpt(&p, e))?;
-        learner.fused = Some(f);
-    }
-    if learner.cql.is_some() {
-        let p = dir.join(CQL_STATE);
-        let text = std::fs::read_to_string(&p)
-            .map_err(|e| LearnerError::ckpt(dir, format!("{CQL_STATE}: {e}")))?;
-        learner.cql = Some(serde_json::from_str(&text).map_err(|e| LearnerError::ckpt(&p, e))?);
-    }
-    learner.extra.load(dir)?;
-    let sp = dir.join("state.json");
-    let text = std::fs::read_to_string(&sp).map_err(|e| LearnerError::io(&sp, e))?;
-    serde_json::from_str(&text).map_err(|e| LearnerError::ckpt(&sp, e))
+    alg.load(dir)?;
+    read_json(dir, "state.json")
 }
 
 /// π of a checkpoint as plain numbers, for evaluation: builds the policy module of `cfg`'s
-/// shape on the CPU and loads `actor.bpk` (every checkpoint keeps it).
+/// shape on the CPU and loads `actor.bpk` (every checkpoint of an algorithm with π keeps it).
 pub fn load_policy(
     dir: &Path,
     cfg: &crate::TrainConfig,
     obs_dim: usize,
     act_dim: usize,
-) -> Result<crate::algo::PolicyExport, LearnerError> {
+) -> Result<crate::models::PolicyExport, LearnerError> {
     verify(dir)?;
     let device = burn::prelude::Device::flex();
     let p = crate::models::GaussianPolicy::init(cfg, obs_dim, act_dim, 0, &device)
         .try_load_file(dir.join("actor.bpk"))
         .map_err(|e| LearnerError::ckpt(dir, e))?;
-    Ok(crate::algo::export(&p))
+    Ok(crate::models::export(&p))
 }

@@ -6,8 +6,9 @@ use crate::LearnerError;
 use serde::{Deserialize, Serialize};
 use std::path::Path;
 
-/// Which algorithm a run trains. All three share one update (`algo::Learner::update`); the
-/// differences are named there.
+/// Which algorithm a run trains. `crate::registry` maps each to its struct; the continuation
+/// family's three share one update (`crate::continuation`), whose module doc names their
+/// differences.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum Algo {

@@ -25,49 +25,22 @@
 //! checkpoints as `cql.json`. The critics run through burn's autodiff (the fused engine does
 //! the plain TD update only).
 
-use crate::algo::{read_figures, update_figures, Learner, Noise, UpdateStats};
-use crate::baselines::repeat_rows;
-use crate::config::CqlVariant;
+use crate::algorithm::{baseline_phase, warmup_schedule, Algorithm, Content, Noise, UpdateStats};
+use crate::config::{Algo, CqlVariant};
 use crate::gaussian;
+use crate::models::{export, PolicyExport};
+use crate::monitor::{Phase, TauSchedule};
+pub use crate::parts::ScalarAdam;
+use crate::parts::{
+    floats_of, next_side, policy_terms, read_figures, read_json, repeat_rows, update_figures,
+    write_json, BurnCritics, Ctx, Policies, POLICY_FILES,
+};
+use crate::LearnerError;
 use anneal_datasets::sample::Batch;
 use burn::module::Module;
 use burn::prelude::*;
 use serde::{Deserialize, Serialize};
-
-/// Adam on one scalar (PyTorch's defaults β = (0.9, 0.999)).
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct ScalarAdam {
-    pub value: f64,
-    m: f64,
-    v: f64,
-    t: u64,
-}
-
-impl ScalarAdam {
-    pub fn new(value: f64) -> Self {
-        ScalarAdam {
-            value,
-            m: 0.0,
-            v: 0.0,
-            t: 0,
-        }
-    }
-    /// One descent step on `grad` (the derivative of the loss by the value).
-    pub fn step(&mut self, grad: f64, lr: f64, eps: f64) {
-        self.t += 1;
-        self.m = 0.9 * self.m + 0.1 * grad;
-        self.v = 0.999 * self.v + 0.001 * grad * grad;
-        let mh = self.m / (1.0 - 0.9f64.powi(self.t as i32));
-        let vh = self.v / (1.0 - 0.999f64.powi(self.t as i32));
-        self.value -= lr * mh / (vh.sqrt() + eps);
-    }
-    /// [`ScalarAdam::step`], then the value kept in `[lo, hi]` (the Lagrange multipliers'
-    /// log ranges of BEAR, ABM and BRAC).
-    pub fn step_within(&mut self, grad: f64, lr: f64, eps: f64, lo: f64, hi: f64) {
-        self.step(grad, lr, eps);
-        self.value = self.value.clamp(lo, hi);
-    }
-}
+use std::path::Path;
 
 /// CQL's own state besides the networks: log α_H (SAC's entropy weight) and log α'
 /// (CQL(ρ)'s Lagrange multiplier).
@@ -114,64 +87,97 @@ pub fn cql_rho_regulariser(q_pi: Tensor<3>, q_data: Tensor<2>) -> Tensor<1> {
     (lme - q_data).mean_dim(1).squeeze_dim::<1>(1)
 }
 
-impl Learner {
+/// CQL's file of [`CqlState`] in a checkpoint.
+const CQL_STATE: &str = "cql.json";
+
+/// CQL: π, β, the critic ensemble on burn's autodiff, and its two scalars.
+pub struct Cql {
+    pub ctx: Ctx,
+    pub pol: Policies,
+    pub critics: BurnCritics,
+    pub state: CqlState,
+    /// The warm-up of `cql_bc_warmup` updates (the actor by maximum likelihood).
+    pub schedule: TauSchedule,
+}
+
+impl Cql {
+    pub fn new(ctx: Ctx, seed: u64) -> Self {
+        Cql {
+            pol: Policies::init(&ctx, seed),
+            critics: BurnCritics::init(&ctx, seed),
+            state: CqlState::default(),
+            schedule: warmup_schedule(ctx.cfg.cql_bc_warmup, ctx.cfg.tau_every),
+            ctx,
+        }
+    }
+
     /// One CQL update (module doc).
-    pub(crate) fn update_cql(&mut self, j: u64, batch: &Batch, noise: &Noise) -> UpdateStats {
-        let (b, ad) = (batch.size, self.act_dim);
-        let n = self.cfg.cql_samples;
-        let k = self.cfg.num_critics;
-        let p = self.plain.clone();
-        let terms = self.policy_terms(batch, noise);
-        let state = self.cql.clone().unwrap_or_default();
+    fn step(&mut self, j: u64, batch: &Batch, noise: &Noise) -> UpdateStats {
+        let (ctx, pol, critics) = (&self.ctx, &mut self.pol, &mut self.critics);
+        let (b, ad) = (batch.size, ctx.act_dim);
+        let cfg = &ctx.cfg;
+        let n = cfg.cql_samples;
+        let k = cfg.num_critics;
+        let p = ctx.plain.clone();
+        let terms = policy_terms(
+            ctx,
+            &pol.actor.module,
+            &pol.behavior.module,
+            batch,
+            noise,
+            true,
+        );
+        let mut state = self.state.clone();
         let alpha_h = state.log_alpha.value.exp();
 
         // ── Critics' TD target: y = r + γ (1 − terminal) min_k Q̄_k(s', a'). ──
-        let (s2, a2, _) = self.next_side(batch, noise, crate::monitor::Phase::BehaviorCloning);
-        let q2 = self
+        let next = next_side(
+            ctx,
+            &pol.actor.module,
+            &pol.behavior.module,
+            batch,
+            noise,
+            Phase::BehaviorCloning,
+        );
+        let s2 = next.s2;
+        let q2 = critics
             .target
-            .forward(s2.clone(), a2)
+            .forward(s2.clone(), next.a2)
             .min_dim(0)
             .squeeze_dim::<1>(0);
-        let y = self.bootstrap(batch, q2);
-        let q = self.critic.forward(terms.s.clone(), terms.a.clone()); // [K, B]
-        let td = (q.clone() - y.unsqueeze::<2>()).square().mean_dim(1).sum();
+        let y = ctx.bootstrap(batch, q2);
+        let (td, q) = critics.td_loss(terms.s.clone(), terms.a.clone(), y); // q: [K, B]
 
         // ── The regulariser's proposal actions (plain tensors: constants for the critics). ──
         let extra = &noise.extra;
         let m = b * n * ad;
-        assert!(
-            extra.len() >= 3 * m,
-            "CQL needs Learner::noise() (extra draws)"
-        );
-        let actor = self.actor.valid();
+        assert!(extra.len() >= 3 * m, "CQL needs its noise() (extra draws)");
+        let actor = pol.actor.module.valid();
         let s_rep = repeat_rows(Tensor::from_inner(terms.s.clone().inner()), n); // [B·N, od]
         let ls = actor.log_std();
         let sample = |obs: Tensor<2>, eps: &[f32]| {
             let mu = actor.mean(obs);
-            let e = self.tensor2(eps, b * n, ad, &p);
+            let e = ctx.tensor2(eps, b * n, ad, &p);
             let a = mu.clone() + ls.clone().exp().unsqueeze::<2>() * e;
             let lp = gaussian::log_prob(mu, ls.clone(), a.clone());
             (a, lp)
         };
         let (a_s, lp_s) = sample(s_rep.clone(), &extra[m..2 * m]);
         let s_ad = |t: Tensor<2>| Tensor::<2>::from_inner(t);
-        let reg = match self.cfg.cql_variant {
+        let reg = match cfg.cql_variant {
             CqlVariant::H => {
                 let s2_rep = repeat_rows(s2, n);
                 let (a_s2, lp_s2) = sample(s2_rep, &extra[2 * m..3 * m]);
-                let bound = self.cfg.action_bound as f32;
+                let bound = cfg.action_bound as f32;
                 let u: Vec<f32> = extra[..m].iter().map(|x| x * bound).collect();
-                let a_u = self.tensor2(&u, b * n, ad, &p);
-                let lp_u = Tensor::<1>::full(
-                    [b * n],
-                    -(ad as f64) * (2.0 * self.cfg.action_bound).ln(),
-                    &p,
-                );
+                let a_u = ctx.tensor2(&u, b * n, ad, &p);
+                let lp_u =
+                    Tensor::<1>::full([b * n], -(ad as f64) * (2.0 * cfg.action_bound).ln(), &p);
                 // One pass of the critics over all 3N proposals: rows (kind, state, sample).
                 let s_all = Tensor::cat(vec![s_rep.clone(), s_rep.clone(), s_rep], 0);
                 let a_all = Tensor::cat(vec![a_u, a_s, a_s2], 0);
-                let q_all = self
-                    .critic
+                let q_all = critics
+                    .q()
                     .forward(s_ad(s_all), s_ad(a_all))
                     .reshape([k, 3, b, n])
                     .swap_dims(1, 2)
@@ -183,33 +189,31 @@ impl Learner {
                 cql_h_regulariser(q_all, s_ad(lp), q.clone())
             }
             CqlVariant::Rho => {
-                let q_pi = self
-                    .critic
+                let q_pi = critics
+                    .q()
                     .forward(s_ad(s_rep), s_ad(a_s))
                     .reshape([k, b, n]);
                 cql_rho_regulariser(q_pi, q.clone())
             }
         };
         let reg_sum = reg.clone().sum();
-        let (critic_loss, alpha_prime) = match self.cfg.cql_variant {
-            CqlVariant::H => (td + reg_sum.clone().mul_scalar(self.cfg.cql_alpha), None),
+        let (critic_loss, alpha_prime) = match cfg.cql_variant {
+            CqlVariant::H => (td + reg_sum.clone().mul_scalar(cfg.cql_alpha), None),
             CqlVariant::Rho => {
                 let ap = state.log_alpha_prime.value.exp().clamp(0.0, 1e6);
                 let gap = reg_sum
                     .clone()
-                    .sub_scalar(self.cfg.cql_lagrange_threshold * k as f64);
+                    .sub_scalar(cfg.cql_lagrange_threshold * k as f64);
                 (td + gap.mul_scalar(ap), Some(ap))
             }
         };
 
         // ── Actor (SAC), through a no-grad view of the critics. ──
         let lp_pi = gaussian::log_prob(terms.mu.clone(), terms.log_std.clone(), terms.a_pi.clone());
-        let q_pi = self
-            .critic
-            .clone()
+        let q_pi = critics
             .no_grad()
             .forward(terms.s.clone(), terms.a_pi.clone()); // [K, B]
-        let actor_loss = if j < self.cfg.cql_bc_warmup {
+        let actor_loss = if j < cfg.cql_bc_warmup {
             let lp_data = gaussian::log_prob(terms.mu, terms.log_std, terms.a);
             (lp_pi.clone().mul_scalar(alpha_h) - lp_data).mean()
         } else {
@@ -224,28 +228,85 @@ impl Learner {
             terms.kl,
             vec![lp_pi.detach().mean(), reg_sum.detach().div_scalar(k as f64)],
         );
-        self.step_burn(terms.bc_loss + critic_loss + actor_loss, true);
+        let mut grads = (terms.bc_loss + critic_loss + actor_loss).backward();
+        pol.step(&mut grads);
+        critics.step(&mut grads, cfg.polyak);
 
-        let (stats, f) = read_figures(figures);
+        let (stats, [log_pi, gap]) = read_figures::<2>(figures);
         // The scalars: α_H toward the target entropy −dim(A), α' up while the gap is above
         // the threshold (the official losses; their derivatives by the log values).
-        let mut state = state;
-        let log_pi = f[6] as f64;
         let target_entropy = -(ad as f64);
         // alpha_loss = −log α_H (log π + H̄): d/d log α_H = −(log π + H̄).
-        state.log_alpha.step(
-            -(log_pi + target_entropy),
-            self.cfg.actor_lr,
-            self.cfg.adam_eps,
-        );
+        state
+            .log_alpha
+            .step(-(log_pi + target_entropy), cfg.actor_lr, cfg.adam_eps);
         if let Some(ap) = alpha_prime {
             // alpha_prime_loss = −α' (gap − thr): d/d log α' = −α' (gap − thr).
-            let gap = f[7] as f64 - self.cfg.cql_lagrange_threshold;
+            let gap = gap - cfg.cql_lagrange_threshold;
             state
                 .log_alpha_prime
-                .step(-ap * gap, self.cfg.critic_lr, self.cfg.adam_eps);
+                .step(-ap * gap, cfg.critic_lr, cfg.adam_eps);
         }
-        self.cql = Some(state);
+        self.state = state;
         stats
+    }
+}
+
+impl Algorithm for Cql {
+    fn algo(&self) -> Algo {
+        Algo::Cql
+    }
+    fn noise(&self) -> Noise {
+        let cfg = &self.ctx.cfg;
+        let (b, ad, n) = (cfg.batch_size, self.ctx.act_dim, cfg.cql_samples);
+        let mut noise = Noise::with_extra(b, ad, extra_noise_len(b, ad, n));
+        noise.extra_uniform = b * n * ad;
+        noise
+    }
+    fn update(&mut self, j: u64, batch: &Batch, noise: &Noise) -> UpdateStats {
+        self.step(j, batch, noise)
+    }
+    fn schedule(&self) -> &TauSchedule {
+        &self.schedule
+    }
+    fn schedule_mut(&mut self) -> &mut TauSchedule {
+        &mut self.schedule
+    }
+    fn phase_name(&self, phase: Phase) -> String {
+        baseline_phase(Algo::Cql, phase)
+    }
+    fn save(&self, dir: &Path) -> Result<(), LearnerError> {
+        self.pol.save(dir)?;
+        self.critics.save(dir)?;
+        write_json(&dir.join(CQL_STATE), &self.state)
+    }
+    fn load(&mut self, dir: &Path) -> Result<(), LearnerError> {
+        self.pol.load(dir)?;
+        self.critics.load(dir)?;
+        self.state = read_json(dir, CQL_STATE)?;
+        Ok(())
+    }
+    fn acting_files(&self) -> &'static [&'static str] {
+        &POLICY_FILES
+    }
+    fn actor(&self) -> Option<PolicyExport> {
+        Some(export(&self.pol.actor.module))
+    }
+    fn behavior(&self) -> PolicyExport {
+        export(&self.pol.behavior.module)
+    }
+    fn content(&self) -> Content {
+        let mut floats = Vec::new();
+        floats_of(&self.pol.actor.module, &mut floats);
+        floats_of(&self.pol.behavior.module, &mut floats);
+        floats_of(self.critics.q(), &mut floats);
+        floats_of(&self.critics.target, &mut floats);
+        Content {
+            floats,
+            scalars: vec![
+                ("cql_log_alpha", self.state.log_alpha.value),
+                ("cql_log_alpha_prime", self.state.log_alpha_prime.value),
+            ],
+        }
     }
 }

@@ -16,19 +16,25 @@
 //!   maximum likelihood; the policy is the paper's linear Gaussian of C.2, where the CRR paper
 //!   has an MLP).
 //! - Target critics: Polyak (update period 1), in the one backward pass and optimiser steps of
-//!   `Learner::step_burn`.
+//!   the update.
 //!
 //! The advantage's baseline sees the critics before this update's step, like the TD target.
 //! The critics run through burn's autodiff (not the fused engine).
 
-use crate::algo::{read_figures, update_figures, Learner, Noise, PolicyTerms, UpdateStats};
-use crate::baselines::{repeat_rows, Draws};
-use crate::config::TrainConfig;
+use crate::algorithm::{baseline_phase, warmup_schedule, Algorithm, Content, Noise, UpdateStats};
+use crate::config::{Algo, TrainConfig};
 use crate::gaussian;
-use crate::monitor::Phase;
+use crate::models::{export, PolicyExport};
+use crate::monitor::{Phase, TauSchedule};
+use crate::parts::{
+    floats_of, next_side, policy_terms, read_figures, repeat_rows, update_figures, BurnCritics,
+    Ctx, Draws, Policies, PolicyTerms, POLICY_FILES,
+};
+use crate::LearnerError;
 use anneal_datasets::sample::Batch;
 use burn::module::Module;
 use burn::prelude::*;
+use std::path::Path;
 
 /// How many extra standard normals one update draws: m = `crr_samples` actions of π per state
 /// for the advantage's baseline.
@@ -68,69 +74,106 @@ pub(crate) struct CriticSide {
     pub(crate) q_pi: Option<Tensor<2>>,
 }
 
-impl Learner {
-    /// The critics' TD loss on the mean of the target critics at `a' ~ π(·|s')`, and the
-    /// critics (before this update's step) at the data's actions and at m = `crr_samples`
-    /// samples of π per state (drawn from `noise.extra`), and with `with_pi` at `terms.a_pi`
-    /// (one plain pass of the critics over the samples and ã).
-    pub(crate) fn crr_critic_side(
-        &self,
-        batch: &Batch,
-        noise: &Noise,
-        terms: &PolicyTerms,
-        with_pi: bool,
-    ) -> CriticSide {
-        let (b, ad) = (batch.size, self.act_dim);
-        let m = self.cfg.crr_samples;
-        let k = self.cfg.num_critics;
-        let p = self.plain.clone();
+/// The critics' TD loss on the mean of the target critics at `a' ~ π(·|s')`, and the critics
+/// (before this update's step) at the data's actions and at m = `crr_samples` samples of π per
+/// state (drawn from `noise.extra`), and with `with_pi` at `terms.a_pi` (one plain pass of the
+/// critics over the samples and ã). CRR's and ABM's critic side.
+pub(crate) fn critic_side(
+    ctx: &Ctx,
+    pol: &Policies,
+    critics: &BurnCritics,
+    batch: &Batch,
+    noise: &Noise,
+    terms: &PolicyTerms,
+    with_pi: bool,
+) -> CriticSide {
+    let (b, ad) = (batch.size, ctx.act_dim);
+    let m = ctx.cfg.crr_samples;
+    let k = ctx.cfg.num_critics;
+    let p = ctx.plain.clone();
 
-        // ── y = r + γ (1 − terminal) mean_k Q̄_k(s', a'). ──
-        let (s2, a2, _) = self.next_side(batch, noise, Phase::BehaviorCloning);
-        let q2 = self.target.forward(s2, a2).mean_dim(0).squeeze_dim::<1>(0);
-        let y = self.bootstrap(batch, q2);
-        let q = self.critic.forward(terms.s.clone(), terms.a.clone()); // [K, B]
-        let critic_loss = (q.clone() - y.unsqueeze::<2>()).square().mean_dim(1).sum();
+    // ── y = r + γ (1 − terminal) mean_k Q̄_k(s', a'). ──
+    let next = next_side(
+        ctx,
+        &pol.actor.module,
+        &pol.behavior.module,
+        batch,
+        noise,
+        Phase::BehaviorCloning,
+    );
+    let q2 = critics
+        .target
+        .forward(next.s2, next.a2)
+        .mean_dim(0)
+        .squeeze_dim::<1>(0);
+    let y = ctx.bootstrap(batch, q2);
+    let (critic_loss, q) = critics.td_loss(terms.s.clone(), terms.a.clone(), y); // q: [K, B]
 
-        // ── The baseline's samples a_j = μ(s) + σ ε_j, rows (state, sample). ──
-        let mut d = Draws::new(&noise.extra);
-        let eps = self.tensor2(d.take(b * m * ad), b * m, ad, &p);
-        let actor = self.actor.valid();
-        let s = terms.s.clone().inner();
-        let s_rep = repeat_rows(s.clone(), m);
-        let a_j = actor.mean(s_rep.clone()) + actor.log_std().exp().unsqueeze::<2>() * eps;
-        let (s_all, a_all) = if with_pi {
-            (
-                Tensor::cat(vec![s_rep, s], 0),
-                Tensor::cat(vec![a_j, terms.a_pi.clone().inner()], 0),
-            )
-        } else {
-            (s_rep, a_j)
-        };
-        let q_all = self.critic.valid().forward(s_all, a_all); // [K, B·m (+ B)]
-        let q_samples = q_all
-            .clone()
-            .slice([0..k, 0..b * m])
-            .mean_dim(0)
-            .reshape([b, m]);
-        let q_pi = with_pi.then(|| q_all.slice([0..k, b * m..b * m + b]));
-        CriticSide {
-            critic_loss,
-            q_data: q.detach().inner().mean_dim(0).squeeze_dim::<1>(0),
-            q_samples,
-            q_pi,
+    // ── The baseline's samples a_j = μ(s) + σ ε_j, rows (state, sample). ──
+    let mut d = Draws::new(&noise.extra);
+    let eps = ctx.tensor2(d.take(b * m * ad), b * m, ad, &p);
+    let actor = pol.actor.module.valid();
+    let s = terms.s.clone().inner();
+    let s_rep = repeat_rows(s.clone(), m);
+    let a_j = actor.mean(s_rep.clone()) + actor.log_std().exp().unsqueeze::<2>() * eps;
+    let (s_all, a_all) = if with_pi {
+        (
+            Tensor::cat(vec![s_rep, s], 0),
+            Tensor::cat(vec![a_j, terms.a_pi.clone().inner()], 0),
+        )
+    } else {
+        (s_rep, a_j)
+    };
+    let q_all = critics.q().valid().forward(s_all, a_all); // [K, B·m (+ B)]
+    let q_samples = q_all
+        .clone()
+        .slice([0..k, 0..b * m])
+        .mean_dim(0)
+        .reshape([b, m]);
+    let q_pi = with_pi.then(|| q_all.slice([0..k, b * m..b * m + b]));
+    CriticSide {
+        critic_loss,
+        q_data: q.detach().inner().mean_dim(0).squeeze_dim::<1>(0),
+        q_samples,
+        q_pi,
+    }
+}
+
+/// CRR: π, β and the critic ensemble.
+pub struct Crr {
+    pub ctx: Ctx,
+    pub pol: Policies,
+    pub critics: BurnCritics,
+    pub schedule: TauSchedule,
+}
+
+impl Crr {
+    pub fn new(ctx: Ctx, seed: u64) -> Self {
+        Crr {
+            pol: Policies::init(&ctx, seed),
+            critics: BurnCritics::init(&ctx, seed),
+            schedule: warmup_schedule(0, ctx.cfg.tau_every),
+            ctx,
         }
     }
 
     /// One CRR update (module doc).
-    pub(crate) fn update_crr(&mut self, _j: u64, batch: &Batch, noise: &Noise) -> UpdateStats {
-        let terms = self.policy_terms(batch, noise);
-        let side = self.crr_critic_side(batch, noise, &terms, true);
+    fn step(&mut self, batch: &Batch, noise: &Noise) -> UpdateStats {
+        let (ctx, pol, critics) = (&self.ctx, &mut self.pol, &mut self.critics);
+        let terms = policy_terms(
+            ctx,
+            &pol.actor.module,
+            &pol.behavior.module,
+            batch,
+            noise,
+            true,
+        );
+        let side = critic_side(ctx, pol, critics, batch, noise, &terms, true);
         let f = crr_weights(
             side.q_data,
             side.q_samples,
-            self.cfg.crr_beta,
-            self.cfg.crr_max_weight,
+            ctx.cfg.crr_beta,
+            ctx.cfg.crr_max_weight,
         );
         // ── Actor: weighted maximum likelihood of the data's actions, f a constant. ──
         let lp = gaussian::log_prob(terms.mu.clone(), terms.log_std.clone(), terms.a.clone());
@@ -145,7 +188,60 @@ impl Learner {
             terms.kl.clone(),
             vec![],
         );
-        self.step_burn(terms.bc_loss + side.critic_loss + actor_loss, true);
-        read_figures(figures).0
+        let mut grads = (terms.bc_loss + side.critic_loss + actor_loss).backward();
+        pol.step(&mut grads);
+        critics.step(&mut grads, ctx.cfg.polyak);
+        read_figures::<0>(figures).0
+    }
+}
+
+impl Algorithm for Crr {
+    fn algo(&self) -> Algo {
+        Algo::Crr
+    }
+    fn noise(&self) -> Noise {
+        let cfg = &self.ctx.cfg;
+        let ad = self.ctx.act_dim;
+        Noise::with_extra(cfg.batch_size, ad, noise_len(cfg, cfg.batch_size, ad))
+    }
+    fn update(&mut self, _j: u64, batch: &Batch, noise: &Noise) -> UpdateStats {
+        self.step(batch, noise)
+    }
+    fn schedule(&self) -> &TauSchedule {
+        &self.schedule
+    }
+    fn schedule_mut(&mut self) -> &mut TauSchedule {
+        &mut self.schedule
+    }
+    fn phase_name(&self, phase: Phase) -> String {
+        baseline_phase(Algo::Crr, phase)
+    }
+    fn save(&self, dir: &Path) -> Result<(), LearnerError> {
+        self.pol.save(dir)?;
+        self.critics.save(dir)
+    }
+    fn load(&mut self, dir: &Path) -> Result<(), LearnerError> {
+        self.pol.load(dir)?;
+        self.critics.load(dir)
+    }
+    fn acting_files(&self) -> &'static [&'static str] {
+        &POLICY_FILES
+    }
+    fn actor(&self) -> Option<PolicyExport> {
+        Some(export(&self.pol.actor.module))
+    }
+    fn behavior(&self) -> PolicyExport {
+        export(&self.pol.behavior.module)
+    }
+    fn content(&self) -> Content {
+        let mut floats = Vec::new();
+        floats_of(&self.pol.actor.module, &mut floats);
+        floats_of(&self.pol.behavior.module, &mut floats);
+        floats_of(self.critics.q(), &mut floats);
+        floats_of(&self.critics.target, &mut floats);
+        Content {
+            floats,
+            scalars: Vec::new(),
+        }
     }
 }

@@ -2,14 +2,19 @@
 //!
 //! The learners, in burn: the continuation method (Algorithm 1 of the paper: soft policy
 //! iteration with a KL penalty toward a learned behavior policy whose weight τ is relaxed step
-//! by step, an ensemble of critics and the variance stopping rule of section 3.3) and its
-//! baselines "Constant" (fixed τ) and behavior cloning, all on one code path.
+//! by step, an ensemble of critics and the variance stopping rule of section 3.3), its
+//! baselines "Constant" (fixed τ) and behavior cloning, and the other baselines of Table 1.
 //!
-//! Map: [`config`] (the one config struct, the paper's defaults), [`gaussian`] (log-prob,
-//! closed-form KL), [`models`] (policy, behavior model, critic ensemble), [`monitor`] (τ
-//! schedule, var(Q^π) moving average, stopping rule), [`algo`] (one update, read like
-//! Algorithm 1), [`checkpoint`] (atomic checkpoints with a JSON manifest), [`run`] (the
-//! training loop, `metrics.csv`, resume).
+//! Map: [`algorithm`] (the [`algorithm::Algorithm`] trait every learner implements),
+//! [`continuation`] (Algorithm 1, once, for Ours, Constant and BC), one module per baseline
+//! ([`cql`], [`bcq`], [`bear`], [`crr`], [`abm`], [`brac`]), [`registry`] (the one place that
+//! maps an [`Algo`] to its struct), [`parts`] (what they are built from: a network with its
+//! Adam, the burn critics, the policy side of an update), [`config`] (the one config struct,
+//! the paper's defaults), [`gaussian`] (log-prob, closed-form KL), [`models`] (policy,
+//! critic ensemble, MLP, VAE), [`fused`] (the critics' fused CPU engine), [`monitor`] (τ
+//! schedule, var(Q^π) moving average, stopping rule), [`checkpoint`] (atomic checkpoints with
+//! a JSON manifest), [`run`] (the training loop, `metrics.csv`, resume, forks), [`discrete`]
+//! (the Atari learners).
 //!
 //! The backend is not chosen here: callers pass a [`burn::prelude::Device`] (see [`Backend`],
 //! which the CLI resolves once).
@@ -18,13 +23,13 @@
 //! `anneal-evaluators`), or drawing figures.
 
 pub mod abm;
-pub mod algo;
-pub mod baselines;
+pub mod algorithm;
 pub mod bcq;
 pub mod bear;
 pub mod brac;
 pub mod checkpoint;
 pub mod config;
+pub mod continuation;
 pub mod cql;
 pub mod crr;
 pub mod discrete;
@@ -32,6 +37,8 @@ pub mod fused;
 pub mod gaussian;
 pub mod models;
 pub mod monitor;
+pub mod parts;
+pub mod registry;
 pub mod run;
 
 pub use config::{Algo, BracVariant, CqlVariant, MmdKernel, PolicyKind, TrainConfig};

@@ -251,3 +251,209 @@ impl CriticEnsemble {
         }
     }
 }
+
+/// A ReLU MLP `in → hidden… → out` (no activation on the output), PyTorch's default init.
+#[derive(Module, Debug)]
+pub struct Mlp {
+    pub layers: Vec<Dense>,
+}
+
+impl Mlp {
+    pub fn init(sizes: &[usize], seed: u64, device: &Device) -> Self {
+        let mut rng = rand::rngs::StdRng::seed_from_u64(seed);
+        let m = Mlp {
+            layers: sizes
+                .windows(2)
+                .map(|w| Dense::init(&mut rng, w[0], w[1], device))
+                .collect(),
+        };
+        crate::models::stable_ids(m, seed)
+    }
+    pub fn forward(&self, x: Tensor<2>) -> Tensor<2> {
+        let n = self.layers.len();
+        let mut h = x;
+        for (i, l) in self.layers.iter().enumerate() {
+            h = l.forward(h);
+            if i + 1 < n {
+                h = burn::tensor::activation::relu(h);
+            }
+        }
+        h
+    }
+}
+
+/// The conditional VAE of the data's actions of BCQ and BEAR (both official codes): encoder
+/// `(s, a) → (μ_z, log σ_z)`, decoder `(s, z) → b · tanh(·)`, latent size 2·dim(A); trained on
+/// `‖D(s, z) − a‖² + ½ KL(N(μ_z, σ_z²) ‖ N(0, I))`, `z = μ_z + σ_z ε`. Sampling draws
+/// `z ~ N(0, I)` clipped to `[−0.5, 0.5]`.
+#[derive(Module, Debug)]
+pub struct Vae {
+    pub encoder: Mlp,
+    pub decoder: Mlp,
+    #[module(skip)]
+    pub latent: usize,
+    #[module(skip)]
+    pub bound: f64,
+}
+
+impl Vae {
+    pub fn init(
+        cfg: &TrainConfig,
+        obs_dim: usize,
+        act_dim: usize,
+        seed: u64,
+        device: &Device,
+    ) -> Self {
+        let latent = 2 * act_dim;
+        let sizes = |i: usize, o: usize| {
+            let mut v = vec![i];
+            v.extend(&cfg.vae_hidden);
+            v.push(o);
+            v
+        };
+        Vae {
+            encoder: Mlp::init(&sizes(obs_dim + act_dim, 2 * latent), seed, device),
+            decoder: Mlp::init(
+                &sizes(obs_dim + latent, act_dim),
+                seed.wrapping_add(1),
+                device,
+            ),
+            latent,
+            bound: cfg.action_bound,
+        }
+    }
+
+    /// `(μ_z, log σ_z)`, log σ_z clamped to `[−4, 15]` as in both official codes.
+    pub fn encode(&self, s: Tensor<2>, a: Tensor<2>) -> (Tensor<2>, Tensor<2>) {
+        let h = self.encoder.forward(Tensor::cat(vec![s, a], 1));
+        let l = self.latent;
+        let [b, _] = h.dims();
+        let mu = h.clone().slice([0..b, 0..l]);
+        let ls = h.slice([0..b, l..2 * l]).clamp(-4.0, 15.0);
+        (mu, ls)
+    }
+
+    pub fn decode(&self, s: Tensor<2>, z: Tensor<2>) -> Tensor<2> {
+        self.decoder
+            .forward(Tensor::cat(vec![s, z], 1))
+            .tanh()
+            .mul_scalar(self.bound)
+    }
+
+    /// The training loss (mean over the batch) for standard normals `eps [B, latent]`.
+    pub fn loss(&self, s: Tensor<2>, a: Tensor<2>, eps: Tensor<2>) -> Tensor<1> {
+        let (mu, ls) = self.encode(s.clone(), a.clone());
+        let z = mu.clone() + ls.clone().exp() * eps;
+        let recon = (self.decode(s, z) - a).square().mean();
+        let kl = vae_kl(mu, ls);
+        recon + kl.mul_scalar(0.5)
+    }
+}
+
+/// `−½ mean(1 + log σ² − μ² − σ²)` over all entries (the official codes' `KL_loss`).
+pub fn vae_kl(mu: Tensor<2>, log_std: Tensor<2>) -> Tensor<1> {
+    let var = log_std.clone().mul_scalar(2.0).exp();
+    (log_std.mul_scalar(2.0).add_scalar(1.0) - mu.square() - var)
+        .mean()
+        .mul_scalar(-0.5)
+}
+
+/// The latent of a sample: `clamp(ε, −0.5, 0.5)` for standard normals ε (both official codes).
+pub fn clipped_latent(eps: &[f32]) -> Vec<f32> {
+    eps.iter().map(|e| e.clamp(-0.5, 0.5)).collect()
+}
+
+/// `target ← (1 − ρ) target + ρ online` for an [`Mlp`], on plain tensors.
+pub fn polyak(target: Mlp, online: &Mlp, rho: f64) -> Mlp {
+    let online = online.valid();
+    let layers = target
+        .layers
+        .into_iter()
+        .zip(online.layers)
+        .map(|(t, o)| Dense {
+            w: t.w
+                .map(|x| x.mul_scalar(1.0 - rho) + o.w.val().mul_scalar(rho)),
+            b: t.b
+                .map(|x| x.mul_scalar(1.0 - rho) + o.b.val().mul_scalar(rho)),
+        })
+        .collect();
+    Mlp { layers }
+}
+
+/// A policy as plain numbers: its layers (`w` row-major `[in, out]`, `b`) and its log-std.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct PolicyExport {
+    pub layers: Vec<(usize, usize, Vec<f32>, Vec<f32>)>,
+    pub log_std: Vec<f32>,
+}
+
+impl PolicyExport {
+    /// The linear policy `W s + b` (`W` `[act, obs]`), if the policy has one layer.
+    pub fn linear(&self) -> Option<anneal_datasets::policy::LinearPolicy> {
+        if self.layers.len() != 1 {
+            return None;
+        }
+        let (inp, out, w, b) = &self.layers[0];
+        let mut wt = vec![0.0f64; inp * out];
+        for i in 0..*inp {
+            for o in 0..*out {
+                wt[o * inp + i] = w[i * out + o] as f64;
+            }
+        }
+        Some(anneal_datasets::policy::LinearPolicy {
+            obs_dim: *inp,
+            act_dim: *out,
+            w: wt,
+            b: b.iter().map(|&x| x as f64).collect(),
+        })
+    }
+
+    /// The mean action for one observation.
+    pub fn mean(&self, obs: &[f32]) -> Vec<f32> {
+        let mut x = obs.to_vec();
+        let n = self.layers.len();
+        for (k, (inp, out, w, b)) in self.layers.iter().enumerate() {
+            let mut y = b.clone();
+            for i in 0..*inp {
+                for o in 0..*out {
+                    y[o] += x[i] * w[i * out + o];
+                }
+            }
+            if k + 1 < n {
+                y.iter_mut().for_each(|v| *v = v.max(0.0));
+            }
+            x = y;
+        }
+        x
+    }
+}
+
+/// A Gaussian policy module as plain numbers.
+pub fn export(p: &GaussianPolicy) -> PolicyExport {
+    let vec = |t: Tensor<2>| t.into_data().try_into_vec::<f32>().expect("f32");
+    PolicyExport {
+        layers: p
+            .layers
+            .iter()
+            .map(|l| {
+                let [i, o] = l.w.val().dims();
+                (
+                    i,
+                    o,
+                    vec(l.w.val().inner()),
+                    l.b.val()
+                        .inner()
+                        .into_data()
+                        .try_into_vec::<f32>()
+                        .expect("f32"),
+                )
+            })
+            .collect(),
+        log_std: p
+            .log_std()
+            .inner()
+            .into_data()
+            .try_into_vec::<f32>()
+            .expect("f32"),
+    }
+}

@@ -11,9 +11,10 @@
 //! weights, Adam moments and monitor window come from the checkpoint; so a resumed run ends
 //! with the same weights as an uninterrupted one.
 
-use crate::algo::{Learner, PolicyExport, UpdateStats, Which};
+use crate::algorithm::{Algorithm, UpdateStats};
 use crate::checkpoint::{self, Kind, LoopState, Manifest};
 use crate::config::{Algo, TrainConfig};
+use crate::models::PolicyExport;
 use crate::monitor::{BcGate, Phase, StopDecision, TauSchedule, VarianceMonitor};
 use crate::LearnerError;
 use anneal_datasets::sample::{Batch, Sampler};
@@ -204,14 +205,7 @@ pub fn update_bytes(cfg: &TrainConfig, algo: Algo, obs_dim: usize, act_dim: usiz
         cfg.policy_hidden.iter().map(|&h| h as u128).sum::<u128>() + 2 * act_dim as u128;
     let per_state =
         cfg.num_critics as u128 * 2 * critic * 3 + policy * 3 + (2 * obs_dim + act_dim) as u128;
-    let samples = match algo {
-        Algo::Cql => 1 + 3 * cfg.cql_samples as u128,
-        Algo::Bcq => 1 + cfg.bcq_samples as u128,
-        Algo::Bear => 1 + cfg.bear_mmd_samples as u128,
-        Algo::Crr => 1 + cfg.crr_samples as u128,
-        Algo::Brac => 1 + cfg.brac_kl_samples as u128,
-        _ => 1,
-    };
+    let samples = crate::registry::samples_per_state(cfg, algo);
     cfg.batch_size as u128 * per_state * samples * 4
 }
 
@@ -470,17 +464,15 @@ pub fn train(
         record_sums(out, &RUN_FILES[..2])?;
     }
 
-    let mut learner = Learner::new(
+    let mut learner = crate::registry::build(
         cfg,
         opts.algo,
         ds.obs_dim,
         ds.act_dim,
         opts.seed,
         &opts.device,
+        opts.backend.fused(),
     );
-    if opts.backend.fused() {
-        learner.use_fused();
-    }
     let mut sampler = Sampler::new(ds, opts.seed);
     let mut batch = Batch::new(cfg.batch_size, ds.obs_dim, ds.act_dim);
     let mut noise = learner.noise();
@@ -510,7 +502,7 @@ pub fn train(
     };
     if opts.resume || continue_from.is_some() {
         if let Some(dir) = &continue_from {
-            let st = checkpoint::load(dir, &mut learner)?;
+            let st = checkpoint::load(dir, learner.as_mut())?;
             start = st.update;
             monitor = st.monitor;
             if st.gate.is_some() {
@@ -539,7 +531,7 @@ pub fn train(
     // Where cloning ends: J, or the J the gate decided (its cap until it decides); the
     // regularised updates follow it.
     if let Some(g) = &gate {
-        learner.schedule.bc_updates = g.decided.unwrap_or(g.max);
+        learner.schedule_mut().bc_updates = g.decided.unwrap_or(g.max);
     }
     let end_after = |g: &Option<BcGate>| match g {
         Some(g) => g.decided.unwrap_or(g.max) + (cfg.total_updates - cfg.bc_updates),
@@ -570,7 +562,7 @@ pub fn train(
             seed: opts.seed,
             resumable: true,
         };
-    let save = |learner: &Learner,
+    let save = |learner: &dyn Algorithm,
                 update: u64,
                 kind: Kind,
                 monitor: &VarianceMonitor,
@@ -582,9 +574,9 @@ pub fn train(
             monitor: monitor.clone(),
             gate: gate.clone(),
         };
-        let m = manifest(update, kind, monitor, &learner.schedule);
+        let m = manifest(update, kind, monitor, learner.schedule());
         let dir = checkpoint::save(&ckpt_root, learner, &m, &st)?;
-        checkpoint::prune(&ckpt_root)?;
+        checkpoint::prune(&ckpt_root, learner.acting_files())?;
         *last_good = dir.display().to_string();
         Ok(())
     };
@@ -603,7 +595,7 @@ pub fn train(
     // A fork holds its starting point: the end of cloning, written as this run's.
     if fork_source.is_some() && forking && start > 0 {
         save(
-            &learner,
+            learner.as_ref(),
             start,
             Kind::TauChange,
             &monitor,
@@ -615,9 +607,9 @@ pub fn train(
     while j < end {
         // A checkpoint at every τ change (and the end of behavior cloning), and periodically.
         if j > start || j == 0 {
-            if opts.algo.uses_tau() && learner.schedule.is_stage_start(j) {
+            if learner.has_tau() && learner.schedule().is_stage_start(j) {
                 save(
-                    &learner,
+                    learner.as_ref(),
                     j,
                     Kind::TauChange,
                     &monitor,
@@ -625,12 +617,19 @@ pub fn train(
                     &mut last_good,
                 )?;
             } else if j > 0 && j.is_multiple_of(cfg.checkpoint_every) {
-                save(&learner, j, Kind::Periodic, &monitor, &gate, &mut last_good)?;
+                save(
+                    learner.as_ref(),
+                    j,
+                    Kind::Periodic,
+                    &monitor,
+                    &gate,
+                    &mut last_good,
+                )?;
             }
         }
         sampler.sample_into(ds, &mut batch);
         noise.fill(opts.seed, j);
-        let phase = learner.schedule.phase(j);
+        let phase = learner.schedule().phase(j);
         let stats = learner.update(j, &batch, &noise);
         if let Err(e) = check_finite(&stats, j, cfg.max_abs_loss, &last_good) {
             // The outcome of a diverged run is recorded like any other: its answer is the
@@ -641,7 +640,7 @@ pub fn train(
                     .flatten(),
                 bc_end: gate.as_ref().and_then(|g| g.decided),
             };
-            record_divergence(out, &ckpt_root, cfg, ds, &learner, j, &e, &answer)?;
+            record_divergence(out, &ckpt_root, cfg, ds, learner.as_ref(), j, &e, &answer)?;
             return Err(e);
         }
         last = stats;
@@ -649,7 +648,7 @@ pub fn train(
             if let Some(bc_end) = g.record(j, stats.q_mean) {
                 // Cloning ends after this update: the monitor takes x now, and the τ stages
                 // (and the end of the run) move with J.
-                learner.schedule.bc_updates = bc_end;
+                learner.schedule_mut().bc_updates = bc_end;
                 end = end_after(&gate);
                 tracing::info!(update = bc_end, "behavior cloning converged (gate)");
             }
@@ -657,7 +656,7 @@ pub fn train(
         let fired = if !opts.algo.uses_tau() {
             None
         } else {
-            monitor.record(j, phase, &learner.schedule, stats.var_q)
+            monitor.record(j, phase, learner.schedule(), stats.var_q)
         };
         window_n += 1;
         let el = window_t.elapsed().as_secs_f64();
@@ -672,15 +671,7 @@ pub fn train(
                 Phase::BehaviorCloning => "inf".to_string(),
                 Phase::Regularised { tau, .. } => format!("{tau}"),
             };
-            let ph = match (opts.algo, phase) {
-                (Algo::Bc, _) => "bc".to_string(),
-                // CQL's actor by maximum likelihood, BEAR's actor on the MMD alone, BRAC's
-                // behavior model alone.
-                (a, Phase::BehaviorCloning) if a.is_baseline() => format!("{a}-warmup"),
-                (a, _) if a.is_baseline() => a.to_string(),
-                (_, Phase::BehaviorCloning) => "behavior-cloning".to_string(),
-                _ => "regularised".to_string(),
-            };
+            let ph = learner.phase_name(phase);
             write_metrics_row(
                 &mut metrics,
                 &metrics_path,
@@ -705,7 +696,7 @@ pub fn train(
         let snapshot = opts
             .snapshot_every
             .filter(|n| *n > 0 && (j + 1).is_multiple_of(*n))
-            .map(|_| learner.policy_export(Which::Actor));
+            .and_then(|_| learner.actor());
         if (j + 1).is_multiple_of(50) || j + 1 == end || snapshot.is_some() {
             on_progress(&Progress {
                 policy: snapshot,
@@ -738,7 +729,14 @@ pub fn train(
     }
     let _ = last;
     if end > start {
-        save(&learner, end, Kind::Final, &monitor, &gate, &mut last_good)?;
+        save(
+            learner.as_ref(),
+            end,
+            Kind::Final,
+            &monitor,
+            &gate,
+            &mut last_good,
+        )?;
     }
     tracing::info!(seconds = t0.elapsed().as_secs_f64(), "training done");
 
@@ -751,7 +749,7 @@ pub fn train(
         (_, a) => (end, format!("{}: the final policy (the paper reports the baselines' final policies)", a.name().to_uppercase())),
     };
     let sel_dir = ckpt_root.join(checkpoint::dir_name(selected_update));
-    write_policy_file(out, &sel_dir, selected_update, cfg, ds, &learner)?;
+    write_policy_file(out, &sel_dir, selected_update, cfg, ds, learner.as_ref())?;
     let sel = Selection {
         selected_update,
         checkpoint: sel_dir.display().to_string(),
@@ -868,17 +866,17 @@ pub fn continuation_answer(
 }
 
 /// `policy.json`: π of the checkpoint `dir`, loaded on its own (no second learner with
-/// critics), and β. BCQ has no policy network (it acts through its checkpoint's VAE,
-/// perturbation model and critic, `crate::bcq::BcqPolicy`): no `policy.json` for it.
+/// critics), and β. An algorithm without a policy network (BCQ acts through its checkpoint's
+/// VAE, perturbation model and critic, `crate::bcq::BcqPolicy`) has no `policy.json`.
 fn write_policy_file(
     out: &Path,
     dir: &Path,
     update: u64,
     cfg: &TrainConfig,
     ds: &Dataset,
-    learner: &Learner,
+    learner: &dyn Algorithm,
 ) -> Result<(), LearnerError> {
-    if learner.algo == Algo::Bcq {
+    if !crate::registry::has_policy_network(learner.algo()) {
         return Ok(());
     }
     let actor = checkpoint::load_policy(dir, cfg, ds.obs_dim, ds.act_dim)?;
@@ -886,7 +884,7 @@ fn write_policy_file(
         update,
         linear: actor.linear(),
         actor,
-        behavior: learner.policy_export(Which::Behavior),
+        behavior: learner.behavior(),
     };
     write(&out.join("policy.json"), &pf)
 }
@@ -909,7 +907,7 @@ fn record_divergence(
     ckpt_root: &Path,
     cfg: &TrainConfig,
     ds: &Dataset,
-    learner: &Learner,
+    learner: &dyn Algorithm,
     j: u64,
     err: &LearnerError,
     answered: &Answered,

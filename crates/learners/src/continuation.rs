@@ -1,0 +1,537 @@
+//! Algorithm 1 of the paper, once, and the two baselines that share it: soft policy iteration
+//! with a KL penalty toward a learned behavior policy whose weight τ is relaxed step by step.
+//!
+//! [`Continuation::update`] reads top to bottom like Algorithm 1: line 6 (behavior cloning of
+//! β_ψ), lines 8–9 (the critics' TD target with the soft value
+//! `V(s') = mean_k E_{a~π} Q_k(s', a) − τ KL(π(·|s') ‖ β(·|s'))`, and their loss), line 11
+//! (the actor), then the target critics' Polyak step. The τ schedule of lines 12–15 is
+//! [`TauSchedule`]; the stopping rule (section 3.3) is `crate::monitor::VarianceMonitor`, fed by
+//! the training loop with this update's var(Q^π).
+//!
+//! What differs between the three, and nothing else:
+//! - **Continuation**: τ = ∞ for J updates (the actor minimises KL alone), then τ0 λ^m.
+//! - **Constant** (C.2.6): the same, with λ = 1 and τ = `constant_tau` (BRAC, fixed weight).
+//! - **BC**: the actor is fitted to the dataset's actions by maximum likelihood, like β; it
+//!   has no critics (lines 8–9 and the critic part of 11 are skipped).
+//!
+//! The critics are [`Critics`]: burn's autodiff, or the fused CPU engine (`crate::fused`, the
+//! default backend) behind the same four calls (the TD target, the actor's view, the loss,
+//! the step), each engine keeping its own arithmetic.
+//!
+//! Choices the paper leaves open, made here: during behavior cloning the critics evaluate π
+//! with `V(s') = mean_k E Q_k(s', a')` (the KL weight of the value is 0 while the actor's is
+//! ∞; π ≈ β then, so the penalty would be ≈ 0 anyway), which lets the reference x of the
+//! monitor be measured on a critic of the behavior-cloned policy. Autodiff is used only where
+//! gradients are needed: the TD target is computed on plain tensors from snapshots of π, β and
+//! the target critics; the actor's objective goes through a no-grad view of the critics so only
+//! `∂Q/∂a` flows to θ; one backward pass over the sum of the losses serves every optimiser
+//! (each loss depends on its own parameters only).
+//!
+//! Two ablations act after cloning (issue 20): `target_kl = false` drops the KL term from the
+//! soft value (`crate::parts::next_side`), and `actor_log_std` holds π's σ
+//! ([`Continuation::hold_actor_log_std`]).
+
+use crate::algorithm::{Algorithm, Content, Noise, UpdateStats};
+use crate::config::Algo;
+use crate::fused::{Adam, FusedCritics};
+use crate::gaussian;
+use crate::models::{export, CriticEnsemble, PolicyExport};
+use crate::monitor::{Phase, TauSchedule};
+use crate::parts::{
+    floats_of, need, next_side, policy_terms, save_module, BurnCritics, Ctx, NextSide, Policies,
+    PolicyTerms, POLICY_FILES,
+};
+use crate::LearnerError;
+use anneal_datasets::sample::Batch;
+use burn::module::Module;
+use burn::prelude::*;
+use std::path::Path;
+
+/// Ours, Constant or BC.
+pub struct Continuation {
+    pub algo: Algo,
+    pub ctx: Ctx,
+    /// π_θ and β_ψ.
+    pub pol: Policies,
+    /// The critic ensemble and its target; `None` for BC, which trains none.
+    pub critics: Option<Critics>,
+    pub schedule: TauSchedule,
+}
+
+impl Continuation {
+    /// `algo` is `Continuation`, `Constant` or `Bc`; with `fused` the critics run on the
+    /// fused CPU engine.
+    pub fn new(ctx: Ctx, algo: Algo, seed: u64, fused: bool) -> Self {
+        assert!(
+            matches!(algo, Algo::Continuation | Algo::Constant | Algo::Bc),
+            "{algo} is not of the continuation family"
+        );
+        let cfg = &ctx.cfg;
+        let schedule = match algo {
+            // Constant: "fix the decay to be 1" with a fixed KL weight (C.2.6).
+            Algo::Constant => TauSchedule {
+                bc_updates: cfg.bc_updates,
+                tau0: cfg.constant_tau,
+                decay: 1.0,
+                every: cfg.tau_every,
+            },
+            _ => TauSchedule {
+                bc_updates: cfg.bc_updates,
+                tau0: cfg.tau0,
+                decay: cfg.tau_decay,
+                every: cfg.tau_every,
+            },
+        };
+        let critics = (algo != Algo::Bc).then(|| {
+            let burn = BurnCritics::init(&ctx, seed);
+            if fused {
+                Critics::Fused(FusedCritics::from_modules(
+                    burn.q(),
+                    &burn.target,
+                    ctx.cfg.batch_size,
+                ))
+            } else {
+                Critics::Burn(burn)
+            }
+        });
+        Continuation {
+            pol: Policies::init(&ctx, seed),
+            algo,
+            ctx,
+            critics,
+            schedule,
+        }
+    }
+
+    /// One update `j` of Algorithm 1 on `batch`.
+    fn step(&mut self, j: u64, batch: &Batch, noise: &Noise) -> UpdateStats {
+        self.hold_actor_log_std(j);
+        let phase = self.schedule.phase(j);
+        let (ctx, pol) = (&self.ctx, &mut self.pol);
+        // ── Line 6: β_ψ by maximum likelihood; π(·|s), its sample ã and KL(π ‖ β). ──
+        let t = policy_terms(
+            ctx,
+            &pol.actor.module,
+            &pol.behavior.module,
+            batch,
+            noise,
+            true,
+        );
+        let Some(critics) = self.critics.as_mut() else {
+            return bc_update(pol, t);
+        };
+        let tau = match phase {
+            Phase::BehaviorCloning => None,
+            Phase::Regularised { tau, .. } => Some(tau),
+        };
+
+        // ── Lines 8–9: y = r + γ (1 − terminal) (mean_k Q̄_k(s', a') − τ KL(π ‖ β)(s')). ──
+        let next = next_side(
+            ctx,
+            &pol.actor.module,
+            &pol.behavior.module,
+            batch,
+            noise,
+            phase,
+        );
+        let y = critics.td_target(ctx, batch, next);
+        // The actor's view of the critics, before their step.
+        let view = critics.at_policy(ctx, batch, &t);
+        let critic_loss = critics.fit(ctx, batch, &t, y);
+
+        // ── Line 11: the actor, maximise mean_k E_{a~π} Q_k(s, a) − τ KL(π ‖ β). ──
+        let actor_loss = match tau {
+            // τ → ∞: the KL term alone (behavior cloning of π toward β_ψ, C.2.8).
+            None => t.kl.clone().mean(),
+            Some(tau) => (view.objective.clone().neg() + t.kl.clone().mul_scalar(tau)).mean(),
+        };
+        let figures = Figures::new(&t, &critic_loss, &actor_loss, &view);
+
+        // One backward pass over the sum: each loss reaches only its own parameters.
+        let total = match &critic_loss {
+            CriticLoss::InGraph(c) => t.bc_loss + c.clone() + actor_loss,
+            CriticLoss::Stepped(_) => t.bc_loss + actor_loss,
+        };
+        let mut grads = total.backward();
+        pol.step(&mut grads);
+        critics.step(&mut grads, ctx.cfg.polyak);
+        figures.read(&critic_loss, &view, tau)
+    }
+
+    /// The ablation `TrainConfig::actor_log_std`: from the first update after behavior
+    /// cloning on, π's log-std is set to that value and held there (cloning learns it).
+    /// Idempotent, so a resumed or forked run holds it from its first update too.
+    pub fn hold_actor_log_std(&mut self, j: u64) {
+        if let (Some(v), Phase::Regularised { .. }) =
+            (self.ctx.cfg.actor_log_std, self.schedule.phase(j))
+        {
+            let actor = &mut self.pol.actor.module;
+            if !actor.log_std_fixed() {
+                *actor = actor.clone().with_fixed_log_std(v);
+            }
+        }
+    }
+
+    /// The critics as burn modules (online, target), whichever engine holds them.
+    pub fn critic_modules(&self) -> Option<(CriticEnsemble, CriticEnsemble)> {
+        self.critics.as_ref().map(|c| c.modules(&self.ctx))
+    }
+}
+
+/// BC: no critic; π by maximum likelihood on the dataset's actions, like β.
+fn bc_update(pol: &mut Policies, t: PolicyTerms) -> UpdateStats {
+    let actor_loss = gaussian::log_prob(t.mu, t.log_std, t.a).mean().neg();
+    let figures = Tensor::cat(
+        vec![
+            t.bc_loss.clone().detach(),
+            actor_loss.clone().detach(),
+            t.kl.detach().mean(),
+        ],
+        0,
+    );
+    let mut grads = (t.bc_loss + actor_loss).backward();
+    pol.step(&mut grads);
+    let f: Vec<f32> = figures.into_data().try_into_vec::<f32>().expect("f32");
+    UpdateStats {
+        bc_loss: f[0] as f64,
+        actor_loss: f[1] as f64,
+        kl: f[2] as f64,
+        ..UpdateStats::default()
+    }
+}
+
+impl Algorithm for Continuation {
+    fn algo(&self) -> Algo {
+        self.algo
+    }
+    fn noise(&self) -> Noise {
+        Noise::new(self.ctx.cfg.batch_size, self.ctx.act_dim)
+    }
+    fn update(&mut self, j: u64, batch: &Batch, noise: &Noise) -> UpdateStats {
+        self.step(j, batch, noise)
+    }
+    fn schedule(&self) -> &TauSchedule {
+        &self.schedule
+    }
+    fn schedule_mut(&mut self) -> &mut TauSchedule {
+        &mut self.schedule
+    }
+    fn phase_name(&self, phase: Phase) -> String {
+        match (self.algo, phase) {
+            (Algo::Bc, _) => "bc",
+            (_, Phase::BehaviorCloning) => "behavior-cloning",
+            _ => "regularised",
+        }
+        .into()
+    }
+    fn save(&self, dir: &Path) -> Result<(), LearnerError> {
+        self.pol.save(dir)?;
+        match &self.critics {
+            Some(c) => c.save(&self.ctx, dir),
+            None => Ok(()),
+        }
+    }
+    fn load(&mut self, dir: &Path) -> Result<(), LearnerError> {
+        self.pol.load(dir)?;
+        match &mut self.critics {
+            Some(c) => c.load(&self.ctx, dir),
+            None => Ok(()),
+        }
+    }
+    fn acting_files(&self) -> &'static [&'static str] {
+        &POLICY_FILES
+    }
+    fn actor(&self) -> Option<PolicyExport> {
+        Some(export(&self.pol.actor.module))
+    }
+    fn behavior(&self) -> PolicyExport {
+        export(&self.pol.behavior.module)
+    }
+    fn content(&self) -> Content {
+        let mut floats = Vec::new();
+        floats_of(&self.pol.actor.module, &mut floats);
+        floats_of(&self.pol.behavior.module, &mut floats);
+        if let Some((online, target)) = self.critic_modules() {
+            floats_of(&online, &mut floats);
+            floats_of(&target, &mut floats);
+        }
+        Content {
+            floats,
+            scalars: Vec::new(),
+        }
+    }
+}
+
+/// The critic ensemble of the continuation family on one of two engines. Both give the same
+/// math (`tests/learners/continuation.rs` checks them against each other update by update);
+/// each keeps its own arithmetic, so each engine's numbers are its own.
+pub enum Critics {
+    /// burn's autodiff: the critics' loss joins the update's one backward pass.
+    Burn(BurnCritics),
+    /// The fused CPU engine (`crate::fused`): it owns the weights, their targets and their
+    /// Adam state, and steps the critics when their loss is computed.
+    Fused(FusedCritics),
+}
+
+/// The TD target y of one update.
+// Values of one update, moved once: boxing the tensor would only add an allocation.
+#[allow(clippy::large_enum_variant)]
+pub enum Target {
+    Tensor(Tensor<1>),
+    Numbers(Vec<f32>),
+}
+
+/// The critics at π's sample ã, before their step: the actor's objective `[B]` (its gradient
+/// by ã is `∂ mean_k Q_k / ∂a`) and the figures' Q values.
+pub struct ActorView {
+    pub objective: Tensor<1>,
+    pub q: QAtPi,
+}
+
+/// `Q_k(s, ã)`, `[K, B]`.
+// Values of one update, moved once: boxing the tensor would only add an allocation.
+#[allow(clippy::large_enum_variant)]
+pub enum QAtPi {
+    Tensor(Tensor<2>),
+    /// k-major `[K × B]`.
+    Numbers(Vec<f32>, usize),
+}
+
+/// The critics' loss: in the update's backward pass (burn), or already stepped (fused).
+// Values of one update, moved once: boxing the tensor would only add an allocation.
+#[allow(clippy::large_enum_variant)]
+pub enum CriticLoss {
+    InGraph(Tensor<1>),
+    Stepped(f64),
+}
+
+/// The fused engine's critic files beside the burn records: its Adam state.
+const FUSED_STATE: &str = "critic-fused.bin";
+
+/// Rows of `[a | b]`: `a` is `[rows × ac]`, `b` is `[rows × bc]`.
+fn concat_rows(a: &[f32], ac: usize, b: &[f32], bc: usize, rows: usize) -> Vec<f32> {
+    let mut out = Vec::with_capacity(rows * (ac + bc));
+    for r in 0..rows {
+        out.extend_from_slice(&a[r * ac..(r + 1) * ac]);
+        out.extend_from_slice(&b[r * bc..(r + 1) * bc]);
+    }
+    out
+}
+
+fn to_vec<const D: usize>(t: Tensor<D>) -> Vec<f32> {
+    t.into_data().try_to_vec::<f32>().expect("f32")
+}
+
+impl Critics {
+    /// `y = r + γ (1 − terminal) V(s')` with `V(s') = mean_k Q̄_k(s', a') − τ KL(π ‖ β)(s')`,
+    /// no graph. Termination stops the bootstrap; truncation does not.
+    fn td_target(&mut self, ctx: &Ctx, batch: &Batch, next: NextSide) -> Target {
+        match self {
+            Critics::Burn(c) => {
+                let q2 = c
+                    .target
+                    .forward(next.s2, next.a2)
+                    .mean_dim(0)
+                    .squeeze_dim::<1>(0); // [B]
+                let v = match next.kl {
+                    Some((tau, kl2)) => q2 - kl2.mul_scalar(tau),
+                    None => q2,
+                };
+                Target::Tensor(ctx.bootstrap(batch, v))
+            }
+            Critics::Fused(f) => {
+                let (b, od, ad) = (batch.size, ctx.obs_dim, ctx.act_dim);
+                let tau_v = next.kl.as_ref().map_or(0.0, |(tau, _)| *tau as f32);
+                let kl2 = next.kl.map(|(_, k)| to_vec(k));
+                let x2 = concat_rows(&batch.next_obs, od, &to_vec(next.a2), ad, b);
+                let q2 = f.target_mean(&x2);
+                let gamma = ctx.cfg.gamma as f32;
+                Target::Numbers(
+                    (0..b)
+                        .map(|i| {
+                            let v = q2[i] - kl2.as_ref().map_or(0.0, |k| tau_v * k[i]);
+                            batch.rewards[i] + gamma * (1.0 - batch.terminal[i]) * v
+                        })
+                        .collect(),
+                )
+            }
+        }
+    }
+
+    /// The critics at ã for the actor: burn through a no-grad view (only ∂Q/∂a reaches θ);
+    /// fused as `ã · ∂Q/∂a` with the engine's input gradient, whose gradient by θ is that of
+    /// `mean_k Q_k(s, ã)`.
+    fn at_policy(&mut self, ctx: &Ctx, batch: &Batch, t: &PolicyTerms) -> ActorView {
+        match self {
+            Critics::Burn(c) => {
+                let q_pi = c.no_grad().forward(t.s.clone(), t.a_pi.clone()); // [K, B]
+                ActorView {
+                    objective: q_pi.clone().mean_dim(0).squeeze_dim::<1>(0),
+                    q: QAtPi::Tensor(q_pi.detach()),
+                }
+            }
+            Critics::Fused(f) => {
+                let (b, od, ad) = (batch.size, ctx.obs_dim, ctx.act_dim);
+                let a_pi = to_vec(t.a_pi.clone().inner());
+                let x_pi = concat_rows(&batch.obs, od, &a_pi, ad, b);
+                let (q_pi, g) = f.q_and_input_grad(&x_pi, od);
+                let g = ctx.tensor2(&g, b, ad, &ctx.device);
+                ActorView {
+                    objective: t.a_pi.clone().mul(g).sum_dim(1).squeeze_dim::<1>(1),
+                    q: QAtPi::Numbers(q_pi, f.num_critics()),
+                }
+            }
+        }
+    }
+
+    /// `Σ_k mean (Q_k(s, a) − y)²` at the data's actions.
+    fn fit(&mut self, ctx: &Ctx, batch: &Batch, t: &PolicyTerms, y: Target) -> CriticLoss {
+        match (self, y) {
+            (Critics::Burn(c), Target::Tensor(y)) => {
+                CriticLoss::InGraph(c.td_loss(t.s.clone(), t.a.clone(), y).0)
+            }
+            (Critics::Fused(f), Target::Numbers(y)) => {
+                let (b, od, ad) = (batch.size, ctx.obs_dim, ctx.act_dim);
+                let x = concat_rows(&batch.obs, od, &batch.actions, ad, b);
+                let adam = Adam {
+                    lr: ctx.cfg.critic_lr as f32,
+                    beta1: 0.9,
+                    beta2: 0.999,
+                    eps: ctx.cfg.adam_eps as f32,
+                };
+                CriticLoss::Stepped(f.train_step(&x, &y, &adam))
+            }
+            _ => unreachable!("a TD target of the other engine"),
+        }
+    }
+
+    /// After the backward pass: burn's critics take their Adam step; then both engines' target
+    /// critics take their Polyak step.
+    fn step(&mut self, grads: &mut burn::tensor::Gradients, polyak: f64) {
+        match self {
+            Critics::Burn(c) => c.step(grads, polyak),
+            Critics::Fused(f) => f.polyak(polyak as f32),
+        }
+    }
+
+    /// The critics as burn modules: (online on the autodiff device, target).
+    pub fn modules(&self, ctx: &Ctx) -> (CriticEnsemble, CriticEnsemble) {
+        match self {
+            Critics::Burn(c) => (c.q().clone(), c.target.clone()),
+            Critics::Fused(f) => {
+                let (online, target) = f.to_modules(&ctx.device);
+                (online, target.valid())
+            }
+        }
+    }
+
+    /// `critic.bpk`, `target.bpk` and the optimiser state: burn's `critic-opt.bpk`, or the
+    /// fused engine's Adam state (`critic-fused.bin`).
+    fn save(&self, ctx: &Ctx, dir: &Path) -> Result<(), LearnerError> {
+        match self {
+            Critics::Burn(c) => c.save(dir),
+            Critics::Fused(f) => {
+                let p = dir.join(FUSED_STATE);
+                std::fs::write(&p, f.save_state()).map_err(|e| LearnerError::io(&p, e))?;
+                let (online, target) = f.to_modules(&ctx.device);
+                save_module(&online, dir, "critic")?;
+                save_module(&target, dir, "target")
+            }
+        }
+    }
+
+    fn load(&mut self, ctx: &Ctx, dir: &Path) -> Result<(), LearnerError> {
+        match self {
+            Critics::Burn(c) => c.load(dir),
+            Critics::Fused(f) => {
+                let bytes = std::fs::read(need(dir, FUSED_STATE).map_err(|_| {
+                    LearnerError::ckpt(
+                        dir,
+                        format!("{FUSED_STATE} is missing (was the run trained with another --backend?)"),
+                    )
+                })?)
+                .map_err(|e| LearnerError::io(&dir.join(FUSED_STATE), e))?;
+                let (online, target) = f.to_modules(&ctx.device);
+                let online = crate::parts::load_module(online, dir, "critic")?;
+                let target = crate::parts::load_module(target, dir, "target")?;
+                let mut g = FusedCritics::from_modules(&online, &target, ctx.cfg.batch_size);
+                g.load_state(&bytes)
+                    .map_err(|e| LearnerError::ckpt(&dir.join(FUSED_STATE), e))?;
+                *f = g;
+                Ok(())
+            }
+        }
+    }
+}
+
+/// The figures of one update, before the optimiser steps; read back after them.
+struct Figures(Tensor<1>);
+
+impl Figures {
+    fn new(
+        t: &PolicyTerms,
+        critic_loss: &CriticLoss,
+        actor_loss: &Tensor<1>,
+        view: &ActorView,
+    ) -> Self {
+        Figures(match (critic_loss, &view.q) {
+            (CriticLoss::InGraph(c), QAtPi::Tensor(q)) => Tensor::cat(
+                vec![
+                    t.bc_loss.clone().detach(),
+                    c.clone().detach(),
+                    actor_loss.clone().detach(),
+                    q.clone().mean(),
+                    t.kl.clone().detach().mean(),
+                    q.clone().var_bias(0).mean(),
+                ],
+                0,
+            ),
+            _ => Tensor::cat(
+                vec![t.bc_loss.clone().detach(), t.kl.clone().detach().mean()],
+                0,
+            ),
+        })
+    }
+
+    /// One transfer; the fused engine's Q figures from its numbers (the actor's loss is then
+    /// `−mean Q + τ KL`, the value of the objective the surrogate's gradient follows).
+    fn read(self, critic_loss: &CriticLoss, view: &ActorView, tau: Option<f64>) -> UpdateStats {
+        let f = to_vec(self.0);
+        match (critic_loss, &view.q) {
+            (CriticLoss::Stepped(critic_loss), QAtPi::Numbers(q_pi, k)) => {
+                let k = *k;
+                let b = q_pi.len() / k;
+                let (mut q_sum, mut var_sum) = (0.0f64, 0.0f64);
+                for r in 0..b {
+                    let m = (0..k).map(|c| q_pi[c * b + r] as f64).sum::<f64>() / k as f64;
+                    q_sum += m;
+                    var_sum += (0..k)
+                        .map(|c| (q_pi[c * b + r] as f64 - m).powi(2))
+                        .sum::<f64>()
+                        / k as f64;
+                }
+                let q_mean = q_sum / b as f64;
+                let kl = f[1] as f64;
+                UpdateStats {
+                    bc_loss: f[0] as f64,
+                    critic_loss: *critic_loss,
+                    actor_loss: match tau {
+                        None => kl,
+                        Some(tau) => -q_mean + tau * kl,
+                    },
+                    q_mean,
+                    kl,
+                    var_q: var_sum / b as f64,
+                }
+            }
+            _ => UpdateStats {
+                bc_loss: f[0] as f64,
+                critic_loss: f[1] as f64,
+                actor_loss: f[2] as f64,
+                q_mean: f[3] as f64,
+                kl: f[4] as f64,
+                var_q: f[5] as f64,
+            },
+        }
+    }
+}

@@ -1,0 +1,94 @@
+//! The one place that maps an [`Algo`] to its implementation: the learner a run trains
+//! ([`build`]), the policy a checkpoint acts with ([`acting_policy`]), and how many actions
+//! per state one update evaluates ([`samples_per_state`], for the memory check before
+//! anything is built).
+
+use crate::abm::Abm;
+use crate::algorithm::Algorithm;
+use crate::bcq::{Bcq, BcqPolicy};
+use crate::bear::Bear;
+use crate::brac::Brac;
+use crate::config::{Algo, TrainConfig};
+use crate::continuation::Continuation;
+use crate::cql::Cql;
+use crate::crr::Crr;
+use crate::models::PolicyExport;
+use crate::parts::Ctx;
+use crate::LearnerError;
+use burn::prelude::Device;
+use std::path::Path;
+
+/// The learner of `algo` for data of `obs_dim × act_dim`, its networks drawn from `seed`, on
+/// the plain `device` (autodiff is added inside). With `fused`, the continuation family's
+/// critics run on the fused CPU engine (`crate::fused`); the other algorithms run on burn's
+/// autodiff either way.
+pub fn build(
+    cfg: &TrainConfig,
+    algo: Algo,
+    obs_dim: usize,
+    act_dim: usize,
+    seed: u64,
+    device: &Device,
+    fused: bool,
+) -> Box<dyn Algorithm> {
+    let ctx = Ctx::new(cfg, obs_dim, act_dim, device);
+    match algo {
+        Algo::Continuation | Algo::Constant | Algo::Bc => {
+            Box::new(Continuation::new(ctx, algo, seed, fused))
+        }
+        Algo::Cql => Box::new(Cql::new(ctx, seed)),
+        Algo::Bcq => Box::new(Bcq::new(ctx, seed)),
+        Algo::Bear => Box::new(Bear::new(ctx, seed)),
+        Algo::Crr => Box::new(Crr::new(ctx, seed)),
+        Algo::Abm => Box::new(Abm::new(ctx, seed)),
+        Algo::Brac => Box::new(Brac::new(ctx, seed)),
+    }
+}
+
+/// What a checkpoint acts with in evaluation: π's Gaussian (every algorithm but BCQ), or
+/// BCQ's argmax over perturbed samples of its VAE.
+pub enum ActingPolicy {
+    Gaussian(PolicyExport),
+    Bcq(Box<BcqPolicy>),
+}
+
+/// The policy of the checkpoint `dir` of a run of `algo` (checked against its SHA256SUMS).
+pub fn acting_policy(
+    algo: Algo,
+    dir: &Path,
+    cfg: &TrainConfig,
+    obs_dim: usize,
+    act_dim: usize,
+) -> Result<ActingPolicy, LearnerError> {
+    Ok(match algo {
+        Algo::Bcq => ActingPolicy::Bcq(Box::new(BcqPolicy::load(dir, cfg, obs_dim, act_dim)?)),
+        Algo::Continuation
+        | Algo::Constant
+        | Algo::Bc
+        | Algo::Cql
+        | Algo::Bear
+        | Algo::Crr
+        | Algo::Abm
+        | Algo::Brac => {
+            ActingPolicy::Gaussian(crate::checkpoint::load_policy(dir, cfg, obs_dim, act_dim)?)
+        }
+    })
+}
+
+/// Whether `algo` acts through a Gaussian policy network (π): BCQ does not.
+pub fn has_policy_network(algo: Algo) -> bool {
+    algo != Algo::Bcq
+}
+
+/// How many actions per state one update of `algo` evaluates the critics at (1 + the
+/// samples it draws): the memory estimate's factor.
+pub fn samples_per_state(cfg: &TrainConfig, algo: Algo) -> u128 {
+    match algo {
+        Algo::Cql => 1 + 3 * cfg.cql_samples as u128,
+        Algo::Bcq => 1 + cfg.bcq_samples as u128,
+        Algo::Bear => 1 + cfg.bear_mmd_samples as u128,
+        Algo::Crr | Algo::Abm => 1 + cfg.crr_samples as u128,
+        Algo::Brac => 1 + cfg.brac_kl_samples as u128,
+        Algo::Continuation | Algo::Constant | Algo::Bc => 1,
+    }
+}

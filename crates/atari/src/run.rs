@@ -1,7 +1,9 @@
-//! The offline training loop of a discrete learner on an Atari [`FrameDataset`]: a run
-//! directory like the MuJoCo one (`anneal_learners::run`), with the same τ schedule and
-//! stopping rule (`anneal_learners::monitor::{TauSchedule, VarianceMonitor}`, shared, not
-//! copied) and the same `selection.json` (`anneal_learners::run::Selection`).
+//! The offline training of a discrete learner on an Atari [`FrameDataset`]: a run directory
+//! like the MuJoCo one (`anneal_learners::run`), trained by the same loop
+//! (`anneal_learners::training::train_loop`, with the same τ schedule, stopping rule,
+//! checkpoint scheduling and `metrics.csv`) and with the same `selection.json`
+//! (`anneal_learners::run::Selection`). This module holds what is Atari's own: the run's
+//! files, resume checks, the frame sampler and the checkpoints' `state.json`.
 //!
 //! A run directory holds `config.toml` (the [`DiscreteConfig`] used), `run.json`,
 //! `metrics.csv`, `checkpoints/u<update>/` (the learner's modules plus `state.json`: the
@@ -12,19 +14,22 @@
 //! (same sampler stream; see [`TrainOptions::resume`] for what is not restored).
 
 use anneal_datasets::frames::{FrameBatch, FrameDataset, FrameSampler};
+use anneal_learners::algorithm::UpdateStats;
+use anneal_learners::checkpoint::Kind;
 use anneal_learners::checkpoint::{dir_name, write_dir_atomically};
 use anneal_learners::discrete::config::{DiscreteAlgo, DiscreteConfig};
-use anneal_learners::discrete::learner::{DiscreteLearner, DiscreteStats};
-use anneal_learners::monitor::{Phase, VarianceMonitor};
+use anneal_learners::discrete::learner::DiscreteLearner;
+use anneal_learners::monitor::{Phase, StopDecision, VarianceMonitor};
 use anneal_learners::run::{
-    continuation_answer, metrics_mirror, rule_event, write_metrics_row, MetricsRow, Selection,
-    RUN_FILES,
+    continuation_answer, metrics_mirror, rule_event, write_metrics_row, CsvMirror, MetricsRow,
+    Selection, RUN_FILES,
 };
+use anneal_learners::training::{self, Learn};
+use anneal_learners::LearnerError;
 use anyhow::{bail, Context, Result};
 use burn::prelude::Device;
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
-use std::time::Instant;
 
 pub struct TrainOptions {
     pub algo: DiscreteAlgo,
@@ -83,7 +88,7 @@ pub struct Progress {
     pub tau: Option<f64>,
     pub var_ratio: Option<f64>,
     pub updates_per_s: f64,
-    pub stats: DiscreteStats,
+    pub stats: UpdateStats,
 }
 
 /// The columns of `metrics.csv`: the MuJoCo loop's ([`anneal_learners::run::METRICS_HEADER`]).
@@ -222,12 +227,11 @@ pub fn train(
         opts.seed,
         &opts.device,
     );
-    let schedule = learner.schedule();
-    let uses_tau = opts.algo.uses_tau();
     let mut sampler = FrameSampler::new(ds, opts.seed);
     let mut batch = FrameBatch::new(cfg.batch_size);
     let mut monitor = VarianceMonitor::new(cfg.var_window, cfg.var_threshold);
     let mut start = 0u64;
+    let mut resumed_from = None;
     let metrics_path = out.join("metrics.csv");
     if opts.resume {
         if let Some((dir, st)) = checkpoints(out)?.into_iter().last() {
@@ -236,6 +240,7 @@ pub fn train(
                 .map_err(|e| anyhow::anyhow!("{}: {e}", dir.display()))?;
             start = st.update;
             monitor = st.monitor;
+            resumed_from = Some(dir.display().to_string());
             for _ in 0..start {
                 sampler.sample_into(ds, &mut batch);
             }
@@ -247,143 +252,40 @@ pub fn train(
     if !metrics_path.exists() || start == 0 {
         anneal_datasets::atomic_write(&metrics_path, format!("{METRICS_HEADER}\n").as_bytes())?;
     }
-    let mut metrics = std::fs::OpenOptions::new()
+    let metrics = std::fs::OpenOptions::new()
         .append(true)
         .open(&metrics_path)
         .with_context(|| metrics_path.display().to_string())?;
-    let mut tb =
-        metrics_mirror(out, &metrics_path, &monitor).map_err(|e| anyhow::anyhow!("{e}"))?;
+    let tb = metrics_mirror(out, &metrics_path, &monitor).map_err(|e| anyhow::anyhow!("{e}"))?;
 
-    let save = |learner: &DiscreteLearner,
-                update: u64,
-                kind: &str,
-                monitor: &VarianceMonitor|
-     -> Result<()> {
-        let st = CheckpointState {
-            update,
-            kind: kind.into(),
-            tau_trained: if update == 0 || !uses_tau {
-                None
-            } else {
-                tau_of(schedule.phase(update - 1))
-            },
-            var_ratio: monitor.ratio(),
-            monitor: monitor.clone(),
-        };
-        write_dir_atomically(&ckpt_root.join(dir_name(update)), |tmp| -> Result<()> {
-            learner
-                .write_files(tmp)
-                .map_err(|e| anyhow::anyhow!("{}: {e}", tmp.display()))?;
-            write_json(&tmp.join("state.json"), &st)
-        })?;
-        prune(out)?;
-        Ok(())
+    let spec = training::Spec {
+        start,
+        after_cloning: None,
+        total_updates: cfg.total_updates,
+        checkpoint_every: cfg.checkpoint_every,
+        log_every: cfg.log_every,
+        stop_at_trigger: opts.algo == DiscreteAlgo::Continuation && cfg.stop_at_trigger,
+        max_abs_loss: cfg.max_abs_loss,
+        save_start: false,
+        rate_window_s: 2.0,
     };
-
-    let mut window_t = Instant::now();
-    let mut window_n = 0u64;
-    let mut rate = 0.0;
-    let mut end = cfg.total_updates;
-    let stop_now = opts.algo == DiscreteAlgo::Continuation
-        && cfg.stop_at_trigger
-        && monitor.decision.is_some();
-    if stop_now {
-        end = start;
-    }
-    for j in start..end {
-        if j > start || j == 0 {
-            if uses_tau && schedule.is_stage_start(j) {
-                save(&learner, j, "tau-change", &monitor)?;
-            } else if j > 0 && j % cfg.checkpoint_every == 0 {
-                save(&learner, j, "periodic", &monitor)?;
-            }
-        }
-        sampler.sample_into(ds, &mut batch);
-        let phase = schedule.phase(j);
-        let stats = learner.update(j, &batch);
-        for (name, v) in [
-            ("behavior loss", stats.bc_loss),
-            ("critic loss", stats.critic_loss),
-            ("actor loss", stats.actor_loss),
-            ("Q", stats.q_mean),
-        ] {
-            if !v.is_finite() || v.abs() > cfg.max_abs_loss {
-                bail!("training diverged at update {j}: {name} = {v}");
-            }
-        }
-        let fired = if uses_tau {
-            monitor.record(j, phase, &schedule, stats.var_q)
-        } else {
-            None
-        };
-        window_n += 1;
-        let el = window_t.elapsed().as_secs_f64();
-        if el >= 2.0 {
-            rate = window_n as f64 / el;
-            window_t = Instant::now();
-            window_n = 0;
-        }
-        if (j + 1) % cfg.log_every == 0 || j + 1 == end {
-            let tau = match phase {
-                _ if !uses_tau => "-".to_string(),
-                Phase::BehaviorCloning => "inf".to_string(),
-                Phase::Regularised { tau, .. } => format!("{tau}"),
-            };
-            let ph = match (opts.algo, phase) {
-                (DiscreteAlgo::Bc, _) => "bc".to_string(),
-                (a, _) if !uses_tau => a.to_string(),
-                (_, Phase::BehaviorCloning) => "behavior-cloning".to_string(),
-                _ => "regularised".to_string(),
-            };
-            write_metrics_row(
-                &mut metrics,
-                &metrics_path,
-                &mut tb,
-                &MetricsRow {
-                    update: j + 1,
-                    phase: &ph,
-                    tau: &tau,
-                    losses: [
-                        stats.bc_loss,
-                        stats.critic_loss,
-                        stats.actor_loss,
-                        stats.q_mean,
-                        stats.kl,
-                        stats.var_q,
-                    ],
-                    monitor: &monitor,
-                    updates_per_s: rate,
-                },
-            )
-            .map_err(|e| anyhow::anyhow!("{e}"))?;
-        }
-        if (j + 1) % 10 == 0 || j + 1 == end {
-            on_progress(&Progress {
-                update: j + 1,
-                total: end,
-                tau: if uses_tau { tau_of(phase) } else { None },
-                var_ratio: monitor.ratio(),
-                updates_per_s: rate,
-                stats,
-            });
-        }
-        if let Some(d) = fired {
-            tracing::info!(
-                update = j,
-                ratio = d.ratio,
-                tau = d.tau,
-                "stopping rule fired"
-            );
-            rule_event(&mut tb, &d).with_context(|| tb.path().display().to_string())?;
-            if opts.algo == DiscreteAlgo::Continuation && cfg.stop_at_trigger {
-                end = j + 1;
-                break;
-            }
-        }
-    }
-    if end > start {
-        save(&learner, end, "final", &monitor)?;
-    }
+    let mut state = training::RunState {
+        monitor,
+        gate: None,
+        last_good: resumed_from.unwrap_or_else(|| "(none yet)".into()),
+    };
+    let mut dir = AtariRun {
+        out,
+        ckpt_root: &ckpt_root,
+        ds,
+        sampler,
+        metrics,
+        metrics_path: &metrics_path,
+        tb,
+        on_progress,
+    };
+    let end = training::train_loop(&mut learner, &mut batch, &mut dir, &spec, &mut state)?;
+    let monitor = state.monitor;
     let (selected_update, reason) = match (&monitor.decision, opts.algo) {
         (d, DiscreteAlgo::Continuation) => continuation_answer(d.as_ref(), cfg.var_threshold, end),
         (_, a) => (end, format!("{a}: the final policy")),
@@ -403,4 +305,102 @@ pub fn train(
     write_json(&out.join("selection.json"), &sel)?;
     anneal_learners::run::record_sums(out, &RUN_FILES)?;
     Ok(sel)
+}
+
+/// An Atari run directory as the training loop (`anneal_learners::training`) sees it.
+struct AtariRun<'a> {
+    out: &'a Path,
+    ckpt_root: &'a Path,
+    ds: &'a FrameDataset,
+    sampler: FrameSampler,
+    metrics: std::fs::File,
+    metrics_path: &'a Path,
+    tb: CsvMirror,
+    on_progress: &'a mut dyn FnMut(&Progress),
+}
+
+impl training::RunDir<DiscreteLearner> for AtariRun<'_> {
+    fn sample(&mut self, _: &DiscreteLearner, batch: &mut FrameBatch) {
+        self.sampler.sample_into(self.ds, batch);
+    }
+
+    fn save(
+        &mut self,
+        learner: &DiscreteLearner,
+        update: u64,
+        kind: Kind,
+        st: &training::RunState,
+    ) -> Result<String, LearnerError> {
+        let schedule = Learn::schedule(learner);
+        let cs = CheckpointState {
+            update,
+            kind: match kind {
+                Kind::TauChange => "tau-change",
+                Kind::Periodic => "periodic",
+                Kind::Final => "final",
+            }
+            .into(),
+            tau_trained: if update == 0 || !learner.has_tau() {
+                None
+            } else {
+                tau_of(schedule.phase(update - 1))
+            },
+            var_ratio: st.monitor.ratio(),
+            monitor: st.monitor.clone(),
+        };
+        let dst = self.ckpt_root.join(dir_name(update));
+        write_dir_atomically(&dst, |tmp| -> Result<(), LearnerError> {
+            learner.write_files(tmp)?;
+            let text = serde_json::to_string_pretty(&cs).expect("serialises");
+            let p = tmp.join("state.json");
+            anneal_datasets::atomic_write(&p, text.as_bytes()).map_err(|e| LearnerError::RunDir {
+                path: p.clone(),
+                msg: e.to_string(),
+            })
+        })?;
+        prune(self.out).map_err(|e| LearnerError::RunDir {
+            path: self.out.to_path_buf(),
+            msg: format!("{e:#}"),
+        })?;
+        Ok(dst.display().to_string())
+    }
+
+    fn metrics(&mut self, row: &MetricsRow) -> Result<(), LearnerError> {
+        write_metrics_row(&mut self.metrics, self.metrics_path, &mut self.tb, row)
+    }
+
+    fn rule_fired(&mut self, d: &StopDecision) -> Result<(), LearnerError> {
+        rule_event(&mut self.tb, d).map_err(|e| LearnerError::Io {
+            path: self.tb.path().to_path_buf(),
+            source: e,
+        })
+    }
+
+    fn progress(&mut self, learner: &DiscreteLearner, step: &training::Step) {
+        if step.update.is_multiple_of(10) || step.update == step.end {
+            (self.on_progress)(&Progress {
+                update: step.update,
+                total: step.end,
+                tau: if learner.has_tau() {
+                    tau_of(step.phase)
+                } else {
+                    None
+                },
+                var_ratio: step.monitor.ratio(),
+                updates_per_s: step.updates_per_s,
+                stats: *step.stats,
+            });
+        }
+    }
+
+    fn diverged(
+        &mut self,
+        _: &DiscreteLearner,
+        _: u64,
+        _: &LearnerError,
+        _: &training::RunState,
+    ) -> Result<(), LearnerError> {
+        // The error names the last good checkpoint; an Atari run records nothing more.
+        Ok(())
+    }
 }

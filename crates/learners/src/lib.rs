@@ -40,6 +40,7 @@ pub mod monitor;
 pub mod parts;
 pub mod registry;
 pub mod run;
+pub mod training;
 
 pub use config::{Algo, BracVariant, CqlVariant, MmdKernel, PolicyKind, TrainConfig};
 

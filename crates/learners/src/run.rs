@@ -1,5 +1,7 @@
-//! The training loop of a run directory: checks, checkpoints at every τ change and
-//! periodically, `metrics.csv`, the stopping rule's record, `--resume`.
+//! A MuJoCo run directory: checks, resume and forks, the learner built by
+//! `crate::registry`, the one training loop (`crate::training::train_loop`: checkpoints at
+//! every τ change and periodically, `metrics.csv`, the stopping rule) driven through
+//! `MujocoRun`, then the answer (`selection.json`, `policy.json`).
 //!
 //! A run directory holds `config.toml` (the config used), `run.json` (algorithm, seed,
 //! dataset), `metrics.csv`, `checkpoints/u<update>/`, `selection.json` (which checkpoint is
@@ -16,6 +18,7 @@ use crate::checkpoint::{self, Kind, LoopState, Manifest};
 use crate::config::{Algo, TrainConfig};
 use crate::models::PolicyExport;
 use crate::monitor::{BcGate, Phase, StopDecision, TauSchedule, VarianceMonitor};
+use crate::training;
 use crate::LearnerError;
 use anneal_datasets::sample::{Batch, Sampler};
 use anneal_datasets::Dataset;
@@ -475,7 +478,6 @@ pub fn train(
     );
     let mut sampler = Sampler::new(ds, opts.seed);
     let mut batch = Batch::new(cfg.batch_size, ds.obs_dim, ds.act_dim);
-    let mut noise = learner.noise();
     let mut monitor = VarianceMonitor::new(cfg.var_window, cfg.var_threshold);
     let mut start = 0u64;
     let mut gate = (cfg.bc_gate_tol > 0.0 && opts.algo.uses_tau()).then(|| {
@@ -522,222 +524,53 @@ pub fn train(
         anneal_datasets::atomic_write(&metrics_path, format!("{METRICS_HEADER}\n").as_bytes())
             .map_err(|e| run_dir_err(e.to_string()))?;
     }
-    let mut metrics = std::fs::OpenOptions::new()
+    let metrics = std::fs::OpenOptions::new()
         .append(true)
         .open(&metrics_path)
         .map_err(|e| LearnerError::io(&metrics_path, e))?;
-    let mut tb = metrics_mirror(out, &metrics_path, &monitor)?;
+    let tb = metrics_mirror(out, &metrics_path, &monitor)?;
 
-    // Where cloning ends: J, or the J the gate decided (its cap until it decides); the
-    // regularised updates follow it.
-    if let Some(g) = &gate {
-        learner.schedule_mut().bc_updates = g.decided.unwrap_or(g.max);
-    }
-    let end_after = |g: &Option<BcGate>| match g {
-        Some(g) => g.decided.unwrap_or(g.max) + (cfg.total_updates - cfg.bc_updates),
-        None => cfg.total_updates,
-    };
     let is_cont = opts.algo == Algo::Continuation;
-    // The newest checkpoint known good: the one a resumed run or a fork started from.
-    let mut last_good = continue_from
-        .as_ref()
-        .map_or_else(|| String::from("(none yet)"), |d| d.display().to_string());
-    let manifest =
-        |update: u64, kind: Kind, monitor: &VarianceMonitor, schedule: &TauSchedule| Manifest {
-            update,
-            kind,
-            algo: opts.algo.to_string(),
-            tau_trained: if update == 0 || !opts.algo.uses_tau() {
-                None
-            } else {
-                tau_opt(schedule.phase(update - 1))
-            },
-            tau_next: if !opts.algo.uses_tau() {
-                None
-            } else {
-                tau_opt(schedule.phase(update))
-            },
-            var_ratio: monitor.ratio(),
-            config_hash: cfg.hash(),
-            seed: opts.seed,
-            resumable: true,
-        };
-    let save = |learner: &dyn Algorithm,
-                update: u64,
-                kind: Kind,
-                monitor: &VarianceMonitor,
-                gate: &Option<BcGate>,
-                last_good: &mut String|
-     -> Result<(), LearnerError> {
-        let st = LoopState {
-            update,
-            monitor: monitor.clone(),
-            gate: gate.clone(),
-        };
-        let m = manifest(update, kind, monitor, learner.schedule());
-        let dir = checkpoint::save(&ckpt_root, learner, &m, &st)?;
-        checkpoint::prune(&ckpt_root, learner.acting_files())?;
-        *last_good = dir.display().to_string();
-        Ok(())
+    let spec = training::Spec {
+        start,
+        after_cloning: gate.is_some().then(|| cfg.total_updates - cfg.bc_updates),
+        total_updates: cfg.total_updates,
+        checkpoint_every: cfg.checkpoint_every,
+        log_every: cfg.log_every,
+        stop_at_trigger: is_cont && cfg.stop_at_trigger,
+        max_abs_loss: cfg.max_abs_loss,
+        // A fork holds its starting point: the end of cloning, written as this run's.
+        save_start: fork_source.is_some() && forking,
+        rate_window_s: 0.5,
     };
-
+    let mut state = training::RunState {
+        monitor,
+        gate,
+        // The newest checkpoint known good: the one a resumed run or a fork started from.
+        last_good: continue_from
+            .as_ref()
+            .map_or_else(|| String::from("(none yet)"), |d| d.display().to_string()),
+    };
     let t0 = Instant::now();
-    let mut window_t = Instant::now();
-    let mut window_n = 0u64;
-    let mut rate = 0.0;
-    let mut end = end_after(&gate);
-    let mut last = UpdateStats::default();
-    // A resumed run whose stopping rule already fired (and stopped it) has nothing left to do.
-    let stop_now = is_cont && cfg.stop_at_trigger && monitor.decision.is_some();
-    if stop_now {
-        end = start;
-    }
-    // A fork holds its starting point: the end of cloning, written as this run's.
-    if fork_source.is_some() && forking && start > 0 {
-        save(
-            learner.as_ref(),
-            start,
-            Kind::TauChange,
-            &monitor,
-            &gate,
-            &mut last_good,
-        )?;
-    }
-    let mut j = start;
-    while j < end {
-        // A checkpoint at every τ change (and the end of behavior cloning), and periodically.
-        if j > start || j == 0 {
-            if learner.has_tau() && learner.schedule().is_stage_start(j) {
-                save(
-                    learner.as_ref(),
-                    j,
-                    Kind::TauChange,
-                    &monitor,
-                    &gate,
-                    &mut last_good,
-                )?;
-            } else if j > 0 && j.is_multiple_of(cfg.checkpoint_every) {
-                save(
-                    learner.as_ref(),
-                    j,
-                    Kind::Periodic,
-                    &monitor,
-                    &gate,
-                    &mut last_good,
-                )?;
-            }
-        }
-        sampler.sample_into(ds, &mut batch);
-        noise.fill(opts.seed, j);
-        let phase = learner.schedule().phase(j);
-        let stats = learner.update(j, &batch, &noise);
-        if let Err(e) = check_finite(&stats, j, cfg.max_abs_loss, &last_good) {
-            // The outcome of a diverged run is recorded like any other: its answer is the
-            // last good checkpoint (a table can show it, marked), then the error goes up.
-            let answer = Answered {
-                rule: (opts.algo == Algo::Continuation)
-                    .then_some(monitor.decision.as_ref())
-                    .flatten(),
-                bc_end: gate.as_ref().and_then(|g| g.decided),
-            };
-            record_divergence(out, &ckpt_root, cfg, ds, learner.as_ref(), j, &e, &answer)?;
-            return Err(e);
-        }
-        last = stats;
-        if let (Some(g), Phase::BehaviorCloning) = (gate.as_mut(), phase) {
-            if let Some(bc_end) = g.record(j, stats.q_mean) {
-                // Cloning ends after this update: the monitor takes x now, and the τ stages
-                // (and the end of the run) move with J.
-                learner.schedule_mut().bc_updates = bc_end;
-                end = end_after(&gate);
-                tracing::info!(update = bc_end, "behavior cloning converged (gate)");
-            }
-        }
-        let fired = if !opts.algo.uses_tau() {
-            None
-        } else {
-            monitor.record(j, phase, learner.schedule(), stats.var_q)
-        };
-        window_n += 1;
-        let el = window_t.elapsed().as_secs_f64();
-        if el >= 0.5 {
-            rate = window_n as f64 / el;
-            window_t = Instant::now();
-            window_n = 0;
-        }
-        if (j + 1).is_multiple_of(cfg.log_every) || j + 1 == end {
-            let tau = match phase {
-                _ if opts.algo.is_baseline() => "-".to_string(),
-                Phase::BehaviorCloning => "inf".to_string(),
-                Phase::Regularised { tau, .. } => format!("{tau}"),
-            };
-            let ph = learner.phase_name(phase);
-            write_metrics_row(
-                &mut metrics,
-                &metrics_path,
-                &mut tb,
-                &MetricsRow {
-                    update: j + 1,
-                    phase: &ph,
-                    tau: &tau,
-                    losses: [
-                        stats.bc_loss,
-                        stats.critic_loss,
-                        stats.actor_loss,
-                        stats.q_mean,
-                        stats.kl,
-                        stats.var_q,
-                    ],
-                    monitor: &monitor,
-                    updates_per_s: rate,
-                },
-            )?;
-        }
-        let snapshot = opts
-            .snapshot_every
-            .filter(|n| *n > 0 && (j + 1).is_multiple_of(*n))
-            .and_then(|_| learner.actor());
-        if (j + 1).is_multiple_of(50) || j + 1 == end || snapshot.is_some() {
-            on_progress(&Progress {
-                policy: snapshot,
-                update: j + 1,
-                total: end,
-                tau: if !opts.algo.uses_tau() {
-                    None
-                } else {
-                    tau_opt(phase)
-                },
-                kl: stats.kl,
-                var_ratio: monitor.ratio(),
-                updates_per_s: rate,
-            });
-        }
-        if let Some(d) = fired {
-            tracing::info!(
-                update = j,
-                ratio = d.ratio,
-                tau = d.tau,
-                "stopping rule fired"
-            );
-            rule_event(&mut tb, &d).map_err(|e| LearnerError::io(tb.path(), e))?;
-            if is_cont && cfg.stop_at_trigger {
-                end = j + 1;
-                break;
-            }
-        }
-        j += 1;
-    }
-    let _ = last;
-    if end > start {
-        save(
-            learner.as_ref(),
-            end,
-            Kind::Final,
-            &monitor,
-            &gate,
-            &mut last_good,
-        )?;
-    }
+    let mut driven = Driven {
+        noise: learner.noise(),
+        alg: learner.as_mut(),
+        seed: opts.seed,
+    };
+    let mut dir = MujocoRun {
+        cfg,
+        opts,
+        ds,
+        out,
+        ckpt_root: &ckpt_root,
+        sampler,
+        metrics,
+        metrics_path: &metrics_path,
+        tb,
+        on_progress,
+    };
+    let end = training::train_loop(&mut driven, &mut batch, &mut dir, &spec, &mut state)?;
+    let training::RunState { monitor, gate, .. } = state;
     tracing::info!(seconds = t0.elapsed().as_secs_f64(), "training done");
 
     // The answer: the checkpoint before the current τ if the rule fired (continuation), else
@@ -762,6 +595,156 @@ pub fn train(
     write(&out.join("selection.json"), &sel)?;
     record_sums(out, &RUN_FILES)?;
     Ok(sel)
+}
+
+/// An [`Algorithm`] with the random numbers of its updates, driven by the training loop.
+struct Driven<'a> {
+    alg: &'a mut dyn Algorithm,
+    noise: crate::algorithm::Noise,
+    seed: u64,
+}
+
+impl training::Learn for Driven<'_> {
+    type Batch = Batch;
+    fn update(&mut self, j: u64, batch: &Batch) -> UpdateStats {
+        self.noise.fill(self.seed, j);
+        self.alg.update(j, batch, &self.noise)
+    }
+    fn schedule(&self) -> &TauSchedule {
+        self.alg.schedule()
+    }
+    fn set_bc_updates(&mut self, j: u64) {
+        self.alg.schedule_mut().bc_updates = j;
+    }
+    fn has_tau(&self) -> bool {
+        self.alg.has_tau()
+    }
+    fn phase_name(&self, phase: Phase) -> String {
+        self.alg.phase_name(phase)
+    }
+    fn tau_column(&self, phase: Phase) -> String {
+        match phase {
+            _ if self.alg.algo().is_baseline() => "-".to_string(),
+            Phase::BehaviorCloning => "inf".to_string(),
+            Phase::Regularised { tau, .. } => format!("{tau}"),
+        }
+    }
+}
+
+/// A MuJoCo run directory as the training loop sees it.
+struct MujocoRun<'a> {
+    cfg: &'a TrainConfig,
+    opts: &'a RunOptions,
+    ds: &'a Dataset,
+    out: &'a Path,
+    ckpt_root: &'a Path,
+    sampler: Sampler,
+    metrics: std::fs::File,
+    metrics_path: &'a Path,
+    tb: CsvMirror,
+    on_progress: &'a mut dyn FnMut(&Progress),
+}
+
+impl training::RunDir<Driven<'_>> for MujocoRun<'_> {
+    fn sample(&mut self, _: &Driven, batch: &mut Batch) {
+        self.sampler.sample_into(self.ds, batch);
+    }
+
+    fn save(
+        &mut self,
+        learner: &Driven,
+        update: u64,
+        kind: Kind,
+        st: &training::RunState,
+    ) -> Result<String, LearnerError> {
+        let (alg, algo) = (&*learner.alg, self.opts.algo);
+        let schedule = alg.schedule();
+        let m = Manifest {
+            update,
+            kind,
+            algo: algo.to_string(),
+            tau_trained: if update == 0 || !alg.has_tau() {
+                None
+            } else {
+                tau_opt(schedule.phase(update - 1))
+            },
+            tau_next: if !alg.has_tau() {
+                None
+            } else {
+                tau_opt(schedule.phase(update))
+            },
+            var_ratio: st.monitor.ratio(),
+            config_hash: self.cfg.hash(),
+            seed: self.opts.seed,
+            resumable: true,
+        };
+        let state = LoopState {
+            update,
+            monitor: st.monitor.clone(),
+            gate: st.gate.clone(),
+        };
+        let dir = checkpoint::save(self.ckpt_root, alg, &m, &state)?;
+        checkpoint::prune(self.ckpt_root, alg.acting_files())?;
+        Ok(dir.display().to_string())
+    }
+
+    fn metrics(&mut self, row: &MetricsRow) -> Result<(), LearnerError> {
+        write_metrics_row(&mut self.metrics, self.metrics_path, &mut self.tb, row)
+    }
+
+    fn rule_fired(&mut self, d: &StopDecision) -> Result<(), LearnerError> {
+        rule_event(&mut self.tb, d).map_err(|e| LearnerError::io(self.tb.path(), e))
+    }
+
+    fn progress(&mut self, learner: &Driven, step: &training::Step) {
+        let snapshot = self
+            .opts
+            .snapshot_every
+            .filter(|n| *n > 0 && step.update.is_multiple_of(*n))
+            .and_then(|_| learner.alg.actor());
+        if step.update.is_multiple_of(50) || step.update == step.end || snapshot.is_some() {
+            (self.on_progress)(&Progress {
+                policy: snapshot,
+                update: step.update,
+                total: step.end,
+                tau: if !learner.alg.has_tau() {
+                    None
+                } else {
+                    tau_opt(step.phase)
+                },
+                kl: step.stats.kl,
+                var_ratio: step.monitor.ratio(),
+                updates_per_s: step.updates_per_s,
+            });
+        }
+    }
+
+    fn diverged(
+        &mut self,
+        learner: &Driven,
+        j: u64,
+        err: &LearnerError,
+        st: &training::RunState,
+    ) -> Result<(), LearnerError> {
+        // The answer of a diverged run is its last good checkpoint (a table can show it,
+        // marked), or the stopping rule's pick if it had fired.
+        let answer = Answered {
+            rule: (self.opts.algo == Algo::Continuation)
+                .then_some(st.monitor.decision.as_ref())
+                .flatten(),
+            bc_end: st.gate.as_ref().and_then(|g| g.decided),
+        };
+        record_divergence(
+            self.out,
+            self.ckpt_root,
+            self.cfg,
+            self.ds,
+            &*learner.alg,
+            j,
+            err,
+            &answer,
+        )
+    }
 }
 
 /// One row of `metrics.csv` ([`METRICS_HEADER`]), shared by every training loop (this one
@@ -959,30 +942,6 @@ fn write<T: Serialize>(path: &Path, v: &T) -> Result<(), LearnerError> {
         path: path.to_path_buf(),
         msg: e.to_string(),
     })
-}
-
-fn check_finite(
-    s: &UpdateStats,
-    j: u64,
-    max_abs: f64,
-    last_good: &str,
-) -> Result<(), LearnerError> {
-    for (name, v) in [
-        ("behavior loss", s.bc_loss),
-        ("critic loss", s.critic_loss),
-        ("actor loss", s.actor_loss),
-        ("Q", s.q_mean),
-        ("KL", s.kl),
-    ] {
-        if !v.is_finite() || v.abs() > max_abs {
-            return Err(LearnerError::Diverged {
-                update: j,
-                what: format!("{name} = {v} (limit ±{max_abs:e})"),
-                last_good: last_good.to_string(),
-            });
-        }
-    }
-    Ok(())
 }
 
 /// Keeps the header and the rows of updates ≤ `upto` (a killed run may have logged past its

@@ -869,3 +869,44 @@ fn read(figures: Tensor<1>) -> Vec<f64> {
         .map(|x| x as f64)
         .collect()
 }
+
+/// The training loop (`crate::training`) drives a discrete learner as it drives the
+/// continuous ones.
+impl crate::training::Learn for DiscreteLearner {
+    type Batch = FrameBatch;
+    fn update(&mut self, j: u64, batch: &FrameBatch) -> crate::algorithm::UpdateStats {
+        let s = DiscreteLearner::update(self, j, batch);
+        crate::algorithm::UpdateStats {
+            bc_loss: s.bc_loss,
+            critic_loss: s.critic_loss,
+            actor_loss: s.actor_loss,
+            q_mean: s.q_mean,
+            kl: s.kl,
+            var_q: s.var_q,
+        }
+    }
+    fn schedule(&self) -> &TauSchedule {
+        &self.schedule
+    }
+    fn set_bc_updates(&mut self, j: u64) {
+        self.schedule.bc_updates = j;
+    }
+    fn has_tau(&self) -> bool {
+        self.algo.uses_tau()
+    }
+    fn phase_name(&self, phase: Phase) -> String {
+        match (self.algo, phase) {
+            (DiscreteAlgo::Bc, _) => "bc".to_string(),
+            (a, _) if !a.uses_tau() => a.to_string(),
+            (_, Phase::BehaviorCloning) => "behavior-cloning".to_string(),
+            _ => "regularised".to_string(),
+        }
+    }
+    fn tau_column(&self, phase: Phase) -> String {
+        match phase {
+            _ if !self.algo.uses_tau() => "-".to_string(),
+            Phase::BehaviorCloning => "inf".to_string(),
+            Phase::Regularised { tau, .. } => format!("{tau}"),
+        }
+    }
+}

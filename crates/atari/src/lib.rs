@@ -8,5 +8,4 @@
 pub mod collect;
 pub mod dqn;
 pub mod env;
-pub mod eval;
 pub mod run;

@@ -13,6 +13,7 @@
 //! A sidecar that dies mid-evaluation fails the evaluation with the bridge's error (naming the
 //! worker and its last stderr lines); a partial average is never reported.
 
+pub mod atari;
 pub mod behavior;
 pub mod report;
 pub mod runs;

@@ -29,6 +29,7 @@ mod learners {
     mod crr_abm;
     mod discrete;
     mod equality;
+    mod structure;
 }
 /// anneal-recsys: the MovieLens loader, gradients and learning.
 mod recsys {

@@ -747,18 +747,7 @@ impl training::RunDir<Driven<'_>> for MujocoRun<'_> {
     }
 }
 
-/// One row of `metrics.csv` ([`METRICS_HEADER`]), shared by every training loop (this one
-/// and the Atari one).
-pub struct MetricsRow<'a> {
-    /// Updates done.
-    pub update: u64,
-    pub phase: &'a str,
-    pub tau: &'a str,
-    /// bc_loss, critic_loss, actor_loss, q_mean, kl, var_q.
-    pub losses: [f64; 6],
-    pub monitor: &'a VarianceMonitor,
-    pub updates_per_s: f64,
-}
+pub use crate::training::MetricsRow;
 
 /// Appends `row` to the metrics file `w` (at `path`, for errors), flushes it, and writes the
 /// same row to the run's TensorBoard events (`tb`).

@@ -14,6 +14,19 @@ use crate::monitor::{BcGate, Phase, StopDecision, TauSchedule, VarianceMonitor};
 use crate::LearnerError;
 use std::time::Instant;
 
+/// One row of `metrics.csv` (the columns of `crate::run::METRICS_HEADER`), for MuJoCo and
+/// Atari runs alike.
+pub struct MetricsRow<'a> {
+    /// Updates done.
+    pub update: u64,
+    pub phase: &'a str,
+    pub tau: &'a str,
+    /// bc_loss, critic_loss, actor_loss, q_mean, kl, var_q.
+    pub losses: [f64; 6],
+    pub monitor: &'a VarianceMonitor,
+    pub updates_per_s: f64,
+}
+
 /// A learner the loop can drive.
 pub trait Learn {
     /// What one update trains on.
@@ -91,7 +104,7 @@ pub trait RunDir<L: Learn + ?Sized> {
         state: &RunState,
     ) -> Result<String, LearnerError>;
     /// Appends one `metrics.csv` row.
-    fn metrics(&mut self, row: &crate::run::MetricsRow) -> Result<(), LearnerError>;
+    fn metrics(&mut self, row: &MetricsRow) -> Result<(), LearnerError>;
     /// The stopping rule fired (its TensorBoard event).
     fn rule_fired(&mut self, d: &StopDecision) -> Result<(), LearnerError>;
     /// Called after every update.
@@ -177,7 +190,7 @@ pub fn train_loop<L: Learn + ?Sized>(
             window_n = 0;
         }
         if (j + 1).is_multiple_of(spec.log_every) || j + 1 == end {
-            dir.metrics(&crate::run::MetricsRow {
+            dir.metrics(&MetricsRow {
                 update: j + 1,
                 phase: &learner.phase_name(phase),
                 tau: &learner.tau_column(phase),

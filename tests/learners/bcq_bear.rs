@@ -35,17 +35,19 @@ fn vec_of<const D: usize>(t: Tensor<D>) -> Vec<f32> {
 
 /// The small networks of the learning tests.
 fn small(algo: Algo) -> TrainConfig {
-    TrainConfig {
+    let mut cfg = TrainConfig {
         algo,
         action_bound: 2.0,
         critic_hidden: vec![32, 32],
-        vae_hidden: vec![32, 32],
-        bcq_perturb_hidden: vec![32, 32],
         gamma: 0.9,
         bc_updates: 10,
         var_window: 10,
         ..TrainConfig::default()
-    }
+    };
+    cfg.bcq.vae_hidden = vec![32, 32];
+    cfg.bear.vae_hidden = vec![32, 32];
+    cfg.bcq.perturb_hidden = vec![32, 32];
+    cfg
 }
 
 #[test]
@@ -193,11 +195,10 @@ fn mmd_matches_a_hand_computation() {
 fn vae_loss_matches_a_hand_computation() {
     // One layer each way (no hidden layer): S = 1, A = 1, latent 2, B = 2.
     let cfg = TrainConfig {
-        vae_hidden: vec![],
         action_bound: 1.5,
         ..TrainConfig::default()
     };
-    let vae = Vae::init(&cfg, 1, 1, 5, &dev());
+    let vae = Vae::init(&[], cfg.action_bound, 1, 1, 5, &dev());
     let (s, a, eps) = ([0.3f32, -0.8], [0.5f32, -1.0], [0.2f32, -1.1, 0.7, 0.4]);
     let got = vec_of(vae.loss(t2(&s, [2, 1]), t2(&a, [2, 1]), t2(&eps, [2, 2])))[0] as f64;
     let ew = vec_of(vae.encoder.layers[0].w.val()); // [2, 4]
@@ -234,11 +235,9 @@ fn vae_loss_matches_a_hand_computation() {
 fn bear_lagrange_multiplier_rises_above_the_threshold_and_falls_below() {
     for (eps, rises) in [(1e-4, true), (10.0, false)] {
         let mut toy = common::Toy::new(2_000, 9);
-        let cfg = TrainConfig {
-            bear_epsilon: eps,
-            bear_warmup: 5,
-            ..small(Algo::Bear)
-        };
+        let mut cfg = small(Algo::Bear);
+        cfg.bear.epsilon = eps;
+        cfg.bear.warmup = 5;
         let mut l = Bear::new(Ctx::new(&cfg, common::OBS, common::ACT, &dev()), 1);
         toy.train(&mut l, 20, 1);
         let la = l.log_alpha.adam.value;
@@ -273,10 +272,8 @@ fn manifest(cfg: &TrainConfig, update: u64) -> (Manifest, LoopState) {
 #[test]
 fn bcq_policy_from_a_checkpoint_acts_as_the_learner_and_per_state() {
     let mut toy = common::Toy::new(2_000, 4);
-    let cfg = TrainConfig {
-        bcq_phi: 0.5,
-        ..small(Algo::Bcq)
-    };
+    let mut cfg = small(Algo::Bcq);
+    cfg.bcq.phi = 0.5;
     let mut l = Bcq::new(Ctx::new(&cfg, common::OBS, common::ACT, &dev()), 2);
     let root = tempfile::tempdir().unwrap();
     let mut rng = rand::rngs::StdRng::seed_from_u64(3);
@@ -332,11 +329,11 @@ fn bcq_learns_a_policy_clearly_better_than_the_data_on_a_known_task() {
     // a ≈ −0.3 s ± 0.5) by at most Φ·b = 0.6, where the optimum is a = −3 s. Perturbing the
     // data's mean action toward −3 s within ±Φ·b returns about −0.25 here (Φ = 0.1: −0.62,
     // 0.5: −0.11; the data −3.6, β's mean −1.28), so Φ = 0.3 leaves room to fail and to pass.
-    let cfg = TrainConfig {
-        bcq_phi: 0.3,
+    let mut cfg = TrainConfig {
         total_updates: 1500,
         ..small(Algo::Bcq)
     };
+    cfg.bcq.phi = 0.3;
     let mut l = Bcq::new(Ctx::new(&cfg, common::OBS, common::ACT, &dev()), 3);
     let t = Instant::now();
     toy.train(&mut l, cfg.total_updates, 3);
@@ -362,11 +359,11 @@ fn bcq_learns_a_policy_clearly_better_than_the_data_on_a_known_task() {
 #[test]
 fn bear_learns_a_policy_clearly_better_than_the_data_on_a_known_task() {
     let mut toy = common::Toy::new(20_000, 5);
-    let cfg = TrainConfig {
-        bear_warmup: 200,
+    let mut cfg = TrainConfig {
         total_updates: 1500,
         ..small(Algo::Bear)
     };
+    cfg.bear.warmup = 200;
     let mut l = Bear::new(Ctx::new(&cfg, common::OBS, common::ACT, &dev()), 3);
     let t = Instant::now();
     toy.train(&mut l, cfg.total_updates, 3);

@@ -7,6 +7,7 @@ use crate::util::learners as common;
 use anneal_learners::algorithm::Algorithm;
 use anneal_learners::brac::Brac;
 use anneal_learners::brac::{alpha_dual_grad, sampled_kl};
+use anneal_learners::config::BracConfig;
 use anneal_learners::gaussian::log_prob_f64;
 use anneal_learners::parts::Ctx;
 use anneal_learners::{Algo, BracVariant, TrainConfig};
@@ -72,10 +73,8 @@ fn small(updates: u64) -> TrainConfig {
 #[test]
 fn phase_one_fits_beta_alone_then_beta_is_frozen() {
     let mut toy = common::Toy::new(2_000, 1);
-    let cfg = TrainConfig {
-        brac_behavior_updates: 50,
-        ..small(100)
-    };
+    let mut cfg = small(100);
+    cfg.brac.behavior_updates = 50;
     let mut l = Brac::new(Ctx::new(&cfg, common::OBS, common::ACT, &dev()), 2);
     let (pi0, beta0) = (l.actor(), l.behavior());
     toy.train(&mut l, 50, 2);
@@ -102,13 +101,14 @@ fn phase_one_fits_beta_alone_then_beta_is_frozen() {
 
 fn learns(variant: BracVariant) {
     let mut toy = common::Toy::new(20_000, 5);
-    let cfg = TrainConfig {
-        brac_variant: variant,
+    let mut cfg = small(1_500);
+    cfg.brac = BracConfig {
+        variant,
         // A small α: the data are far from the optimum (a = −0.3 s vs −3 s).
-        brac_alpha: 0.1,
-        brac_epsilon: 0.5,
-        brac_behavior_updates: 300,
-        ..small(1_500)
+        alpha: 0.1,
+        epsilon: 0.5,
+        behavior_updates: 300,
+        ..BracConfig::default()
     };
     let mut l = Brac::new(Ctx::new(&cfg, common::OBS, common::ACT, &dev()), 3);
     toy.train(&mut l, cfg.total_updates, 3);

@@ -396,6 +396,52 @@ fn unknown_config_keys_are_refused_by_name() {
     );
 }
 
+#[test]
+fn the_baselines_settings_have_sections_and_their_flat_names_still_read() {
+    // Sections, and the round trip through the canonical TOML.
+    let c = TrainConfig::from_toml("[cql]\nalpha = 2.0\n[bear]\nsamples = 3\n").unwrap();
+    assert_eq!((c.cql.alpha, c.bear.samples, c.bcq.samples), (2.0, 3, 10));
+    assert_eq!(TrainConfig::from_toml(&c.to_toml()).unwrap(), c);
+    // The flat names of earlier configs: a shared one sets every section that used it, and a
+    // flat key beside its section's key wins (a sweep's `set` merged over a base config).
+    let c = TrainConfig::from_toml(
+        "cql_alpha = 5.0\nbcq_samples = 7\ncrr_samples = 6\n[cql]\nalpha = 2.0\n",
+    )
+    .unwrap();
+    assert_eq!(c.cql.alpha, 5.0);
+    assert_eq!((c.bcq.samples, c.bear.samples), (7, 7));
+    assert_eq!((c.crr.samples, c.abm.samples), (6, 6));
+    // Unknown keys are refused by name in a section too, and in a legacy file.
+    let e = TrainConfig::from_toml("[cql]\nalpah = 1.0\n")
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("alpah"), "{e}");
+    let e = TrainConfig::from_toml("cql_alpha = 1.0\ntau_decy = 0.9\n")
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("tau_decy"), "{e}");
+    // Every config.toml the committed claim runs hold (flat names) still reads, the same
+    // as its canonical form.
+    let runs = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("docs/results/mujoco-claim/runs/Hopper-v5-a0.6");
+    let mut n = 0;
+    for e in std::fs::read_dir(&runs).unwrap() {
+        let p = e.unwrap().path().join("config.toml");
+        if p.exists() {
+            let text = std::fs::read_to_string(&p).unwrap();
+            assert!(
+                text.contains("cql_alpha"),
+                "{}: not a flat config",
+                p.display()
+            );
+            let c = TrainConfig::load(&p).unwrap_or_else(|e| panic!("{}: {e}", p.display()));
+            assert_eq!(TrainConfig::from_toml(&c.to_toml()).unwrap(), c);
+            n += 1;
+        }
+    }
+    assert!(n >= 15, "{n} committed configs");
+}
+
 fn params(l: &Continuation) -> Vec<f32> {
     l.content().floats
 }

@@ -4,6 +4,7 @@
 
 use crate::util::learners as common;
 
+use anneal_learners::config::CqlConfig;
 use anneal_learners::cql::{cql_h_regulariser, cql_rho_regulariser, logsumexp3, ScalarAdam};
 use anneal_learners::registry;
 use anneal_learners::{Algo, CqlVariant, TrainConfig};
@@ -92,11 +93,14 @@ fn cql_learns_a_policy_clearly_better_than_the_data_on_a_known_task() {
     let mut toy = common::Toy::new(20_000, 5);
     let cfg = TrainConfig {
         algo: Algo::Cql,
-        cql_variant: CqlVariant::H,
-        cql_alpha: 1.0,
+        cql: CqlConfig {
+            variant: CqlVariant::H,
+            alpha: 1.0,
+            bc_warmup: 200,
+            samples: 5,
+            ..CqlConfig::default()
+        },
         action_bound: 2.0,
-        cql_bc_warmup: 200,
-        cql_samples: 5,
         critic_hidden: vec![32, 32],
         gamma: 0.9,
         bc_updates: 10,

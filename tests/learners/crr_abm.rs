@@ -147,10 +147,8 @@ fn crr_learns_a_policy_clearly_better_than_the_data_on_a_known_task() {
     // against β's mean −0.3 I, −1.33). β = 0.1 spreads the weights over exp(±1…3) and moves
     // π well toward the better actions of the data (W ≈ −1.1 I, −0.33); β = 0.01 works as
     // well (−0.20) but saturates the clip at 20, close to a binary filter.
-    let cfg = TrainConfig {
-        crr_beta: 0.1,
-        ..toy_cfg(Algo::Crr)
-    };
+    let mut cfg = toy_cfg(Algo::Crr);
+    cfg.crr.beta = 0.1;
     learns("CRR", &cfg, 2000);
 }
 

@@ -30,7 +30,7 @@ fn content_hash(algo: Algo, l: &dyn anneal_learners::algorithm::Algorithm) -> St
 
 /// 60 updates of `algo` (cloning or warm-up for the first 30) with small networks.
 fn short_run(algo: Algo) -> String {
-    let cfg = TrainConfig {
+    let mut cfg = TrainConfig {
         bc_updates: 30,
         var_window: 10,
         total_updates: 60,
@@ -38,15 +38,16 @@ fn short_run(algo: Algo) -> String {
         tau0: 4.0,
         tau_decay: 0.5,
         critic_hidden: vec![16, 16],
-        vae_hidden: vec![16, 16],
-        bcq_perturb_hidden: vec![16, 16],
-        cql_bc_warmup: 30,
-        bear_warmup: 30,
-        brac_behavior_updates: 30,
-        cql_samples: 4,
         batch_size: 32,
         ..TrainConfig::default()
     };
+    cfg.bcq.vae_hidden = vec![16, 16];
+    cfg.bear.vae_hidden = vec![16, 16];
+    cfg.bcq.perturb_hidden = vec![16, 16];
+    cfg.cql.bc_warmup = 30;
+    cfg.bear.warmup = 30;
+    cfg.brac.behavior_updates = 30;
+    cfg.cql.samples = 4;
     let mut l = registry::build(&cfg, algo, OBS, ACT, 11, &Device::flex(), true);
     let mut toy = Toy::new(2000, 5);
     toy.train(l.as_mut(), cfg.total_updates, 7);

@@ -61,7 +61,7 @@ fn flops_per_update(obs: usize, act: usize, cfg: &TrainConfig, algo: Algo) -> f6
         .sum::<usize>()
         * cfg.num_critics;
     let trained_rows = match algo {
-        Algo::Cql => 1 + 3 * cfg.cql_samples,
+        Algo::Cql => 1 + 3 * cfg.cql.samples,
         _ => 1,
     };
     (3 * trained_rows + 3) as f64 * fwd as f64

@@ -54,19 +54,19 @@ fn method(info: &RunInfo, cfg: &TrainConfig) -> String {
         Algo::Continuation => "Ours (continuation)".into(),
         Algo::Constant => format!("Constant τ={}", cfg.constant_tau),
         Algo::Bc => "BC".into(),
-        Algo::Cql => match cfg.cql_variant {
-            anneal_learners::CqlVariant::H => format!("CQL(H) α={}", cfg.cql_alpha),
+        Algo::Cql => match cfg.cql.variant {
+            anneal_learners::CqlVariant::H => format!("CQL(H) α={}", cfg.cql.alpha),
             anneal_learners::CqlVariant::Rho => {
-                format!("CQL(ρ) threshold={}", cfg.cql_lagrange_threshold)
+                format!("CQL(ρ) threshold={}", cfg.cql.lagrange_threshold)
             }
         },
-        Algo::Bcq => format!("BCQ Φ={}", cfg.bcq_phi),
-        Algo::Bear => format!("BEAR ε={}", cfg.bear_epsilon),
-        Algo::Crr => format!("CRR β={}", cfg.crr_beta),
-        Algo::Abm => format!("ABM ε={}", cfg.abm_epsilon),
-        Algo::Brac => match cfg.brac_variant {
-            anneal_learners::BracVariant::Fixed => format!("BRAC α={}", cfg.brac_alpha),
-            anneal_learners::BracVariant::Adaptive => format!("BRAC ε={}", cfg.brac_epsilon),
+        Algo::Bcq => format!("BCQ Φ={}", cfg.bcq.phi),
+        Algo::Bear => format!("BEAR ε={}", cfg.bear.epsilon),
+        Algo::Crr => format!("CRR β={}", cfg.crr.beta),
+        Algo::Abm => format!("ABM ε={}", cfg.abm.epsilon),
+        Algo::Brac => match cfg.brac.variant {
+            anneal_learners::BracVariant::Fixed => format!("BRAC α={}", cfg.brac.alpha),
+            anneal_learners::BracVariant::Adaptive => format!("BRAC ε={}", cfg.brac.epsilon),
         },
     }
 }

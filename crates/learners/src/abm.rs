@@ -13,7 +13,7 @@
 //!   filter keeps (`max(1, ·)` guards a batch that keeps none). Its Adam runs at
 //!   `abm_prior_lr` (C.2.3: 0.001).
 //! - Advantage, no gradient: `A(s, a) = Q(s, a) − (1/m) Σ_j Q(s, a_j)`, `a_j ~ π(·|s)`,
-//!   m = `crr_samples`, `Q = mean_k Q_k` over the K = 4 critics. The ABM paper uses n-step
+//!   m = `abm.samples`, `Q = mean_k Q_k` over the K = 4 critics. The ABM paper uses n-step
 //!   returns of the data minus a learned V; here the advantage comes from the critics, as in
 //!   CRR, since the batch holds single transitions.
 //! - Policy, SVG(0) within a KL trust region to the prior (the ABM paper's MPO-style
@@ -51,10 +51,10 @@ pub const LOG_ETA: &str = "abm_log_eta";
 /// The range log η is kept in.
 pub const LOG_ETA_RANGE: (f64, f64) = (-10.0, 10.0);
 
-/// How many extra standard normals one update draws: the advantage's m = `crr_samples`
+/// How many extra standard normals one update draws: the advantage's m = `abm.samples`
 /// actions of π per state, as CRR.
 pub fn noise_len(cfg: &TrainConfig, batch: usize, act_dim: usize) -> usize {
-    crate::crr::noise_len(cfg, batch, act_dim)
+    cfg.abm.samples * batch * act_dim
 }
 
 /// ABM's binary weights `1[A ≥ 0]`, `[B]`, with A from [`advantages`] (`q_data [B]`,
@@ -98,7 +98,7 @@ impl Abm {
         Abm {
             pol: Policies::init(&ctx, seed),
             critics: BurnCritics::init(&ctx, seed),
-            prior: Trained::new(&ctx, prior, ctx.cfg.abm_prior_lr),
+            prior: Trained::new(&ctx, prior, ctx.cfg.abm.prior_lr),
             log_eta: NamedScalar::new(LOG_ETA, 0.0),
             schedule: warmup_schedule(0, ctx.cfg.tau_every),
             ctx,
@@ -117,7 +117,16 @@ impl Abm {
             noise,
             true,
         );
-        let side = critic_side(ctx, pol, critics, batch, noise, &terms, false);
+        let side = critic_side(
+            ctx,
+            pol,
+            critics,
+            batch,
+            noise,
+            &terms,
+            ctx.cfg.abm.samples,
+            false,
+        );
         let w = abm_weights(side.q_data, side.q_samples);
 
         // ── The prior: maximum likelihood on the transitions with A ≥ 0. ──
@@ -162,7 +171,7 @@ impl Abm {
         let (stats, [kl_to_prior]) = read_figures::<1>(figures);
 
         // ── η's dual step on this update's KL(π ‖ prior). ──
-        let (eps, lr, adam_eps) = (cfg.abm_epsilon, cfg.actor_lr, cfg.adam_eps);
+        let (eps, lr, adam_eps) = (cfg.abm.epsilon, cfg.actor_lr, cfg.adam_eps);
         eta_dual_step(&mut self.log_eta.adam, kl_to_prior, eps, lr, adam_eps);
         stats
     }

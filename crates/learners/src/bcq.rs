@@ -57,7 +57,7 @@ use std::path::Path;
 /// the N target samples at s' `[B·N, L]` and of the N candidates at s `[B·N, L]` (L = 2·dim A).
 pub fn noise_len(cfg: &TrainConfig, batch: usize, act_dim: usize) -> usize {
     let latent = 2 * act_dim;
-    batch * latent * (1 + 2 * cfg.bcq_samples)
+    batch * latent * (1 + 2 * cfg.bcq.samples)
 }
 
 /// The perturbation `ξ = Φ b tanh(model([s, a]))`, each entry in `[−Φ b, Φ b]`.
@@ -110,7 +110,7 @@ fn choose(
 
 fn perturb_sizes(cfg: &TrainConfig, obs_dim: usize, act_dim: usize) -> Vec<usize> {
     let mut sizes = vec![obs_dim + act_dim];
-    sizes.extend(&cfg.bcq_perturb_hidden);
+    sizes.extend(&cfg.bcq.perturb_hidden);
     sizes.push(act_dim);
     sizes
 }
@@ -136,7 +136,8 @@ impl Bcq {
     pub fn new(ctx: Ctx, seed: u64) -> Self {
         let cfg = &ctx.cfg;
         let vae = Vae::init(
-            cfg,
+            &cfg.bcq.vae_hidden,
+            cfg.action_bound,
             ctx.obs_dim,
             ctx.act_dim,
             seed.wrapping_add(11),
@@ -150,7 +151,7 @@ impl Bcq {
         Bcq {
             behavior: init_behavior(&ctx, seed),
             critics: BurnCritics::init(&ctx, seed),
-            vae: Trained::new(&ctx, vae, cfg.vae_lr),
+            vae: Trained::new(&ctx, vae, cfg.bcq.vae_lr),
             perturb_target: perturb.valid(),
             perturb: Trained::new(&ctx, perturb, cfg.actor_lr),
             schedule: warmup_schedule(0, cfg.tau_every),
@@ -162,8 +163,8 @@ impl Bcq {
     fn step(&mut self, batch: &Batch, noise: &Noise) -> UpdateStats {
         let ctx = &self.ctx;
         let (b, od, ad) = (batch.size, ctx.obs_dim, ctx.act_dim);
-        let n = ctx.cfg.bcq_samples;
-        let (phi, bound) = (ctx.cfg.bcq_phi, ctx.cfg.action_bound);
+        let n = ctx.cfg.bcq.samples;
+        let (phi, bound) = (ctx.cfg.bcq.phi, ctx.cfg.action_bound);
         let p = ctx.plain.clone();
         let dev = ctx.device.clone();
         // β's loss alone (BCQ has no π).
@@ -192,7 +193,7 @@ impl Bcq {
             bound,
         );
         let q2 = self.critics.target.forward(s2_rep, a2); // [K, B·N]
-        let y = ctx.bootstrap(batch, soft_clipped_max(q2, ctx.cfg.target_lambda, n));
+        let y = ctx.bootstrap(batch, soft_clipped_max(q2, ctx.cfg.bcq.target_lambda, n));
         let (critic_loss, _) = self.critics.td_loss(s.clone(), a.clone(), y);
 
         // ── N decoded candidates per state at s (plain: constants for ξ_φ and the critics). ──
@@ -291,9 +292,16 @@ impl BcqPolicy {
                 ))
             }
         };
-        let vae = Vae::init(cfg, obs_dim, act_dim, 0, &device)
-            .try_load_file(file("vae.bpk")?)
-            .map_err(err)?;
+        let vae = Vae::init(
+            &cfg.bcq.vae_hidden,
+            cfg.action_bound,
+            obs_dim,
+            act_dim,
+            0,
+            &device,
+        )
+        .try_load_file(file("vae.bpk")?)
+        .map_err(err)?;
         let perturb = Mlp::init(&perturb_sizes(cfg, obs_dim, act_dim), 0, &device)
             .try_load_file(file("perturb.bpk")?)
             .map_err(err)?;
@@ -304,9 +312,9 @@ impl BcqPolicy {
             vae,
             perturb,
             q1: first_critic(&critic),
-            phi: cfg.bcq_phi,
+            phi: cfg.bcq.phi,
             bound: cfg.action_bound,
-            samples: cfg.bcq_samples,
+            samples: cfg.bcq.samples,
             obs_dim,
             act_dim,
             device,
@@ -321,9 +329,9 @@ impl BcqPolicy {
             vae: l.vae.module.valid().to_device(&device),
             perturb: l.perturb.module.valid().to_device(&device),
             q1: first_critic(&l.critics.q().valid()).to_device(&device),
-            phi: cfg.bcq_phi,
+            phi: cfg.bcq.phi,
             bound: cfg.action_bound,
-            samples: cfg.bcq_samples,
+            samples: cfg.bcq.samples,
             obs_dim: l.ctx.obs_dim,
             act_dim: l.ctx.act_dim,
             device,

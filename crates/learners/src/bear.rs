@@ -60,7 +60,7 @@ pub const LOG_ALPHA: &str = "bear_log_alpha";
 /// samples at s' `[B·N, A]`, π's samples 2..M at s `[B, M − 1, A]` (the first is `Noise::eps`)
 /// and the latents of the M VAE samples at s `[B·M, L]` (L = 2·dim A).
 pub fn noise_len(cfg: &TrainConfig, batch: usize, act_dim: usize) -> usize {
-    let (n, m, latent) = (cfg.bcq_samples, cfg.bear_mmd_samples, 2 * act_dim);
+    let (n, m, latent) = (cfg.bear.samples, cfg.bear.mmd_samples, 2 * act_dim);
     batch * (latent + n * act_dim + m.saturating_sub(1) * act_dim + m * latent)
 }
 
@@ -110,7 +110,8 @@ impl Bear {
     pub fn new(ctx: Ctx, seed: u64) -> Self {
         let cfg = &ctx.cfg;
         let vae = Vae::init(
-            cfg,
+            &cfg.bear.vae_hidden,
+            cfg.action_bound,
             ctx.obs_dim,
             ctx.act_dim,
             seed.wrapping_add(11),
@@ -119,9 +120,9 @@ impl Bear {
         Bear {
             pol: Policies::init(&ctx, seed),
             critics: BurnCritics::init(&ctx, seed),
-            vae: Trained::new(&ctx, vae, cfg.vae_lr),
+            vae: Trained::new(&ctx, vae, cfg.bear.vae_lr),
             log_alpha: NamedScalar::new(LOG_ALPHA, 0.0),
-            schedule: warmup_schedule(cfg.bear_warmup, cfg.tau_every),
+            schedule: warmup_schedule(cfg.bear.warmup, cfg.tau_every),
             ctx,
         }
     }
@@ -131,7 +132,7 @@ impl Bear {
         let (ctx, pol, critics) = (&self.ctx, &mut self.pol, &mut self.critics);
         let cfg = &ctx.cfg;
         let (b, od, ad) = (batch.size, ctx.obs_dim, ctx.act_dim);
-        let (n, m) = (cfg.bcq_samples, cfg.bear_mmd_samples);
+        let (n, m) = (cfg.bear.samples, cfg.bear.mmd_samples);
         let k = cfg.num_critics;
         let p = ctx.plain.clone();
         let dev = ctx.device.clone();
@@ -159,7 +160,7 @@ impl Bear {
         let e2 = ctx.tensor2(d.take(b * n * ad), b * n, ad, &p);
         let a2 = actor_p.mean(s2_rep.clone()) + actor_p.log_std().exp().unsqueeze::<2>() * e2;
         let q2 = critics.target.forward(s2_rep, a2); // [K, B·N]
-        let y = ctx.bootstrap(batch, soft_clipped_max(q2, cfg.target_lambda, n));
+        let y = ctx.bootstrap(batch, soft_clipped_max(q2, cfg.bear.target_lambda, n));
         let (critic_loss, _) = critics.td_loss(terms.s.clone(), terms.a.clone(), y);
 
         // ── 3. The actor: M samples of π (the first is terms.a_pi) against M of the VAE. ──
@@ -174,7 +175,7 @@ impl Bear {
         let s_rep_p = repeat_rows(ctx.tensor2(&batch.obs, b, od, &p), m);
         let z = ctx.tensor2(&clipped_latent(d.take(b * m * lat)), b * m, lat, &p);
         let x_vae = Tensor::<3>::from_inner(vae.valid().decode(s_rep_p, z).reshape([b, m, ad]));
-        let mmd_s = mmd(x_vae, y_pi.clone(), cfg.bear_kernel, cfg.bear_mmd_sigma); // [B]
+        let mmd_s = mmd(x_vae, y_pi.clone(), cfg.bear.kernel, cfg.bear.mmd_sigma); // [B]
         let q_pi = critics
             .no_grad()
             .forward(repeat_rows(terms.s.clone(), m), y_pi.reshape([b * m, ad]))
@@ -208,7 +209,7 @@ impl Bear {
 
         let (stats, [mmd_mean]) = read_figures::<1>(figures);
         // ── 6. The dual step: d(−lagrange_loss)/d log α = −α (mean mmd − ε). ──
-        let (lr, adam_eps, thr) = (cfg.actor_lr, cfg.adam_eps, cfg.bear_epsilon);
+        let (lr, adam_eps, thr) = (cfg.actor_lr, cfg.adam_eps, cfg.bear.epsilon);
         let la = &mut self.log_alpha.adam;
         la.step_within(-alpha * (mmd_mean - thr), lr, adam_eps, -5.0, 10.0);
         stats

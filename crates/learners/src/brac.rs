@@ -39,7 +39,7 @@ use std::path::Path;
 
 /// How many extra standard normals one update draws: n samples of π at s' and at s.
 pub fn noise_len(cfg: &TrainConfig, batch: usize, act_dim: usize) -> usize {
-    2 * batch * cfg.brac_kl_samples * act_dim
+    2 * batch * cfg.brac.kl_samples * act_dim
 }
 
 /// The primal KL estimate per state: `[B·n]` log-densities of π's samples under π and β →
@@ -74,9 +74,9 @@ impl Brac {
         Brac {
             pol: Policies::init(&ctx, seed),
             critics: BurnCritics::init(&ctx, seed),
-            log_alpha: (cfg.brac_variant == BracVariant::Adaptive)
-                .then(|| NamedScalar::new(LOG_ALPHA, cfg.brac_alpha.max(1e-8).ln())),
-            schedule: warmup_schedule(cfg.brac_behavior_updates, cfg.tau_every),
+            log_alpha: (cfg.brac.variant == BracVariant::Adaptive)
+                .then(|| NamedScalar::new(LOG_ALPHA, cfg.brac.alpha.max(1e-8).ln())),
+            schedule: warmup_schedule(cfg.brac.behavior_updates, cfg.tau_every),
             ctx,
         }
     }
@@ -84,7 +84,7 @@ impl Brac {
     /// BRAC's current α (fixed, or the adaptive multiplier).
     pub fn alpha(&self) -> f64 {
         match &self.log_alpha {
-            None => self.ctx.cfg.brac_alpha,
+            None => self.ctx.cfg.brac.alpha,
             Some(s) => s.adam.value.exp(),
         }
     }
@@ -98,7 +98,7 @@ impl Brac {
         let (ctx, pol, critics) = (&self.ctx, &mut self.pol, &mut self.critics);
         let cfg = &ctx.cfg;
         let (b, ad) = (batch.size, ctx.act_dim);
-        let n = cfg.brac_kl_samples;
+        let n = cfg.brac.kl_samples;
         // β is frozen now: a constant, with no autodiff nodes on its parameters.
         let terms = policy_terms(
             ctx,
@@ -173,7 +173,7 @@ impl Brac {
         critics.step(&mut grads, cfg.polyak);
         let (stats, [divergence]) = read_figures::<1>(figures);
         if let Some(s) = self.log_alpha.as_mut() {
-            let g = alpha_dual_grad(alpha, cfg.brac_epsilon, divergence);
+            let g = alpha_dual_grad(alpha, cfg.brac.epsilon, divergence);
             s.adam
                 .step_within(g, cfg.actor_lr, cfg.adam_eps, -10.0, 10.0);
         }

@@ -257,76 +257,268 @@ pub struct TrainConfig {
     pub checkpoint_every: u64,
     /// A loss whose magnitude passes this is divergence (the run stops with an error).
     pub max_abs_loss: f64,
-    /// CQL (C.2.5): `h` (fixed weight, grid {0.1, 1, 10, 100, 1000, 10000}) or `rho`
-    /// (Lagrange, threshold grid {0.1, 0.5, 2, 5, 10}).
-    pub cql_variant: CqlVariant,
-    /// CQL(H)'s fixed weight α of the regulariser (the official code's `min_q_weight`,
-    /// default 1.0). Grid (C.2.5): {0.1, 1, 10, 100, 1000, 10000}.
-    pub cql_alpha: f64,
-    /// CQL(ρ)'s Lagrange threshold (the official `lagrange_thresh`, default 10.0). Grid
-    /// (C.2.5): {0.1, 0.5, 2, 5, 10}.
-    pub cql_lagrange_threshold: f64,
-    /// Actions sampled per state for each term of the regulariser (official: 10).
-    pub cql_samples: usize,
-    /// Updates at the start in which the actor is fitted to the data's actions by maximum
-    /// likelihood (with SAC's entropy term) before it follows the critics (the official
-    /// `policy_eval_start`, 40K).
-    pub cql_bc_warmup: u64,
     /// The env's action bound b: actions lie in `[−b, b]^d` (CQL(H)'s uniform proposal, the
     /// tanh outputs of BCQ's and BEAR's VAE decoders and BCQ's perturbation); 1 for the MuJoCo
     /// tasks. (`cql_action_bound` is its old name, still read.)
     #[serde(alias = "cql_action_bound")]
     pub action_bound: f64,
 
-    /// Hidden layers of the VAE of the data's actions, encoder and decoder alike (BCQ, BEAR;
-    /// both official codes: 750-750). Its latent size is 2·dim(A), as in both.
-    pub vae_hidden: Vec<usize>,
-    /// The VAE's Adam learning rate (C.2.2: 0.001).
-    pub vae_lr: f64,
-    /// BCQ's maximum perturbation Φ, as a fraction of the action bound (C.2.1 grid
+    /// The baselines' own settings, one TOML section each (`[cql]`, `[bcq]`, ...). The flat
+    /// names of earlier configs (`cql_alpha`, `bcq_phi`, ...) are still read ([`LEGACY_KEYS`]).
+    pub cql: CqlConfig,
+    pub bcq: BcqConfig,
+    pub bear: BearConfig,
+    pub crr: CrrConfig,
+    pub abm: AbmConfig,
+    pub brac: BracConfig,
+}
+
+/// `[cql]`: CQL (C.2.5, `crate::cql`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct CqlConfig {
+    /// `h` (fixed weight, grid {0.1, 1, 10, 100, 1000, 10000}) or `rho` (Lagrange, threshold
+    /// grid {0.1, 0.5, 2, 5, 10}).
+    pub variant: CqlVariant,
+    /// CQL(H)'s fixed weight α of the regulariser (the official code's `min_q_weight`,
+    /// default 1.0). Grid (C.2.5): {0.1, 1, 10, 100, 1000, 10000}.
+    pub alpha: f64,
+    /// CQL(ρ)'s Lagrange threshold (the official `lagrange_thresh`, default 10.0). Grid
+    /// (C.2.5): {0.1, 0.5, 2, 5, 10}.
+    pub lagrange_threshold: f64,
+    /// Actions sampled per state for each term of the regulariser (official: 10).
+    pub samples: usize,
+    /// Updates at the start in which the actor is fitted to the data's actions by maximum
+    /// likelihood (with SAC's entropy term) before it follows the critics (the official
+    /// `policy_eval_start`, 40K).
+    pub bc_warmup: u64,
+}
+
+impl Default for CqlConfig {
+    fn default() -> Self {
+        CqlConfig {
+            variant: CqlVariant::H,
+            alpha: 1.0,
+            lagrange_threshold: 10.0,
+            samples: 10,
+            bc_warmup: 40_000,
+        }
+    }
+}
+
+/// `[bcq]`: BCQ (C.2.1, `crate::bcq`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct BcqConfig {
+    /// The maximum perturbation Φ, as a fraction of the action bound (C.2.1 grid
     /// {0.1, 0.2, 0.3}; the official default 0.05).
-    pub bcq_phi: f64,
-    /// BCQ's hidden layers of the perturbation model ξ_φ(s, a) (official: 400-300).
-    pub bcq_perturb_hidden: Vec<usize>,
-    /// λ of the soft clipped double-Q target `λ min_k Q̄_k + (1 − λ) max_k Q̄_k` (BCQ and
-    /// BEAR; both official: 0.75).
+    pub phi: f64,
+    /// Hidden layers of the perturbation model ξ_φ(s, a) (official: 400-300).
+    pub perturb_hidden: Vec<usize>,
+    /// Actions sampled per next state for the target and per state when BCQ acts (official:
+    /// 10 in training; here also in evaluation).
+    pub samples: usize,
+    /// λ of the soft clipped double-Q target `λ min_k Q̄_k + (1 − λ) max_k Q̄_k` (official:
+    /// 0.75).
     pub target_lambda: f64,
-    /// Actions sampled per next state for the target (BCQ, BEAR: 10) and per state when BCQ
-    /// acts (official: 10 in training; here also in evaluation).
-    pub bcq_samples: usize,
-    /// BEAR's MMD threshold ε (C.2.2 grid {0.05, 0.1, 0.2}; the BEAR paper's 0.05).
-    pub bear_epsilon: f64,
-    /// Samples of π and of the VAE per state in BEAR's MMD (official `num_samples_match`: 5).
-    pub bear_mmd_samples: usize,
-    /// BEAR's kernel and its width σ (official: Laplacian, `mmd_sigma` 20).
-    pub bear_kernel: MmdKernel,
-    pub bear_mmd_sigma: f64,
-    /// Updates at the start in which BEAR's actor follows the MMD term alone (official: the
+    /// Hidden layers of the VAE of the data's actions, encoder and decoder alike (official:
+    /// 750-750). Its latent size is 2·dim(A).
+    pub vae_hidden: Vec<usize>,
+    /// The VAE's Adam learning rate (0.001).
+    pub vae_lr: f64,
+}
+
+impl Default for BcqConfig {
+    fn default() -> Self {
+        BcqConfig {
+            phi: 0.1,
+            perturb_hidden: vec![400, 300],
+            samples: 10,
+            target_lambda: 0.75,
+            vae_hidden: vec![750, 750],
+            vae_lr: 1e-3,
+        }
+    }
+}
+
+/// `[bear]`: BEAR (C.2.2, `crate::bear`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct BearConfig {
+    /// The MMD threshold ε (C.2.2 grid {0.05, 0.1, 0.2}; the BEAR paper's 0.05).
+    pub epsilon: f64,
+    /// Samples of π and of the VAE per state in the MMD (official `num_samples_match`: 5).
+    pub mmd_samples: usize,
+    /// The kernel and its width σ (official: Laplacian, `mmd_sigma` 20).
+    pub kernel: MmdKernel,
+    pub mmd_sigma: f64,
+    /// Updates at the start in which the actor follows the MMD term alone (official: the
     /// first 20 "epochs" of 5K iterations, i.e. 100K updates).
-    pub bear_warmup: u64,
-    /// CRR 'mean exp': the temperature β of `f(A) = min(exp(A / β), crr_max_weight)` (C.2.4
-    /// grid {0.01, 0.1, 1, 10}; the CRR paper's 1).
-    pub crr_beta: f64,
-    /// CRR's clip of the weight (the CRR paper's 20).
-    pub crr_max_weight: f64,
-    /// Actions of π per state for the advantage baseline `mean_j Q(s, a_j)` (CRR, C.2.4: 4;
-    /// ABM's prior uses the same).
-    pub crr_samples: usize,
-    /// ABM+SVG's trust region ε on KL(π ‖ prior) (C.2.3 grid {0.05, 0.1, 0.2}; the ABM paper's
-    /// 0.2 for SVG).
-    pub abm_epsilon: f64,
+    pub warmup: u64,
+    /// Actions of π sampled per next state for the target (official: 10).
+    pub samples: usize,
+    /// λ of the soft clipped double-Q target (official: 0.75).
+    pub target_lambda: f64,
+    /// The VAE of the data's actions, as BCQ's (official: 750-750, Adam 0.001).
+    pub vae_hidden: Vec<usize>,
+    pub vae_lr: f64,
+}
+
+impl Default for BearConfig {
+    fn default() -> Self {
+        BearConfig {
+            epsilon: 0.05,
+            mmd_samples: 5,
+            kernel: MmdKernel::Laplacian,
+            mmd_sigma: 20.0,
+            warmup: 100_000,
+            samples: 10,
+            target_lambda: 0.75,
+            vae_hidden: vec![750, 750],
+            vae_lr: 1e-3,
+        }
+    }
+}
+
+/// `[crr]`: CRR 'mean exp' (C.2.4, `crate::crr`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct CrrConfig {
+    /// The temperature β of `f(A) = min(exp(A / β), max_weight)` (C.2.4 grid
+    /// {0.01, 0.1, 1, 10}; the CRR paper's 1).
+    pub beta: f64,
+    /// The clip of the weight (the CRR paper's 20).
+    pub max_weight: f64,
+    /// Actions of π per state for the advantage baseline `mean_j Q(s, a_j)` (C.2.4: 4).
+    pub samples: usize,
+}
+
+impl Default for CrrConfig {
+    fn default() -> Self {
+        CrrConfig {
+            beta: 1.0,
+            max_weight: 20.0,
+            samples: 4,
+        }
+    }
+}
+
+/// `[abm]`: ABM+SVG (C.2.3, `crate::abm`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct AbmConfig {
+    /// The trust region ε on KL(π ‖ prior) (C.2.3 grid {0.05, 0.1, 0.2}; the ABM paper's 0.2
+    /// for SVG).
+    pub epsilon: f64,
     /// The prior's Adam learning rate (C.2.3: 0.001).
-    pub abm_prior_lr: f64,
-    /// BRAC: fixed or adaptive weight α (C.2.7).
-    pub brac_variant: BracVariant,
-    /// BRAC's fixed α (C.2.7 grid {0.1, 1, 10}); the adaptive variant's starting value.
-    pub brac_alpha: f64,
-    /// BRAC's adaptive threshold ε on the KL (C.2.7 grid {0.05, 0.5, 2}).
-    pub brac_epsilon: f64,
-    /// Updates that fit BRAC's behavior model first, after which it is frozen (C.2.7: 30K).
-    pub brac_behavior_updates: u64,
-    /// Actions sampled per state for BRAC's primal KL estimate (C.2.7: 4).
-    pub brac_kl_samples: usize,
+    pub prior_lr: f64,
+    /// Actions of π per state for the advantage's baseline, as CRR's (4).
+    pub samples: usize,
+}
+
+impl Default for AbmConfig {
+    fn default() -> Self {
+        AbmConfig {
+            epsilon: 0.2,
+            prior_lr: 1e-3,
+            samples: 4,
+        }
+    }
+}
+
+/// `[brac]`: BRAC (C.2.7, `crate::brac`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct BracConfig {
+    /// Fixed or adaptive weight α.
+    pub variant: BracVariant,
+    /// The fixed α (C.2.7 grid {0.1, 1, 10}); the adaptive variant's starting value.
+    pub alpha: f64,
+    /// The adaptive threshold ε on the KL (C.2.7 grid {0.05, 0.5, 2}).
+    pub epsilon: f64,
+    /// Updates that fit the behavior model first, after which it is frozen (C.2.7: 30K).
+    pub behavior_updates: u64,
+    /// Actions sampled per state for the primal KL estimate (C.2.7: 4).
+    pub kl_samples: usize,
+}
+
+impl Default for BracConfig {
+    fn default() -> Self {
+        BracConfig {
+            variant: BracVariant::Fixed,
+            alpha: 1.0,
+            epsilon: 0.05,
+            behavior_updates: 30_000,
+            kl_samples: 4,
+        }
+    }
+}
+
+/// The flat names of the baselines' settings in configs written before they had sections,
+/// each with the sections and keys it sets (a shared one, such as `bcq_samples`, set both BCQ's
+/// and BEAR's). They are still read; a flat key given beside its section's key wins (a sweep's
+/// `set` is merged over a base config that way).
+pub const LEGACY_KEYS: [(&str, &[(&str, &str)]); 27] = [
+    ("cql_variant", &[("cql", "variant")]),
+    ("cql_alpha", &[("cql", "alpha")]),
+    ("cql_lagrange_threshold", &[("cql", "lagrange_threshold")]),
+    ("cql_samples", &[("cql", "samples")]),
+    ("cql_bc_warmup", &[("cql", "bc_warmup")]),
+    (
+        "vae_hidden",
+        &[("bcq", "vae_hidden"), ("bear", "vae_hidden")],
+    ),
+    ("vae_lr", &[("bcq", "vae_lr"), ("bear", "vae_lr")]),
+    ("bcq_phi", &[("bcq", "phi")]),
+    ("bcq_perturb_hidden", &[("bcq", "perturb_hidden")]),
+    (
+        "target_lambda",
+        &[("bcq", "target_lambda"), ("bear", "target_lambda")],
+    ),
+    ("bcq_samples", &[("bcq", "samples"), ("bear", "samples")]),
+    ("bear_epsilon", &[("bear", "epsilon")]),
+    ("bear_mmd_samples", &[("bear", "mmd_samples")]),
+    ("bear_kernel", &[("bear", "kernel")]),
+    ("bear_mmd_sigma", &[("bear", "mmd_sigma")]),
+    ("bear_warmup", &[("bear", "warmup")]),
+    ("crr_beta", &[("crr", "beta")]),
+    ("crr_max_weight", &[("crr", "max_weight")]),
+    ("crr_samples", &[("crr", "samples"), ("abm", "samples")]),
+    ("abm_epsilon", &[("abm", "epsilon")]),
+    ("abm_prior_lr", &[("abm", "prior_lr")]),
+    ("brac_variant", &[("brac", "variant")]),
+    ("brac_alpha", &[("brac", "alpha")]),
+    ("brac_epsilon", &[("brac", "epsilon")]),
+    ("brac_behavior_updates", &[("brac", "behavior_updates")]),
+    ("brac_kl_samples", &[("brac", "kl_samples")]),
+    ("cql_action_bound", &[]),
+];
+
+/// Moves the flat legacy keys of `table` into their sections ([`LEGACY_KEYS`]); returns
+/// whether there were any. `cql_action_bound` is left to its serde alias.
+fn lift_legacy_keys(table: &mut toml::Table) -> Result<bool, LearnerError> {
+    let mut any = false;
+    for (old, targets) in LEGACY_KEYS {
+        if targets.is_empty() {
+            continue;
+        }
+        let Some(v) = table.remove(old) else {
+            continue;
+        };
+        any = true;
+        for (section, key) in targets {
+            let sec = table
+                .entry(section.to_string())
+                .or_insert_with(|| toml::Value::Table(toml::Table::new()));
+            let toml::Value::Table(t) = sec else {
+                return Err(LearnerError::Config(format!(
+                    "`{section}` must be a table ([{section}]), not a value"
+                )));
+            };
+            t.insert(key.to_string(), v.clone());
+        }
+    }
+    Ok(any)
 }
 
 impl Default for TrainConfig {
@@ -368,33 +560,13 @@ impl Default for TrainConfig {
             log_every: 1000,
             checkpoint_every: 10_000,
             max_abs_loss: 1e10,
-            cql_variant: CqlVariant::H,
-            cql_alpha: 1.0,
-            cql_lagrange_threshold: 10.0,
-            cql_samples: 10,
-            cql_bc_warmup: 40_000,
             action_bound: 1.0,
-            vae_hidden: vec![750, 750],
-            vae_lr: 1e-3,
-            bcq_phi: 0.1,
-            bcq_perturb_hidden: vec![400, 300],
-            target_lambda: 0.75,
-            bcq_samples: 10,
-            bear_epsilon: 0.05,
-            bear_mmd_samples: 5,
-            bear_kernel: MmdKernel::Laplacian,
-            bear_mmd_sigma: 20.0,
-            bear_warmup: 100_000,
-            crr_beta: 1.0,
-            crr_max_weight: 20.0,
-            crr_samples: 4,
-            abm_epsilon: 0.2,
-            abm_prior_lr: 1e-3,
-            brac_variant: BracVariant::Fixed,
-            brac_alpha: 1.0,
-            brac_epsilon: 0.05,
-            brac_behavior_updates: 30_000,
-            brac_kl_samples: 4,
+            cql: CqlConfig::default(),
+            bcq: BcqConfig::default(),
+            bear: BearConfig::default(),
+            crr: CrrConfig::default(),
+            abm: AbmConfig::default(),
+            brac: BracConfig::default(),
         }
     }
 }
@@ -441,7 +613,14 @@ pub(crate) fn toml_hash(canonical: &str) -> String {
 impl TrainConfig {
     /// Parses TOML; unknown keys are refused, naming the key.
     pub fn from_toml(text: &str) -> Result<Self, LearnerError> {
-        let cfg: TrainConfig = parse_toml(text)?;
+        let mut table: toml::Table = parse_toml(text)?;
+        let cfg: TrainConfig = if lift_legacy_keys(&mut table)? {
+            // Positions in the text no longer match: the error names the key alone.
+            TrainConfig::deserialize(table)
+                .map_err(|e| LearnerError::Config(e.message().trim().to_string()))?
+        } else {
+            parse_toml(text)?
+        };
         cfg.validate()?;
         Ok(cfg)
     }
@@ -459,10 +638,26 @@ impl TrainConfig {
         toml_hash(&self.to_toml())
     }
 
-    /// The config keys whose values differ between `self` and `other` (for a refused resume).
+    /// The config keys whose values differ between `self` and `other` (for a refused resume);
+    /// a section's keys as `section.key`.
     pub fn differing_keys(&self, other: &TrainConfig) -> Vec<String> {
-        let table =
-            |c: &TrainConfig| -> toml::Table { toml::from_str(&c.to_toml()).unwrap_or_default() };
+        let table = |c: &TrainConfig| -> toml::Table {
+            let t: toml::Table = toml::from_str(&c.to_toml()).unwrap_or_default();
+            let mut flat = toml::Table::new();
+            for (k, v) in t {
+                match v {
+                    toml::Value::Table(sec) => {
+                        for (k2, v2) in sec {
+                            flat.insert(format!("{k}.{k2}"), v2);
+                        }
+                    }
+                    v => {
+                        flat.insert(k, v);
+                    }
+                }
+            }
+            flat
+        };
         let (a, b) = (table(self), table(other));
         let mut keys: Vec<String> = a
             .iter()
@@ -502,9 +697,9 @@ impl TrainConfig {
             ("log_std_min", self.log_std_min),
             ("log_std_max", self.log_std_max),
             ("var_threshold", self.var_threshold),
-            ("cql_alpha", self.cql_alpha),
-            ("cql_lagrange_threshold", self.cql_lagrange_threshold),
-            ("brac_alpha", self.brac_alpha),
+            ("cql.alpha", self.cql.alpha),
+            ("cql.lagrange_threshold", self.cql.lagrange_threshold),
+            ("brac.alpha", self.brac.alpha),
         ];
         if let Some((k, v)) = finite.iter().find(|(_, v)| !v.is_finite()) {
             return bad(format!("{k} must be finite, got {v}"));
@@ -572,57 +767,65 @@ impl TrainConfig {
             }
         }
         // Written so that NaN fails every check.
-        if self.cql_samples == 0
-            || self.cql_alpha.is_nan()
-            || self.cql_alpha < 0.0
+        if self.cql.samples == 0
+            || self.cql.alpha.is_nan()
+            || self.cql.alpha < 0.0
             || self.action_bound.is_nan()
             || self.action_bound <= 0.0
         {
             return bad(
-                "cql_samples must be positive, cql_alpha non-negative, action_bound positive"
+                "cql.samples must be positive, cql.alpha non-negative, action_bound positive"
                     .into(),
             );
         }
-        if self.vae_hidden.is_empty() || self.vae_hidden.contains(&0) {
-            return bad("vae_hidden must list positive layer sizes".into());
-        }
-        if self.bcq_perturb_hidden.is_empty() || self.bcq_perturb_hidden.contains(&0) {
-            return bad("bcq_perturb_hidden must list positive layer sizes".into());
+        for (k, v) in [
+            ("bcq.vae_hidden", &self.bcq.vae_hidden),
+            ("bear.vae_hidden", &self.bear.vae_hidden),
+            ("bcq.perturb_hidden", &self.bcq.perturb_hidden),
+        ] {
+            if v.is_empty() || v.contains(&0) {
+                return bad(format!("{k} must list positive layer sizes"));
+            }
         }
         let positive = [
-            ("vae_lr", self.vae_lr),
-            ("bcq_phi", self.bcq_phi),
-            ("bear_epsilon", self.bear_epsilon),
-            ("bear_mmd_sigma", self.bear_mmd_sigma),
-            ("crr_beta", self.crr_beta),
-            ("crr_max_weight", self.crr_max_weight),
-            ("abm_epsilon", self.abm_epsilon),
-            ("abm_prior_lr", self.abm_prior_lr),
-            ("brac_epsilon", self.brac_epsilon),
+            ("bcq.vae_lr", self.bcq.vae_lr),
+            ("bear.vae_lr", self.bear.vae_lr),
+            ("bcq.phi", self.bcq.phi),
+            ("bear.epsilon", self.bear.epsilon),
+            ("bear.mmd_sigma", self.bear.mmd_sigma),
+            ("crr.beta", self.crr.beta),
+            ("crr.max_weight", self.crr.max_weight),
+            ("abm.epsilon", self.abm.epsilon),
+            ("abm.prior_lr", self.abm.prior_lr),
+            ("brac.epsilon", self.brac.epsilon),
         ];
         if let Some((k, v)) = positive.iter().find(|(_, v)| !(*v > 0.0 && v.is_finite())) {
             return bad(format!("{k} must be positive, got {v}"));
         }
-        if !(0.0..=1.0).contains(&self.target_lambda) {
+        for (k, v) in [
+            ("bcq.target_lambda", self.bcq.target_lambda),
+            ("bear.target_lambda", self.bear.target_lambda),
+        ] {
+            if !(0.0..=1.0).contains(&v) {
+                return bad(format!("{k} must be in [0, 1], got {v}"));
+            }
+        }
+        if self.brac.alpha.is_nan() || self.brac.alpha < 0.0 {
             return bad(format!(
-                "target_lambda must be in [0, 1], got {}",
-                self.target_lambda
+                "brac.alpha must be non-negative, got {}",
+                self.brac.alpha
             ));
         }
-        if self.brac_alpha.is_nan() || self.brac_alpha < 0.0 {
-            return bad(format!(
-                "brac_alpha must be non-negative, got {}",
-                self.brac_alpha
-            ));
-        }
-        if self.bcq_samples == 0
-            || self.bear_mmd_samples < 2
-            || self.crr_samples == 0
-            || self.brac_kl_samples == 0
+        if self.bcq.samples == 0
+            || self.bear.samples == 0
+            || self.bear.mmd_samples < 2
+            || self.crr.samples == 0
+            || self.abm.samples == 0
+            || self.brac.kl_samples == 0
         {
             return bad(
-                "bcq_samples, crr_samples and brac_kl_samples must be positive, \
-                 bear_mmd_samples at least 2"
+                "bcq.samples, bear.samples, crr.samples, abm.samples and brac.kl_samples must \
+                 be positive, bear.mmd_samples at least 2"
                     .into(),
             );
         }

@@ -106,7 +106,7 @@ impl Cql {
             pol: Policies::init(&ctx, seed),
             critics: BurnCritics::init(&ctx, seed),
             state: CqlState::default(),
-            schedule: warmup_schedule(ctx.cfg.cql_bc_warmup, ctx.cfg.tau_every),
+            schedule: warmup_schedule(ctx.cfg.cql.bc_warmup, ctx.cfg.tau_every),
             ctx,
         }
     }
@@ -116,7 +116,7 @@ impl Cql {
         let (ctx, pol, critics) = (&self.ctx, &mut self.pol, &mut self.critics);
         let (b, ad) = (batch.size, ctx.act_dim);
         let cfg = &ctx.cfg;
-        let n = cfg.cql_samples;
+        let n = cfg.cql.samples;
         let k = cfg.num_critics;
         let p = ctx.plain.clone();
         let terms = policy_terms(
@@ -164,7 +164,7 @@ impl Cql {
         };
         let (a_s, lp_s) = sample(s_rep.clone(), &extra[m..2 * m]);
         let s_ad = |t: Tensor<2>| Tensor::<2>::from_inner(t);
-        let reg = match cfg.cql_variant {
+        let reg = match cfg.cql.variant {
             CqlVariant::H => {
                 let s2_rep = repeat_rows(s2, n);
                 let (a_s2, lp_s2) = sample(s2_rep, &extra[2 * m..3 * m]);
@@ -197,13 +197,13 @@ impl Cql {
             }
         };
         let reg_sum = reg.clone().sum();
-        let (critic_loss, alpha_prime) = match cfg.cql_variant {
-            CqlVariant::H => (td + reg_sum.clone().mul_scalar(cfg.cql_alpha), None),
+        let (critic_loss, alpha_prime) = match cfg.cql.variant {
+            CqlVariant::H => (td + reg_sum.clone().mul_scalar(cfg.cql.alpha), None),
             CqlVariant::Rho => {
                 let ap = state.log_alpha_prime.value.exp().clamp(0.0, 1e6);
                 let gap = reg_sum
                     .clone()
-                    .sub_scalar(cfg.cql_lagrange_threshold * k as f64);
+                    .sub_scalar(cfg.cql.lagrange_threshold * k as f64);
                 (td + gap.mul_scalar(ap), Some(ap))
             }
         };
@@ -213,7 +213,7 @@ impl Cql {
         let q_pi = critics
             .no_grad()
             .forward(terms.s.clone(), terms.a_pi.clone()); // [K, B]
-        let actor_loss = if j < cfg.cql_bc_warmup {
+        let actor_loss = if j < cfg.cql.bc_warmup {
             let lp_data = gaussian::log_prob(terms.mu, terms.log_std, terms.a);
             (lp_pi.clone().mul_scalar(alpha_h) - lp_data).mean()
         } else {
@@ -242,7 +242,7 @@ impl Cql {
             .step(-(log_pi + target_entropy), cfg.actor_lr, cfg.adam_eps);
         if let Some(ap) = alpha_prime {
             // alpha_prime_loss = −α' (gap − thr): d/d log α' = −α' (gap − thr).
-            let gap = gap - cfg.cql_lagrange_threshold;
+            let gap = gap - cfg.cql.lagrange_threshold;
             state
                 .log_alpha_prime
                 .step(-ap * gap, cfg.critic_lr, cfg.adam_eps);
@@ -258,7 +258,7 @@ impl Algorithm for Cql {
     }
     fn noise(&self) -> Noise {
         let cfg = &self.ctx.cfg;
-        let (b, ad, n) = (cfg.batch_size, self.ctx.act_dim, cfg.cql_samples);
+        let (b, ad, n) = (cfg.batch_size, self.ctx.act_dim, cfg.cql.samples);
         let mut noise = Noise::with_extra(b, ad, extra_noise_len(b, ad, n));
         noise.extra_uniform = b * n * ad;
         noise

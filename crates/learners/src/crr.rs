@@ -8,7 +8,7 @@
 //!   `a' ~ π(·|s')`, on plain tensors. The paper keeps this non-distributional critic for every
 //!   method (the CRR paper's is distributional).
 //! - Advantage, no gradient: `A(s, a) = Q(s, a) − (1/m) Σ_j Q(s, a_j)`, `a_j ~ π(·|s)`,
-//!   m = `crr_samples` (4, as the CRR paper), with `Q = mean_k Q_k` the mean of the K = 4
+//!   m = `crr.samples` (4, as the CRR paper), with `Q = mean_k Q_k` the mean of the K = 4
 //!   critics of the ensemble (the CRR paper has one critic).
 //! - Weight 'exp': `f = min(exp(A / β), crr_max_weight)` ([`crr_weights`]; β = `crr_beta`,
 //!   the clip 20 of the CRR paper).
@@ -36,10 +36,10 @@ use burn::module::Module;
 use burn::prelude::*;
 use std::path::Path;
 
-/// How many extra standard normals one update draws: m = `crr_samples` actions of π per state
+/// How many extra standard normals one update draws: m = `crr.samples` actions of π per state
 /// for the advantage's baseline.
 pub fn noise_len(cfg: &TrainConfig, batch: usize, act_dim: usize) -> usize {
-    cfg.crr_samples * batch * act_dim
+    cfg.crr.samples * batch * act_dim
 }
 
 /// `A = q_data − mean_j q_samples[·, j]`: `q_data [B]` at the data's actions, `q_samples [B, m]`
@@ -75,9 +75,10 @@ pub(crate) struct CriticSide {
 }
 
 /// The critics' TD loss on the mean of the target critics at `a' ~ π(·|s')`, and the critics
-/// (before this update's step) at the data's actions and at m = `crr_samples` samples of π per
+/// (before this update's step) at the data's actions and at m samples of π per
 /// state (drawn from `noise.extra`), and with `with_pi` at `terms.a_pi` (one plain pass of the
 /// critics over the samples and ã). CRR's and ABM's critic side.
+#[allow(clippy::too_many_arguments)] // the parts of one update, each used
 pub(crate) fn critic_side(
     ctx: &Ctx,
     pol: &Policies,
@@ -85,10 +86,10 @@ pub(crate) fn critic_side(
     batch: &Batch,
     noise: &Noise,
     terms: &PolicyTerms,
+    m: usize,
     with_pi: bool,
 ) -> CriticSide {
     let (b, ad) = (batch.size, ctx.act_dim);
-    let m = ctx.cfg.crr_samples;
     let k = ctx.cfg.num_critics;
     let p = ctx.plain.clone();
 
@@ -168,12 +169,21 @@ impl Crr {
             noise,
             true,
         );
-        let side = critic_side(ctx, pol, critics, batch, noise, &terms, true);
+        let side = critic_side(
+            ctx,
+            pol,
+            critics,
+            batch,
+            noise,
+            &terms,
+            ctx.cfg.crr.samples,
+            true,
+        );
         let f = crr_weights(
             side.q_data,
             side.q_samples,
-            ctx.cfg.crr_beta,
-            ctx.cfg.crr_max_weight,
+            ctx.cfg.crr.beta,
+            ctx.cfg.crr.max_weight,
         );
         // ── Actor: weighted maximum likelihood of the data's actions, f a constant. ──
         let lp = gaussian::log_prob(terms.mu.clone(), terms.log_std.clone(), terms.a.clone());

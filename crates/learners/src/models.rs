@@ -297,8 +297,10 @@ pub struct Vae {
 }
 
 impl Vae {
+    /// `hidden` layers for the encoder and the decoder alike; actions in `[−bound, bound]`.
     pub fn init(
-        cfg: &TrainConfig,
+        hidden: &[usize],
+        bound: f64,
         obs_dim: usize,
         act_dim: usize,
         seed: u64,
@@ -307,7 +309,7 @@ impl Vae {
         let latent = 2 * act_dim;
         let sizes = |i: usize, o: usize| {
             let mut v = vec![i];
-            v.extend(&cfg.vae_hidden);
+            v.extend(hidden);
             v.push(o);
             v
         };
@@ -319,7 +321,7 @@ impl Vae {
                 device,
             ),
             latent,
-            bound: cfg.action_bound,
+            bound,
         }
     }
 

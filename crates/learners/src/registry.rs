@@ -84,11 +84,12 @@ pub fn has_policy_network(algo: Algo) -> bool {
 /// samples it draws): the memory estimate's factor.
 pub fn samples_per_state(cfg: &TrainConfig, algo: Algo) -> u128 {
     match algo {
-        Algo::Cql => 1 + 3 * cfg.cql_samples as u128,
-        Algo::Bcq => 1 + cfg.bcq_samples as u128,
-        Algo::Bear => 1 + cfg.bear_mmd_samples as u128,
-        Algo::Crr | Algo::Abm => 1 + cfg.crr_samples as u128,
-        Algo::Brac => 1 + cfg.brac_kl_samples as u128,
+        Algo::Cql => 1 + 3 * cfg.cql.samples as u128,
+        Algo::Bcq => 1 + cfg.bcq.samples as u128,
+        Algo::Bear => 1 + cfg.bear.mmd_samples.max(cfg.bear.samples) as u128,
+        Algo::Crr => 1 + cfg.crr.samples as u128,
+        Algo::Abm => 1 + cfg.abm.samples as u128,
+        Algo::Brac => 1 + cfg.brac.kl_samples as u128,
         Algo::Continuation | Algo::Constant | Algo::Bc => 1,
     }
 }

@@ -396,7 +396,7 @@ impl Sweep {
             .map_err(|e| format!("method {}: base config {}: {e}", m.name, base.display()))?;
         table.insert("algo".into(), toml::Value::String(m.algo.clone()));
         for (k, v) in &m.set {
-            table.insert(k.clone(), v.clone());
+            merge_into(&mut table, k, v);
         }
         let body = toml::to_string(&table).map_err(|e| format!("method {}: {e}", m.name))?;
         Ok(format!(
@@ -408,9 +408,38 @@ impl Sweep {
     }
 }
 
+/// Sets `key = value` in `table`; a table value (a config section, `cql = { alpha = 1.0 }`)
+/// is merged key by key into the section already there, so that the base config's other keys
+/// of that section stay.
+fn merge_into(table: &mut toml::Table, key: &str, value: &toml::Value) {
+    match (table.get_mut(key), value) {
+        (Some(toml::Value::Table(have)), toml::Value::Table(new)) => {
+            for (k, v) in new {
+                merge_into(have, k, v);
+            }
+        }
+        _ => {
+            table.insert(key.to_string(), value.clone());
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_method_sets_one_key_of_a_section_and_keeps_the_others() {
+        let mut base: toml::Table =
+            toml::from_str("tau0 = 1.0\n[cql]\nalpha = 1.0\nsamples = 4\n").unwrap();
+        let set: toml::Table = toml::from_str("cql = { alpha = 5.0 }\ntau0 = 2.0").unwrap();
+        for (k, v) in &set {
+            merge_into(&mut base, k, v);
+        }
+        let want: toml::Table =
+            toml::from_str("tau0 = 2.0\n[cql]\nalpha = 5.0\nsamples = 4\n").unwrap();
+        assert_eq!(base, want);
+    }
 
     fn sweep(extra: &str) -> Result<Sweep, String> {
         let text = format!(

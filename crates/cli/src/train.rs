@@ -88,7 +88,7 @@ pub fn run(args: TrainArgs) -> Result<()> {
         "{bar:30} {pos}/{len} updates  {msg}  eta {eta}",
         args.quiet,
     );
-    if opts.algo == anneal_learners::Algo::Bcq && args.eval_every.is_some() {
+    if !anneal_learners::registry::has_policy_network(opts.algo) && args.eval_every.is_some() {
         anyhow::bail!(
             "--eval-every evaluates π, and BCQ has no policy network: evaluate its checkpoints \
              afterwards with `anneal eval --run`"

@@ -11,7 +11,7 @@ use crate::runs::RunEval;
 use crate::table::Table;
 use anneal_datasets::rollout::mean_sample_std as mean_std;
 use anneal_learners::run::{RunInfo, Selection};
-use anneal_learners::{Algo, TrainConfig};
+use anneal_learners::TrainConfig;
 use anyhow::{bail, Context, Result};
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -44,31 +44,9 @@ struct Evaluated {
     eval: RunEval,
 }
 
-/// The method's column name: the config's `label` when it has one, else the algorithm, with
-/// τ for the constant baseline and the hyper-parameter for the others.
+/// The method's column name (`anneal_learners::registry::column_name`).
 fn method(info: &RunInfo, cfg: &TrainConfig) -> String {
-    if let Some(l) = &cfg.label {
-        return l.clone();
-    }
-    match info.algo {
-        Algo::Continuation => "Ours (continuation)".into(),
-        Algo::Constant => format!("Constant τ={}", cfg.constant_tau),
-        Algo::Bc => "BC".into(),
-        Algo::Cql => match cfg.cql.variant {
-            anneal_learners::CqlVariant::H => format!("CQL(H) α={}", cfg.cql.alpha),
-            anneal_learners::CqlVariant::Rho => {
-                format!("CQL(ρ) threshold={}", cfg.cql.lagrange_threshold)
-            }
-        },
-        Algo::Bcq => format!("BCQ Φ={}", cfg.bcq.phi),
-        Algo::Bear => format!("BEAR ε={}", cfg.bear.epsilon),
-        Algo::Crr => format!("CRR β={}", cfg.crr.beta),
-        Algo::Abm => format!("ABM ε={}", cfg.abm.epsilon),
-        Algo::Brac => match cfg.brac.variant {
-            anneal_learners::BracVariant::Fixed => format!("BRAC α={}", cfg.brac.alpha),
-            anneal_learners::BracVariant::Adaptive => format!("BRAC ε={}", cfg.brac.epsilon),
-        },
-    }
+    anneal_learners::registry::column_name(cfg, info.algo)
 }
 
 fn dataset_label(info: &RunInfo) -> String {

@@ -1,7 +1,8 @@
 //! The one place that maps an [`Algo`] to its implementation: the learner a run trains
-//! ([`build`]), the policy a checkpoint acts with ([`acting_policy`]), and how many actions
-//! per state one update evaluates ([`samples_per_state`], for the memory check before
-//! anything is built).
+//! ([`build`]), the policy a checkpoint acts with ([`acting_policy`]), how many actions per
+//! state one update evaluates ([`samples_per_state`], for the memory check before anything is
+//! built), a run's column name in tables ([`column_name`]) and why a run's final policy is its
+//! answer ([`final_answer`]).
 
 use crate::abm::Abm;
 use crate::algorithm::Algorithm;
@@ -91,5 +92,46 @@ pub fn samples_per_state(cfg: &TrainConfig, algo: Algo) -> u128 {
         Algo::Abm => 1 + cfg.abm.samples as u128,
         Algo::Brac => 1 + cfg.brac.kl_samples as u128,
         Algo::Continuation | Algo::Constant | Algo::Bc => 1,
+    }
+}
+
+/// A run's column name in the comparison tables: the config's `label` when it has one, else
+/// the algorithm, with τ for the constant baseline and the searched hyper-parameter for the
+/// others.
+pub fn column_name(cfg: &TrainConfig, algo: Algo) -> String {
+    use crate::config::{BracVariant, CqlVariant};
+    if let Some(l) = &cfg.label {
+        return l.clone();
+    }
+    match algo {
+        Algo::Continuation => "Ours (continuation)".into(),
+        Algo::Constant => format!("Constant τ={}", cfg.constant_tau),
+        Algo::Bc => "BC".into(),
+        Algo::Cql => match cfg.cql.variant {
+            CqlVariant::H => format!("CQL(H) α={}", cfg.cql.alpha),
+            CqlVariant::Rho => format!("CQL(ρ) threshold={}", cfg.cql.lagrange_threshold),
+        },
+        Algo::Bcq => format!("BCQ Φ={}", cfg.bcq.phi),
+        Algo::Bear => format!("BEAR ε={}", cfg.bear.epsilon),
+        Algo::Crr => format!("CRR β={}", cfg.crr.beta),
+        Algo::Abm => format!("ABM ε={}", cfg.abm.epsilon),
+        Algo::Brac => match cfg.brac.variant {
+            BracVariant::Fixed => format!("BRAC α={}", cfg.brac.alpha),
+            BracVariant::Adaptive => format!("BRAC ε={}", cfg.brac.epsilon),
+        },
+    }
+}
+
+/// Why the final policy is the answer of a run of `algo` that has no stopping rule (every
+/// algorithm but the continuation method, whose answer is the rule's).
+pub fn final_answer(algo: Algo) -> String {
+    match algo {
+        Algo::Continuation => "the stopping rule did not fire: the final policy".into(),
+        Algo::Constant => "constant τ: the final policy is the answer (the stopping rule is the continuation method's)".into(),
+        Algo::Bc => "behavior cloning: the final policy".into(),
+        Algo::Cql | Algo::Bcq | Algo::Bear | Algo::Crr | Algo::Abm | Algo::Brac => format!(
+            "{}: the final policy (the paper reports the baselines' final policies)",
+            algo.name().to_uppercase()
+        ),
     }
 }

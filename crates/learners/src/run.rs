@@ -575,11 +575,10 @@ pub fn train(
 
     // The answer: the checkpoint before the current τ if the rule fired (continuation), else
     // the final policy.
-    let (selected_update, reason) = match (&monitor.decision, opts.algo) {
-        (d, Algo::Continuation) => continuation_answer(d.as_ref(), cfg.var_threshold, end),
-        (_, Algo::Constant) => (end, "constant τ: the final policy is the answer (the stopping rule is the continuation method's)".into()),
-        (_, Algo::Bc) => (end, "behavior cloning: the final policy".into()),
-        (_, a) => (end, format!("{}: the final policy (the paper reports the baselines' final policies)", a.name().to_uppercase())),
+    let (selected_update, reason) = if is_cont {
+        continuation_answer(monitor.decision.as_ref(), cfg.var_threshold, end)
+    } else {
+        (end, crate::registry::final_answer(opts.algo))
     };
     let sel_dir = ckpt_root.join(checkpoint::dir_name(selected_update));
     write_policy_file(out, &sel_dir, selected_update, cfg, ds, learner.as_ref())?;

@@ -200,7 +200,12 @@ pub(crate) fn format_tick(v: f64) -> String {
     }
     let a = v.abs();
     if !(1e-3..1e5).contains(&a) {
-        let s = format!("{v:.0e}");
+        // The fewest mantissa digits (up to 3) that still name the tick: 1.5e5 must not
+        // print as 2e5.
+        let s = (0..=3)
+            .map(|p| format!("{v:.p$e}"))
+            .find(|s| s.parse::<f64>().is_ok_and(|x| (x - v).abs() <= 1e-9 * a))
+            .unwrap_or_else(|| format!("{v:.3e}"));
         return s.replace("e-0", "e-").replace("e0", "e");
     }
     let digits = if a >= 100.0 {
@@ -247,6 +252,15 @@ mod tests {
         let w = u32::from_be_bytes(bytes[16..20].try_into().unwrap());
         let h = u32::from_be_bytes(bytes[20..24].try_into().unwrap());
         (w, h, bytes)
+    }
+
+    #[test]
+    fn large_and_small_ticks_keep_their_digits() {
+        assert_eq!(format_tick(1e5), "1e5");
+        assert_eq!(format_tick(1.5e5), "1.5e5");
+        assert_eq!(format_tick(2e5), "2e5");
+        assert_eq!(format_tick(2.5e-4), "2.5e-4");
+        assert_eq!(format_tick(50000.0), "50000");
     }
 
     #[test]

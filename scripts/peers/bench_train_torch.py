@@ -1,6 +1,6 @@
 #!/usr/bin/env python3
 """PyTorch CPU peer of `anneal bench train`: the same full update as anneal-learners'
-`Learner::update` (Algorithm 1 after behavior cloning), same shapes, optimiser and threads.
+`Continuation::update` in crates/learners/src/continuation.rs (Algorithm 1 after behavior cloning), same shapes, optimiser and threads.
 
 One update: behavior MLE step (linear Gaussian β), TD target on no-grad snapshots
 (V(s') = mean_k Q̄_k(s', a') − τ KL(π‖β)), K critics stacked [K, in, out] (one bmm per

@@ -221,10 +221,8 @@ impl Algorithm for Abm {
     }
     fn content(&self) -> Content {
         let mut floats = Vec::new();
-        floats_of(&self.pol.actor.module, &mut floats);
-        floats_of(&self.pol.behavior.module, &mut floats);
-        floats_of(self.critics.q(), &mut floats);
-        floats_of(&self.critics.target, &mut floats);
+        self.pol.push_floats(&mut floats);
+        self.critics.push_floats(&mut floats);
         floats_of(&self.prior.module, &mut floats);
         Content {
             floats,

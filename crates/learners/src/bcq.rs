@@ -439,8 +439,7 @@ impl Algorithm for Bcq {
     fn content(&self) -> Content {
         let mut floats = Vec::new();
         floats_of(&self.behavior.module, &mut floats);
-        floats_of(self.critics.q(), &mut floats);
-        floats_of(&self.critics.target, &mut floats);
+        self.critics.push_floats(&mut floats);
         floats_of(&self.vae.module, &mut floats);
         floats_of(&self.perturb.module, &mut floats);
         floats_of(&self.perturb_target, &mut floats);

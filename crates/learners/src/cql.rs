@@ -32,8 +32,8 @@ use crate::models::{export, PolicyExport};
 use crate::monitor::{Phase, TauSchedule};
 pub use crate::parts::ScalarAdam;
 use crate::parts::{
-    floats_of, next_side, policy_terms, read_figures, read_json, repeat_rows, update_figures,
-    write_json, BurnCritics, Ctx, Policies, POLICY_FILES,
+    next_side, policy_terms, read_figures, read_json, repeat_rows, update_figures, write_json,
+    BurnCritics, Ctx, Policies, POLICY_FILES,
 };
 use crate::LearnerError;
 use anneal_datasets::sample::Batch;
@@ -297,10 +297,8 @@ impl Algorithm for Cql {
     }
     fn content(&self) -> Content {
         let mut floats = Vec::new();
-        floats_of(&self.pol.actor.module, &mut floats);
-        floats_of(&self.pol.behavior.module, &mut floats);
-        floats_of(self.critics.q(), &mut floats);
-        floats_of(&self.critics.target, &mut floats);
+        self.pol.push_floats(&mut floats);
+        self.critics.push_floats(&mut floats);
         Content {
             floats,
             scalars: vec![

@@ -27,8 +27,8 @@ use crate::gaussian;
 use crate::models::{export, PolicyExport};
 use crate::monitor::{Phase, TauSchedule};
 use crate::parts::{
-    floats_of, next_side, policy_terms, read_figures, repeat_rows, update_figures, BurnCritics,
-    Ctx, Draws, Policies, PolicyTerms, POLICY_FILES,
+    next_side, policy_terms, read_figures, repeat_rows, update_figures, BurnCritics, Ctx, Draws,
+    Policies, PolicyTerms, POLICY_FILES,
 };
 use crate::LearnerError;
 use anneal_datasets::sample::Batch;
@@ -245,10 +245,8 @@ impl Algorithm for Crr {
     }
     fn content(&self) -> Content {
         let mut floats = Vec::new();
-        floats_of(&self.pol.actor.module, &mut floats);
-        floats_of(&self.pol.behavior.module, &mut floats);
-        floats_of(self.critics.q(), &mut floats);
-        floats_of(&self.critics.target, &mut floats);
+        self.pol.push_floats(&mut floats);
+        self.critics.push_floats(&mut floats);
         Content {
             floats,
             scalars: Vec::new(),

@@ -202,6 +202,11 @@ impl Policies {
         self.actor.load(dir, "actor")?;
         self.behavior.load(dir, "behavior")
     }
+    /// π's floats, then β's (the same-numbers order, `Algorithm::content`).
+    pub fn push_floats(&self, out: &mut Vec<f32>) {
+        floats_of(&self.actor.module, out);
+        floats_of(&self.behavior.module, out);
+    }
     /// β's step, then π's.
     pub fn step(&mut self, grads: &mut burn::tensor::Gradients) {
         self.behavior.step(grads);
@@ -260,6 +265,11 @@ impl BurnCritics {
         let q = self.online.module.forward(s, a);
         let loss = (q.clone() - y.unsqueeze::<2>()).square().mean_dim(1).sum();
         (loss, q)
+    }
+    /// The online critics' floats, then the target's (`Algorithm::content`).
+    pub fn push_floats(&self, out: &mut Vec<f32>) {
+        floats_of(self.q(), out);
+        floats_of(&self.target, out);
     }
     /// Adam on the critics, then the target's Polyak step.
     pub fn step(&mut self, grads: &mut burn::tensor::Gradients, polyak: f64) {

@@ -860,22 +860,17 @@ fn timing_per_update_at_batch_32() {
 }
 
 /// The numbers of every discrete learner, pinned (issue 22's "same numbers" target, as
-/// `learners::equality` pins the continuous ones): 22 updates of batches of 2 from a fixed seed
-/// across the end of behavior cloning (J = 20), then the scores (π's logits or the Q-values it acts on) of fixed probe
-/// frames, hashed bit for bit. A restructuring of the learners must leave every hash as
-/// recorded; a change meant to change the numbers records new ones and says why.
+/// `learners::equality` pins the continuous ones, and summarised as it does: the bits depend on
+/// the CPU): 22 updates of batches of 2 from a fixed seed across the end of behavior cloning
+/// (J = 20), then the scores (π's logits or the Q-values it acts on) of fixed probe frames,
+/// against `tests/learners/equality-discrete.json`. A restructuring of the learners must leave
+/// every summary within its tolerance; a change meant to change the numbers records new ones
+/// (`ANNEAL_RECORD_EQUALITY=1`) and says why.
 #[test]
 fn a_short_run_of_every_discrete_learner_gives_the_recorded_scores() {
-    use sha2::{Digest, Sha256};
-    // Recorded at commit 2a4d182, before issue 22's restructuring.
-    let recorded: [(DiscreteAlgo, &str); 6] = [
-        (DiscreteAlgo::Continuation, "b8af201ad556cbd8"),
-        (DiscreteAlgo::Constant, "4d5269e4ba867458"),
-        (DiscreteAlgo::Bc, "7565ef2b517f471f"),
-        (DiscreteAlgo::Bcq, "cad644364ff10672"),
-        (DiscreteAlgo::Rem, "035a7bfd0b8db873"),
-        (DiscreteAlgo::Cql, "9d558333d8d175c8"),
-    ];
+    use crate::learners::equality::{check_recorded, differences, summary};
+    // Recorded on 2026-12-21 on an AMD EPYC with the code of this commit; the bit hashes of
+    // commit 2a4d182 (before issue 22's restructuring) held on the Intel Xeon until then.
     let d = misleading();
     let probe = data(12, [1.0, 0.0, 0.0], 5);
     // τ0 = 1 (not the Constant's 0.1), so the two policy learners part after cloning.
@@ -884,27 +879,20 @@ fn a_short_run_of_every_discrete_learner_gives_the_recorded_scores() {
         tau0: 1.0,
         ..small_cfg()
     };
-    let got: Vec<(DiscreteAlgo, String)> = recorded
+    let run = |algo: DiscreteAlgo, updates: u64| {
+        let (learner, _) = train(&cfg, algo, &d, updates, 3);
+        summary(&learner.scores(&probe.obs), &[])
+    };
+    let runs: Vec<(String, _)> = DiscreteAlgo::ALL
         .iter()
-        .map(|(algo, _)| {
-            let (learner, _) = train(&cfg, *algo, &d, 22, 3);
-            let mut h = Sha256::new();
-            for x in learner.scores(&probe.obs) {
-                h.update(x.to_bits().to_le_bytes());
-            }
-            (*algo, format!("{:x}", h.finalize())[..16].to_string())
-        })
+        .map(|&a| (a.to_string(), run(a, 22)))
         .collect();
-    let table: Vec<String> = got
-        .iter()
-        .map(|(a, h)| format!("(DiscreteAlgo::{a:?}, \"{h}\"),"))
-        .collect();
-    for ((a, want), (_, h)) in recorded.iter().zip(&got) {
-        assert_eq!(
-            h,
-            want,
-            "{a}: the scores after its short run changed; every hash now:\n{}",
-            table.join("\n")
+    check_recorded("equality-discrete.json", &runs);
+    // One update fewer is outside the tolerance, for every learner.
+    for (&a, (_, s)) in DiscreteAlgo::ALL.iter().zip(&runs) {
+        assert!(
+            !differences(&run(a, 21), s).is_empty(),
+            "{a}: 21 updates are within the tolerance of 22"
         );
     }
 }

@@ -412,14 +412,15 @@ fn report(
     let _ = writeln!(s, "\n## Training updates/s (`anneal bench train`)\n");
     let _ = writeln!(
         s,
-        "One full update of the continuation learner (β by MLE, K = 4 critics 400-300 with their targets, the linear actor), batch 100, {} threads on both sides, {} timed updates per configuration; the peer is the same update written in PyTorch eager (`scripts/peers/bench_train_torch.py`). The CQL(H) rows time the baseline's update (N = 10 proposals of each kind per state, SAC actor) on burn-flex against the same update in PyTorch; the BCQ, BEAR, CRR, ABM and BRAC rows time theirs on burn-flex with no peer (the peer exists for the continuation update and CQL); {} timed updates per baseline. GFLOP/s counts the critics' matmuls of the continuation and CQL updates only.\n",
+        "One full update of the continuation learner (β by MLE, K = 4 critics 400-300 with their targets, the linear actor), batch 100, {} threads on both sides, {} timed updates per configuration; the peer is the same update written in PyTorch eager (`scripts/peers/bench_train_torch.py`). The CQL(H) rows time the baseline's update (N = 10 proposals of each kind per state, SAC actor; on the fused engine the data's and the proposals' rows go through the critics in one pass) against the same update in PyTorch; the BCQ, BEAR, CRR, ABM and BRAC rows time theirs on burn-flex with no peer (the peer exists for the continuation update and CQL); {} timed updates per baseline. GFLOP/s counts the critics' matmuls of the continuation and CQL updates only; 'of the limit' divides it by the machine's sgemm rate on the critics' largest product on all threads (below). The targets are issue 21's: the continuation update ≥ 2× PyTorch eager, every baseline ≥ 1.5× its peer.\n",
         train["threads"], train["updates"], train["cql_updates"]
     );
     let _ = writeln!(
         s,
-        "| sizes | learner | updates/s | GFLOP/s | PyTorch updates/s | ratio | target |"
+        "| sizes | learner | updates/s | GFLOP/s | of the limit | PyTorch updates/s | ratio | target |"
     );
-    let _ = writeln!(s, "|---|---|---|---|---|---|---|");
+    let _ = writeln!(s, "|---|---|---|---|---|---|---|---|");
+    let limit = train["sgemm_gflops_peak"].as_f64();
     for row in train["rows"].as_array().into_iter().flatten() {
         let rr = row["ratio_vs_pytorch"].as_f64();
         let peer = match (
@@ -439,19 +440,23 @@ fn report(
         let backend = backend.as_str();
         let _ = writeln!(
             s,
-            "| {} ({}+{}) | {} | {} | {} | {} | {} | {} |",
+            "| {} ({}+{}) | {} | {} | {} | {} | {} | {} | {} |",
             row["env"].as_str().unwrap_or("?"),
             row["obs_dim"],
             row["act_dim"],
             backend,
             fmt(row["updates_per_s"].as_f64(), 1),
             fmt(row["gflops"].as_f64(), 1),
+            match (row["gflops"].as_f64(), limit) {
+                (Some(g), Some(l)) if l > 0.0 => format!("{:.0} %", 100.0 * g / l),
+                _ => "-".into(),
+            },
             peer,
             ratio(rr),
-            if backend == "fused" {
-                format!("≥ 1.5×: {}", verdict(rr, 1.5))
-            } else {
-                "-".into()
+            match backend {
+                "fused" => format!("≥ 2×: {}", verdict(rr, 2.0)),
+                "CQL(H), fused" => format!("≥ 1.5×: {}", verdict(rr, 1.5)),
+                _ => "-".into(),
             }
         );
     }

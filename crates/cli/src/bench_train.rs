@@ -35,10 +35,10 @@ pub struct BenchTrainArgs {
     /// Threads for the peer (and RAYON_NUM_THREADS for the Rust side when set).
     #[arg(long)]
     pub threads: Option<usize>,
-    /// Algorithms to measure (comma-separated): `continuation` (on every --backends) and the
-    /// baselines `cql` (CQL(H), N = 10), `bcq`, `bear`, `crr`, `abm`, `brac` (on burn-flex: the
-    /// fused engine runs the continuation method's update only). The PyTorch peer exists for
-    /// continuation and cql.
+    /// Algorithms to measure (comma-separated): `continuation` and `cql` (CQL(H), N = 10) on
+    /// every --backends, and the baselines `bcq`, `bear`, `crr`, `abm`, `brac` (on burn-flex:
+    /// the fused engine serves the continuation family's and CQL's critics only). The PyTorch
+    /// peer exists for continuation and cql.
     #[arg(long, default_value = "continuation")]
     pub algos: String,
     /// Timed updates of each baseline per configuration (a CQL update costs ~30× a
@@ -128,7 +128,7 @@ fn peer(
         args.updates
     };
     let script =
-        PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../scripts/peers/bench_train_torch.py");
+        PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("scripts/peers/bench_train_torch.py");
     let out = std::process::Command::new(python)
         .arg(&script)
         .args(["--obs", &obs.to_string(), "--act", &act.to_string()])
@@ -179,7 +179,8 @@ pub fn run(args: BenchTrainArgs) -> Result<()> {
                 .map(|n| n.get())
                 .unwrap_or(1)
         });
-    let root = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../..");
+    // The repository root: the `anneal` package is the workspace root (Cargo.toml).
+    let root = PathBuf::from(env!("CARGO_MANIFEST_DIR"));
     let python = args
         .python
         .clone()
@@ -225,12 +226,17 @@ pub fn run(args: BenchTrainArgs) -> Result<()> {
         v[v.len() / 2]
     };
     for &algo in &algos {
-        // The baselines run on burn's autodiff only (the fused engine does the continuation
-        // method's plain TD update).
-        let (bks, n) = if algo.is_baseline() {
-            (vec![Backend::Flex], args.cql_updates)
+        // The baselines without a fused path run on burn's autodiff only (on the fused
+        // backend they would run the same code).
+        let bks = if anneal_learners::registry::has_fused_critics(algo) {
+            backends.clone()
         } else {
-            (backends.clone(), args.updates)
+            vec![Backend::Flex]
+        };
+        let n = if algo.is_baseline() {
+            args.cql_updates
+        } else {
+            args.updates
         };
         for (env, obs, act) in [("Hopper", 11usize, 3usize), ("Walker2d", 17, 6)] {
             // Counted for the continuation update and CQL only.
@@ -307,7 +313,7 @@ pub fn run(args: BenchTrainArgs) -> Result<()> {
             }
         }
     }
-    println!("medians of {} interleaved rounds; target: ≥ 1.5× PyTorch; GFLOP/s counts the critics' matmuls only", args.rounds.max(1));
+    println!("medians of {} interleaved rounds; targets: the continuation update ≥ 2× PyTorch, a baseline ≥ 1.5×; GFLOP/s counts the critics' matmuls only", args.rounds.max(1));
     // The machine's sgemm rate for the critics' largest product, for the GFLOP/s above.
     let peak_1 = anneal_learners::fused::sgemm_gflops(cfg.batch_size, 300, 400, 200, 5);
     println!(

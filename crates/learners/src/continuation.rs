@@ -33,17 +33,16 @@
 
 use crate::algorithm::{Algorithm, Content, Noise, UpdateStats};
 use crate::config::Algo;
-use crate::fused::{Adam, FusedCritics};
 use crate::gaussian;
 use crate::models::{export, CriticEnsemble, PolicyExport};
 use crate::monitor::{Phase, TauSchedule};
 use crate::parts::{
-    floats_of, need, next_side, policy_terms, save_module, BurnCritics, Ctx, NextSide, Policies,
-    PolicyTerms, POLICY_FILES,
+    concat_rows, ensemble_figures, floats_of, next_side, policy_terms, to_vec, Ctx, NextSide,
+    Policies, PolicyTerms, POLICY_FILES,
 };
+pub use crate::parts::{CriticLoss, Critics, QAtPi};
 use crate::LearnerError;
 use anneal_datasets::sample::Batch;
-use burn::module::Module;
 use burn::prelude::*;
 use std::path::Path;
 
@@ -82,18 +81,7 @@ impl Continuation {
                 every: cfg.tau_every,
             },
         };
-        let critics = (algo != Algo::Bc).then(|| {
-            let burn = BurnCritics::init(&ctx, seed);
-            if fused {
-                Critics::Fused(FusedCritics::from_modules(
-                    burn.q(),
-                    &burn.target,
-                    ctx.cfg.batch_size,
-                ))
-            } else {
-                Critics::Burn(burn)
-            }
-        });
+        let critics = (algo != Algo::Bc).then(|| Critics::init(&ctx, seed, fused));
         Continuation {
             pol: Policies::init(&ctx, seed),
             algo,
@@ -251,26 +239,14 @@ impl Algorithm for Continuation {
         let mut floats = Vec::new();
         floats_of(&self.pol.actor.module, &mut floats);
         floats_of(&self.pol.behavior.module, &mut floats);
-        if let Some((online, target)) = self.critic_modules() {
-            floats_of(&online, &mut floats);
-            floats_of(&target, &mut floats);
+        if let Some(c) = &self.critics {
+            c.push_floats(&self.ctx, &mut floats);
         }
         Content {
             floats,
             scalars: Vec::new(),
         }
     }
-}
-
-/// The critic ensemble of the continuation family on one of two engines. Both give the same
-/// math (`tests/learners/continuation.rs` checks them against each other update by update);
-/// each keeps its own arithmetic, so each engine's numbers are its own.
-pub enum Critics {
-    /// burn's autodiff: the critics' loss joins the update's one backward pass.
-    Burn(BurnCritics),
-    /// The fused CPU engine (`crate::fused`): it owns the weights, their targets and their
-    /// Adam state, and steps the critics when their loss is computed.
-    Fused(FusedCritics),
 }
 
 /// The TD target y of one update.
@@ -286,40 +262,6 @@ pub enum Target {
 pub struct ActorView {
     pub objective: Tensor<1>,
     pub q: QAtPi,
-}
-
-/// `Q_k(s, ã)`, `[K, B]`.
-// Values of one update, moved once: boxing the tensor would only add an allocation.
-#[allow(clippy::large_enum_variant)]
-pub enum QAtPi {
-    Tensor(Tensor<2>),
-    /// k-major `[K × B]`.
-    Numbers(Vec<f32>, usize),
-}
-
-/// The critics' loss: in the update's backward pass (burn), or already stepped (fused).
-// Values of one update, moved once: boxing the tensor would only add an allocation.
-#[allow(clippy::large_enum_variant)]
-pub enum CriticLoss {
-    InGraph(Tensor<1>),
-    Stepped(f64),
-}
-
-/// The fused engine's critic files beside the burn records: its Adam state.
-const FUSED_STATE: &str = "critic-fused.bin";
-
-/// Rows of `[a | b]`: `a` is `[rows × ac]`, `b` is `[rows × bc]`.
-fn concat_rows(a: &[f32], ac: usize, b: &[f32], bc: usize, rows: usize) -> Vec<f32> {
-    let mut out = Vec::with_capacity(rows * (ac + bc));
-    for r in 0..rows {
-        out.extend_from_slice(&a[r * ac..(r + 1) * ac]);
-        out.extend_from_slice(&b[r * bc..(r + 1) * bc]);
-    }
-    out
-}
-
-fn to_vec<const D: usize>(t: Tensor<D>) -> Vec<f32> {
-    t.into_data().try_to_vec::<f32>().expect("f32")
 }
 
 impl Critics {
@@ -393,73 +335,9 @@ impl Critics {
             (Critics::Fused(f), Target::Numbers(y)) => {
                 let (b, od, ad) = (batch.size, ctx.obs_dim, ctx.act_dim);
                 let x = concat_rows(&batch.obs, od, &batch.actions, ad, b);
-                let adam = Adam {
-                    lr: ctx.cfg.critic_lr as f32,
-                    beta1: 0.9,
-                    beta2: 0.999,
-                    eps: ctx.cfg.adam_eps as f32,
-                };
-                CriticLoss::Stepped(f.train_step(&x, &y, &adam))
+                CriticLoss::Stepped(f.train_step(&x, &y, &Critics::fused_adam(ctx)))
             }
             _ => unreachable!("a TD target of the other engine"),
-        }
-    }
-
-    /// After the backward pass: burn's critics take their Adam step; then both engines' target
-    /// critics take their Polyak step.
-    fn step(&mut self, grads: &mut burn::tensor::Gradients, polyak: f64) {
-        match self {
-            Critics::Burn(c) => c.step(grads, polyak),
-            Critics::Fused(f) => f.polyak(polyak as f32),
-        }
-    }
-
-    /// The critics as burn modules: (online on the autodiff device, target).
-    pub fn modules(&self, ctx: &Ctx) -> (CriticEnsemble, CriticEnsemble) {
-        match self {
-            Critics::Burn(c) => (c.q().clone(), c.target.clone()),
-            Critics::Fused(f) => {
-                let (online, target) = f.to_modules(&ctx.device);
-                (online, target.valid())
-            }
-        }
-    }
-
-    /// `critic.bpk`, `target.bpk` and the optimiser state: burn's `critic-opt.bpk`, or the
-    /// fused engine's Adam state (`critic-fused.bin`).
-    fn save(&self, ctx: &Ctx, dir: &Path) -> Result<(), LearnerError> {
-        match self {
-            Critics::Burn(c) => c.save(dir),
-            Critics::Fused(f) => {
-                let p = dir.join(FUSED_STATE);
-                std::fs::write(&p, f.save_state()).map_err(|e| LearnerError::io(&p, e))?;
-                let (online, target) = f.to_modules(&ctx.device);
-                save_module(&online, dir, "critic")?;
-                save_module(&target, dir, "target")
-            }
-        }
-    }
-
-    fn load(&mut self, ctx: &Ctx, dir: &Path) -> Result<(), LearnerError> {
-        match self {
-            Critics::Burn(c) => c.load(dir),
-            Critics::Fused(f) => {
-                let bytes = std::fs::read(need(dir, FUSED_STATE).map_err(|_| {
-                    LearnerError::ckpt(
-                        dir,
-                        format!("{FUSED_STATE} is missing (was the run trained with another --backend?)"),
-                    )
-                })?)
-                .map_err(|e| LearnerError::io(&dir.join(FUSED_STATE), e))?;
-                let (online, target) = f.to_modules(&ctx.device);
-                let online = crate::parts::load_module(online, dir, "critic")?;
-                let target = crate::parts::load_module(target, dir, "target")?;
-                let mut g = FusedCritics::from_modules(&online, &target, ctx.cfg.batch_size);
-                g.load_state(&bytes)
-                    .map_err(|e| LearnerError::ckpt(&dir.join(FUSED_STATE), e))?;
-                *f = g;
-                Ok(())
-            }
         }
     }
 }
@@ -499,18 +377,7 @@ impl Figures {
         let f = to_vec(self.0);
         match (critic_loss, &view.q) {
             (CriticLoss::Stepped(critic_loss), QAtPi::Numbers(q_pi, k)) => {
-                let k = *k;
-                let b = q_pi.len() / k;
-                let (mut q_sum, mut var_sum) = (0.0f64, 0.0f64);
-                for r in 0..b {
-                    let m = (0..k).map(|c| q_pi[c * b + r] as f64).sum::<f64>() / k as f64;
-                    q_sum += m;
-                    var_sum += (0..k)
-                        .map(|c| (q_pi[c * b + r] as f64 - m).powi(2))
-                        .sum::<f64>()
-                        / k as f64;
-                }
-                let q_mean = q_sum / b as f64;
+                let (q_mean, var_q) = ensemble_figures(q_pi, *k);
                 let kl = f[1] as f64;
                 UpdateStats {
                     bc_loss: f[0] as f64,
@@ -521,7 +388,7 @@ impl Figures {
                     },
                     q_mean,
                     kl,
-                    var_q: var_sum / b as f64,
+                    var_q,
                 }
             }
             _ => UpdateStats {

@@ -122,8 +122,23 @@ pub fn sgemm_gflops(m: usize, n: usize, k: usize, iters: usize, reps: usize) -> 
 }
 
 impl Critic {
+    /// Room for `rows` rows in the activation and gradient buffers (they only grow: a
+    /// baseline's proposal batches are larger than the data's, and each size recurs).
+    fn reserve(&mut self, rows: usize, sizes: &[usize]) {
+        for (l, &o) in sizes[1..].iter().enumerate() {
+            if self.h[l].len() < rows * o {
+                self.h[l].resize(rows * o, 0.0);
+                self.dz[l].resize(rows * o, 0.0);
+            }
+        }
+        if self.dx.len() < rows * sizes[0] {
+            self.dx.resize(rows * sizes[0], 0.0);
+        }
+    }
+
     /// Forward pass of `x [B, in_0]` through (online or target) weights; fills `h`.
     fn forward(&mut self, x: &[f32], bsz: usize, sizes: &[usize], target: bool) {
+        self.reserve(bsz, sizes);
         let layers = sizes.len() - 1;
         for l in 0..layers {
             let (inp, out) = (sizes[l], sizes[l + 1]);
@@ -152,7 +167,7 @@ impl Critic {
                 1,
             );
             if l + 1 < layers {
-                for v in dst.iter_mut() {
+                for v in dst[..bsz * out].iter_mut() {
                     *v = v.max(0.0);
                 }
             }
@@ -206,7 +221,7 @@ impl Critic {
                     1,
                     out as isize,
                 );
-                for (d, h) in dprev.iter_mut().zip(&self.h[l - 1]) {
+                for (d, h) in dprev[..bsz * inp].iter_mut().zip(&self.h[l - 1]) {
                     if *h <= 0.0 {
                         *d = 0.0;
                     }
@@ -421,14 +436,14 @@ impl FusedCritics {
         self.critics.par_iter_mut().for_each(|c| {
             c.forward(x, bsz, &sizes, false);
             let last = sizes.len() - 2;
-            c.dz[last].fill(1.0 / k);
+            c.dz[last][..bsz].fill(1.0 / k);
             c.backward(x, bsz, &sizes, false, true);
         });
         let last = sizes.len() - 2;
         let q: Vec<f32> = self
             .critics
             .iter()
-            .flat_map(|c| c.h[last].iter().copied())
+            .flat_map(|c| c.h[last][..bsz].iter().copied())
             .collect();
         let inp = sizes[0];
         let ad = inp - from;
@@ -444,30 +459,85 @@ impl FusedCritics {
     }
 
     /// One Adam step on `Σ_k mean_b (Q_k(x_b) − y_b)²`; returns that loss (before the step).
-    // Rows index three arrays at once (`h`, `y`, `dz`).
+    // Rows index three arrays at once (`q`, `y`, `dq`).
     #[allow(clippy::needless_range_loop)]
     pub fn train_step(&mut self, x: &[f32], y: &[f32], opt: &Adam) -> f64 {
-        let (bsz, sizes) = (self.batch, self.sizes.clone());
+        let bsz = self.batch;
+        let losses = self.train_step_with(x, bsz, opt, |_, q, dq| {
+            let mut loss = 0.0f64;
+            for r in 0..bsz {
+                let d = q[r] - y[r];
+                loss += (d as f64) * (d as f64);
+                dq[r] = 2.0 * d / bsz as f32;
+            }
+            loss / bsz as f64
+        });
+        losses.iter().sum()
+    }
+
+    /// One Adam step on a loss the caller states by its gradient: the online critics at
+    /// `x [rows, in]`, then `grad(k, q_k, dq_k)` with `q_k [rows]` fills `dq_k = ∂L/∂q_k` and
+    /// returns what the caller wants back of critic k (its loss terms); then the backward pass
+    /// and Adam. The rows may be any mix (CQL: the data's actions and its proposal actions in
+    /// one pass). Returns each critic's value of `grad`, in critic order.
+    pub fn train_step_with<R, F>(&mut self, x: &[f32], rows: usize, opt: &Adam, grad: F) -> Vec<R>
+    where
+        R: Send,
+        F: Fn(usize, &[f32], &mut [f32]) -> R + Sync,
+    {
+        let sizes = self.sizes.clone();
+        debug_assert_eq!(x.len(), rows * sizes[0]);
         self.step += 1;
         let step = self.step;
-        let losses: Vec<f64> = self
-            .critics
+        self.critics
             .par_iter_mut()
-            .map(|c| {
-                c.forward(x, bsz, &sizes, false);
+            .enumerate()
+            .map(|(k, c)| {
+                c.forward(x, rows, &sizes, false);
                 let last = sizes.len() - 2;
-                let mut loss = 0.0f64;
-                for r in 0..bsz {
-                    let d = c.h[last][r] - y[r];
-                    loss += (d as f64) * (d as f64);
-                    c.dz[last][r] = 2.0 * d / bsz as f32;
-                }
-                c.backward(x, bsz, &sizes, true, false);
+                let r = grad(k, &c.h[last][..rows], &mut c.dz[last][..rows]);
+                c.backward(x, rows, &sizes, true, false);
                 c.adam(opt, step);
-                loss / bsz as f64
+                r
             })
-            .collect();
-        losses.iter().sum()
+            .collect()
+    }
+
+    /// `Q_k(x)` of every critic, online or target, at `x [rows, in]`: k-major `[K × rows]`.
+    /// The online critics keep this pass's activations for [`Self::input_grad`].
+    pub fn forward_all(&mut self, x: &[f32], rows: usize, target: bool) -> Vec<f32> {
+        let sizes = self.sizes.clone();
+        self.critics
+            .par_iter_mut()
+            .for_each(|c| c.forward(x, rows, &sizes, target));
+        let last = sizes.len() - 2;
+        self.critics
+            .iter()
+            .flat_map(|c| c.h[last][..rows].iter().copied())
+            .collect()
+    }
+
+    /// `∂ (Σ_k Σ_r w_kr Q_k(x_r)) / ∂x` at columns `from..` of x, `[rows × (in − from)]`, for
+    /// the `x` of the last online [`Self::forward_all`] and weights `w` k-major `[K × rows]`
+    /// (e.g. one-hot at each row's smallest critic: the gradient of `min_k Q_k`).
+    pub fn input_grad(&mut self, x: &[f32], rows: usize, from: usize, w: &[f32]) -> Vec<f32> {
+        let sizes = self.sizes.clone();
+        let last = sizes.len() - 2;
+        self.critics.par_iter_mut().enumerate().for_each(|(k, c)| {
+            c.dz[last][..rows].copy_from_slice(&w[k * rows..(k + 1) * rows]);
+            c.backward(x, rows, &sizes, false, true);
+        });
+        let inp = sizes[0];
+        let ad = inp - from;
+        let mut g = vec![0.0f32; rows * ad];
+        for c in &self.critics {
+            for r in 0..rows {
+                for j in 0..ad {
+                    g[r * ad + j] += c.dx[r * inp + from + j];
+                }
+            }
+        }
+        g
     }
 
     /// `target ← (1 − ρ) target + ρ online`.

@@ -50,8 +50,9 @@ use std::path::{Path, PathBuf};
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Backend {
     /// The CPU default: burn-flex for the policies, the critics on the fused engine
-    /// (`fused`: the same math as burn's autodiff, hand-written sgemm passes); see
-    /// `anneal bench train`.
+    /// (`fused`: the same math as burn's autodiff, hand-written sgemm passes) for the
+    /// algorithms it serves (the continuation family and CQL, `registry::has_fused_critics`;
+    /// the other baselines run on burn-flex); see `anneal bench train`.
     Fused,
     /// burn-flex, pure-Rust CPU, everything through burn's autodiff (faster than NdArray here).
     Flex,

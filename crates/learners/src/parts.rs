@@ -1,6 +1,7 @@
 //! The parts every continuous algorithm is built from, and nothing that belongs to one of
 //! them: the run's sizes and devices ([`Ctx`]), a network with its Adam ([`Trained`]), the
-//! burn critic ensemble with its Polyak target ([`BurnCritics`]), the policy side of an update
+//! burn critic ensemble with its Polyak target ([`BurnCritics`]) and the ensemble on either
+//! engine ([`Critics`]: burn's autodiff or the fused CPU engine), the policy side of an update
 //! ([`policy_terms`], [`next_side`], [`behavior_loss`]), the TD target's bootstrap, the
 //! figures of an update read back in one transfer, one learned scalar with its own Adam
 //! ([`ScalarAdam`]) and a cursor over an update's extra random numbers ([`Draws`]).
@@ -12,6 +13,7 @@
 
 use crate::algorithm::{Noise, UpdateStats};
 use crate::config::TrainConfig;
+use crate::fused::{Adam, FusedCritics};
 use crate::gaussian;
 use crate::models::{CriticEnsemble, GaussianPolicy};
 use crate::monitor::Phase;
@@ -286,6 +288,166 @@ impl BurnCritics {
         self.target = load_module(self.target.clone(), dir, "target")?;
         Ok(())
     }
+}
+
+/// A critic ensemble on one of two engines, for the algorithms whose critics the fused engine
+/// serves (the continuation family and CQL). Both give the same math (`tests/learners/
+/// continuation.rs` and `tests/learners/cql.rs` check them against each other update by
+/// update); each keeps its own arithmetic, so each engine's numbers are its own. Each algorithm
+/// writes its own calls on it (`impl Critics` in its module); the checkpoint files, the modules
+/// and the Polyak step are here.
+pub enum Critics {
+    /// burn's autodiff: the critics' loss joins the update's one backward pass.
+    Burn(BurnCritics),
+    /// The fused CPU engine (`crate::fused`): it owns the weights, their targets and their
+    /// Adam state, and steps the critics when their loss is computed.
+    Fused(FusedCritics),
+}
+
+/// The fused engine's critic files beside the burn records: its Adam state.
+pub const FUSED_STATE: &str = "critic-fused.bin";
+
+/// Rows of `[a | b]`: `a` is `[rows × ac]`, `b` is `[rows × bc]`.
+pub fn concat_rows(a: &[f32], ac: usize, b: &[f32], bc: usize, rows: usize) -> Vec<f32> {
+    let mut out = Vec::with_capacity(rows * (ac + bc));
+    for r in 0..rows {
+        out.extend_from_slice(&a[r * ac..(r + 1) * ac]);
+        out.extend_from_slice(&b[r * bc..(r + 1) * bc]);
+    }
+    out
+}
+
+/// A tensor's numbers.
+pub fn to_vec<const D: usize>(t: Tensor<D>) -> Vec<f32> {
+    t.into_data().try_to_vec::<f32>().expect("f32")
+}
+
+impl Critics {
+    /// From seed + 3 (as [`BurnCritics::init`]); with `fused` on the fused engine.
+    pub fn init(ctx: &Ctx, seed: u64, fused: bool) -> Self {
+        let burn = BurnCritics::init(ctx, seed);
+        if fused {
+            Critics::Fused(FusedCritics::from_modules(
+                burn.q(),
+                &burn.target,
+                ctx.cfg.batch_size,
+            ))
+        } else {
+            Critics::Burn(burn)
+        }
+    }
+
+    /// The online critics' floats, then the target's (`Algorithm::content`).
+    pub fn push_floats(&self, ctx: &Ctx, out: &mut Vec<f32>) {
+        let (online, target) = self.modules(ctx);
+        floats_of(&online, out);
+        floats_of(&target, out);
+    }
+
+    /// The fused engine's Adam settings of the critics.
+    pub fn fused_adam(ctx: &Ctx) -> Adam {
+        Adam {
+            lr: ctx.cfg.critic_lr as f32,
+            beta1: 0.9,
+            beta2: 0.999,
+            eps: ctx.cfg.adam_eps as f32,
+        }
+    }
+
+    /// After the backward pass: burn's critics take their Adam step; then both engines' target
+    /// critics take their Polyak step.
+    pub fn step(&mut self, grads: &mut burn::tensor::Gradients, polyak: f64) {
+        match self {
+            Critics::Burn(c) => c.step(grads, polyak),
+            Critics::Fused(f) => f.polyak(polyak as f32),
+        }
+    }
+
+    /// The critics as burn modules: (online on the autodiff device, target).
+    pub fn modules(&self, ctx: &Ctx) -> (CriticEnsemble, CriticEnsemble) {
+        match self {
+            Critics::Burn(c) => (c.q().clone(), c.target.clone()),
+            Critics::Fused(f) => {
+                let (online, target) = f.to_modules(&ctx.device);
+                (online, target.valid())
+            }
+        }
+    }
+
+    /// `critic.bpk`, `target.bpk` and the optimiser state: burn's `critic-opt.bpk`, or the
+    /// fused engine's Adam state (`critic-fused.bin`).
+    pub fn save(&self, ctx: &Ctx, dir: &Path) -> Result<(), LearnerError> {
+        match self {
+            Critics::Burn(c) => c.save(dir),
+            Critics::Fused(f) => {
+                let p = dir.join(FUSED_STATE);
+                std::fs::write(&p, f.save_state()).map_err(|e| LearnerError::io(&p, e))?;
+                let (online, target) = f.to_modules(&ctx.device);
+                save_module(&online, dir, "critic")?;
+                save_module(&target, dir, "target")
+            }
+        }
+    }
+
+    pub fn load(&mut self, ctx: &Ctx, dir: &Path) -> Result<(), LearnerError> {
+        match self {
+            Critics::Burn(c) => c.load(dir),
+            Critics::Fused(f) => {
+                let bytes = std::fs::read(need(dir, FUSED_STATE).map_err(|_| {
+                    LearnerError::ckpt(
+                        dir,
+                        format!(
+                            "{FUSED_STATE} is missing (was the run trained with another \
+                             --backend? A CQL run from before CQL's critics ran on the fused \
+                             engine resumes with --backend flex)"
+                        ),
+                    )
+                })?)
+                .map_err(|e| LearnerError::io(&dir.join(FUSED_STATE), e))?;
+                let (online, target) = f.to_modules(&ctx.device);
+                let online = crate::parts::load_module(online, dir, "critic")?;
+                let target = crate::parts::load_module(target, dir, "target")?;
+                let mut g = FusedCritics::from_modules(&online, &target, ctx.cfg.batch_size);
+                g.load_state(&bytes)
+                    .map_err(|e| LearnerError::ckpt(&dir.join(FUSED_STATE), e))?;
+                *f = g;
+                Ok(())
+            }
+        }
+    }
+}
+
+/// `Q_k(s, ã)`, `[K, B]`.
+// Values of one update, moved once: boxing the tensor would only add an allocation.
+#[allow(clippy::large_enum_variant)]
+pub enum QAtPi {
+    Tensor(Tensor<2>),
+    /// k-major `[K × B]`.
+    Numbers(Vec<f32>, usize),
+}
+
+/// The critics' loss: in the update's backward pass (burn), or already stepped (fused).
+// Values of one update, moved once: boxing the tensor would only add an allocation.
+#[allow(clippy::large_enum_variant)]
+pub enum CriticLoss {
+    InGraph(Tensor<1>),
+    Stepped(f64),
+}
+
+/// The critics' figures from their values at π's sample, k-major `[K × B]`: the mean over
+/// critics and rows, and the ensemble's variance (population, over K) averaged over rows.
+pub fn ensemble_figures(q_pi: &[f32], k: usize) -> (f64, f64) {
+    let b = q_pi.len() / k;
+    let (mut q_sum, mut var_sum) = (0.0f64, 0.0f64);
+    for r in 0..b {
+        let m = (0..k).map(|c| q_pi[c * b + r] as f64).sum::<f64>() / k as f64;
+        q_sum += m;
+        var_sum += (0..k)
+            .map(|c| (q_pi[c * b + r] as f64 - m).powi(2))
+            .sum::<f64>()
+            / k as f64;
+    }
+    (q_sum / b as f64, var_sum / b as f64)
 }
 
 /// The policy side of an update (autodiff tensors): line 6's behavior loss

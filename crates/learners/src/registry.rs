@@ -20,9 +20,9 @@ use burn::prelude::Device;
 use std::path::Path;
 
 /// The learner of `algo` for data of `obs_dim × act_dim`, its networks drawn from `seed`, on
-/// the plain `device` (autodiff is added inside). With `fused`, the continuation family's
-/// critics run on the fused CPU engine (`crate::fused`); the other algorithms run on burn's
-/// autodiff either way.
+/// the plain `device` (autodiff is added inside). With `fused`, the critics of the algorithms
+/// in [`has_fused_critics`] run on the fused CPU engine (`crate::fused`); the other
+/// algorithms run on burn's autodiff either way.
 pub fn build(
     cfg: &TrainConfig,
     algo: Algo,
@@ -37,13 +37,19 @@ pub fn build(
         Algo::Continuation | Algo::Constant | Algo::Bc => {
             Box::new(Continuation::new(ctx, algo, seed, fused))
         }
-        Algo::Cql => Box::new(Cql::new(ctx, seed)),
+        Algo::Cql => Box::new(Cql::new(ctx, seed, fused)),
         Algo::Bcq => Box::new(Bcq::new(ctx, seed)),
         Algo::Bear => Box::new(Bear::new(ctx, seed)),
         Algo::Crr => Box::new(Crr::new(ctx, seed)),
         Algo::Abm => Box::new(Abm::new(ctx, seed)),
         Algo::Brac => Box::new(Brac::new(ctx, seed)),
     }
+}
+
+/// Whether `algo`'s critics run on the fused CPU engine with the `fused` backend: the
+/// continuation family's (not BC, which has none) and CQL's.
+pub fn has_fused_critics(algo: Algo) -> bool {
+    matches!(algo, Algo::Continuation | Algo::Constant | Algo::Cql)
 }
 
 /// What a checkpoint acts with in evaluation: π's Gaussian (every algorithm but BCQ), or

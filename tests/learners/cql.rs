@@ -146,7 +146,6 @@ fn same_numbers_on_both_engines(variant: CqlVariant) {
             samples: 3,
             // Low enough that CQL(ρ)'s multiplier moves both ways.
             lagrange_threshold: 0.5,
-            ..CqlConfig::default()
         },
         critic_hidden: vec![24, 12],
         batch_size: b,

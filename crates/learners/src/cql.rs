@@ -159,7 +159,9 @@ struct CriticSide {
     actor_q: Tensor<1>,
 }
 
-/// A figure of the update: still a tensor (read with the others), or a number.
+/// A figure of the update: still a tensor (read with the others), or a number. One lives for
+/// one update, so its size does not matter.
+#[allow(clippy::large_enum_variant)]
 enum Figure {
     Tensor(Tensor<1>),
     Number(f64),

@@ -520,22 +520,7 @@ fn fused_engine_equals_burn_autodiff_with(base: TrainConfig) -> Continuation {
     let mut batch = Batch::new(b, od, ad);
     let mut noise = Noise::new(b, ad);
     for j in 0..25u64 {
-        for v in batch
-            .obs
-            .iter_mut()
-            .chain(batch.next_obs.iter_mut())
-            .chain(batch.actions.iter_mut())
-        {
-            *v = rng.random_range(-1.0..1.0);
-        }
-        for (r, t) in batch.rewards.iter_mut().zip(batch.terminal.iter_mut()) {
-            *r = rng.random_range(-1.0..1.0);
-            *t = if rng.random_range(0.0..1.0) < 0.2 {
-                1.0
-            } else {
-                0.0
-            };
-        }
+        crate::util::learners::random_batch(&mut batch, &mut rng);
         noise.fill(1, j);
         let x = burn_l.update(j, &batch, &noise);
         let y = fused_l.update(j, &batch, &noise);

@@ -135,7 +135,7 @@ fn the_fused_engine_equals_burn_autodiff_for_cql_h_and_rho() {
 
 fn same_numbers_on_both_engines(variant: CqlVariant) {
     use anneal_datasets::sample::Batch;
-    use rand::{Rng, SeedableRng};
+    use rand::SeedableRng;
     let (od, ad, b) = (5usize, 2usize, 16usize);
     let cfg = TrainConfig {
         algo: Algo::Cql,
@@ -175,22 +175,7 @@ fn same_numbers_on_both_engines(variant: CqlVariant) {
             r.load(ckpt.path()).unwrap();
             resumed = Some(r);
         }
-        for v in batch
-            .obs
-            .iter_mut()
-            .chain(batch.next_obs.iter_mut())
-            .chain(batch.actions.iter_mut())
-        {
-            *v = rng.random_range(-1.0..1.0);
-        }
-        for (r, t) in batch.rewards.iter_mut().zip(batch.terminal.iter_mut()) {
-            *r = rng.random_range(-1.0..1.0);
-            *t = if rng.random_range(0.0..1.0) < 0.2 {
-                1.0
-            } else {
-                0.0
-            };
-        }
+        common::random_batch(&mut batch, &mut rng);
         noise.fill(1, j);
         let x = burn_l.update(j, &batch, &noise);
         let y = fused_l.update(j, &batch, &noise);

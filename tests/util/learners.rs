@@ -133,3 +133,24 @@ pub fn assert_clearly_better(name: &str, learned: f64, toy: &Toy, starts: &[[f32
         toy.data_return
     );
 }
+
+/// Fills `batch` with uniform numbers in [−1, 1) (states, next states, actions, rewards) and
+/// terminal flags with probability 0.2: the batches of the engine-equality tests.
+pub fn random_batch(batch: &mut Batch, rng: &mut impl Rng) {
+    for v in batch
+        .obs
+        .iter_mut()
+        .chain(batch.next_obs.iter_mut())
+        .chain(batch.actions.iter_mut())
+    {
+        *v = rng.random_range(-1.0..1.0);
+    }
+    for (r, t) in batch.rewards.iter_mut().zip(batch.terminal.iter_mut()) {
+        *r = rng.random_range(-1.0..1.0);
+        *t = if rng.random_range(0.0..1.0) < 0.2 {
+            1.0
+        } else {
+            0.0
+        };
+    }
+}

@@ -439,23 +439,31 @@ impl FusedCritics {
             c.dz[last][..bsz].fill(1.0 / k);
             c.backward(x, bsz, &sizes, false, true);
         });
-        let last = sizes.len() - 2;
-        let q: Vec<f32> = self
-            .critics
+        (self.outputs(bsz), self.summed_input_grad(bsz, from))
+    }
+
+    /// Every critic's output at the first `rows` rows of its last forward pass, k-major.
+    fn outputs(&self, rows: usize) -> Vec<f32> {
+        let last = self.sizes.len() - 2;
+        self.critics
             .iter()
-            .flat_map(|c| c.h[last][..bsz].iter().copied())
-            .collect();
-        let inp = sizes[0];
+            .flat_map(|c| c.h[last][..rows].iter().copied())
+            .collect()
+    }
+
+    /// `Σ_k ∂/∂x` of the last backward pass at columns `from..` of x, `[rows × (in − from)]`.
+    fn summed_input_grad(&self, rows: usize, from: usize) -> Vec<f32> {
+        let inp = self.sizes[0];
         let ad = inp - from;
-        let mut g = vec![0.0f32; bsz * ad];
+        let mut g = vec![0.0f32; rows * ad];
         for c in &self.critics {
-            for r in 0..bsz {
+            for r in 0..rows {
                 for j in 0..ad {
                     g[r * ad + j] += c.dx[r * inp + from + j];
                 }
             }
         }
-        (q, g)
+        g
     }
 
     /// One Adam step on `Σ_k mean_b (Q_k(x_b) − y_b)²`; returns that loss (before the step).
@@ -510,11 +518,7 @@ impl FusedCritics {
         self.critics
             .par_iter_mut()
             .for_each(|c| c.forward(x, rows, &sizes, target));
-        let last = sizes.len() - 2;
-        self.critics
-            .iter()
-            .flat_map(|c| c.h[last][..rows].iter().copied())
-            .collect()
+        self.outputs(rows)
     }
 
     /// `∂ (Σ_k Σ_r w_kr Q_k(x_r)) / ∂x` at columns `from..` of x, `[rows × (in − from)]`, for
@@ -527,17 +531,7 @@ impl FusedCritics {
             c.dz[last][..rows].copy_from_slice(&w[k * rows..(k + 1) * rows]);
             c.backward(x, rows, &sizes, false, true);
         });
-        let inp = sizes[0];
-        let ad = inp - from;
-        let mut g = vec![0.0f32; rows * ad];
-        for c in &self.critics {
-            for r in 0..rows {
-                for j in 0..ad {
-                    g[r * ad + j] += c.dx[r * inp + from + j];
-                }
-            }
-        }
-        g
+        self.summed_input_grad(rows, from)
     }
 
     /// `target ← (1 − ρ) target + ρ online`.

@@ -134,8 +134,6 @@ fn the_fused_engine_equals_burn_autodiff_for_cql_h_and_rho() {
 }
 
 fn same_numbers_on_both_engines(variant: CqlVariant) {
-    use anneal_datasets::sample::Batch;
-    use rand::SeedableRng;
     let (od, ad, b) = (5usize, 2usize, 16usize);
     let cfg = TrainConfig {
         algo: Algo::Cql,
@@ -153,75 +151,7 @@ fn same_numbers_on_both_engines(variant: CqlVariant) {
         var_window: 5,
         ..TrainConfig::default()
     };
-    cfg.validate().expect("a valid config");
-    let mut burn_l = registry::build(&cfg, Algo::Cql, od, ad, 7, &dev(), false);
-    let mut fused_l = registry::build(&cfg, Algo::Cql, od, ad, 7, &dev(), true);
-    assert_eq!(
-        burn_l.content().floats,
-        fused_l.content().floats,
-        "same start"
-    );
-    let mut rng = rand::rngs::StdRng::seed_from_u64(5);
-    let mut batch = Batch::new(b, od, ad);
-    let mut noise = burn_l.noise();
-    // The fused learner saved at update 12 and loaded into one built from another seed goes
-    // on bit for bit as the one that was not saved (its Adam state and CQL's scalars travel).
-    let ckpt = tempfile::tempdir().unwrap();
-    let mut resumed: Option<Box<dyn anneal_learners::algorithm::Algorithm>> = None;
-    for j in 0..20u64 {
-        if j == 12 {
-            fused_l.save(ckpt.path()).unwrap();
-            let mut r = registry::build(&cfg, Algo::Cql, od, ad, 99, &dev(), true);
-            r.load(ckpt.path()).unwrap();
-            resumed = Some(r);
-        }
-        common::random_batch(&mut batch, &mut rng);
-        noise.fill(1, j);
-        let x = burn_l.update(j, &batch, &noise);
-        let y = fused_l.update(j, &batch, &noise);
-        if let Some(r) = resumed.as_mut() {
-            r.update(j, &batch, &noise);
-        }
-        for (name, u, v) in [
-            ("bc_loss", x.bc_loss, y.bc_loss),
-            ("critic_loss", x.critic_loss, y.critic_loss),
-            ("actor_loss", x.actor_loss, y.actor_loss),
-            ("q_mean", x.q_mean, y.q_mean),
-            ("kl", x.kl, y.kl),
-            ("var_q", x.var_q, y.var_q),
-        ] {
-            assert!(
-                (u - v).abs() <= 1e-4 * (1.0 + u.abs()),
-                "{variant:?} update {j}: {name} {u} (burn) vs {v} (fused)"
-            );
-        }
-        let (p, q) = (burn_l.content(), fused_l.content());
-        let worst = p
-            .floats
-            .iter()
-            .zip(&q.floats)
-            .map(|(a, b)| (a - b).abs())
-            .fold(0.0f32, f32::max);
-        assert!(
-            worst < 1e-4,
-            "{variant:?} update {j}: parameters differ by up to {worst}"
-        );
-        for ((name, u), (_, v)) in p.scalars.iter().zip(&q.scalars) {
-            assert!(
-                (u - v).abs() < 1e-4,
-                "{variant:?} update {j}: {name} {u} (burn) vs {v} (fused)"
-            );
-        }
-    }
-    let (r, f) = (resumed.unwrap().content(), fused_l.content());
-    assert!(
-        r.floats == f.floats,
-        "{variant:?}: the resumed learner's networks differ"
-    );
-    assert_eq!(
-        r.scalars, f.scalars,
-        "{variant:?}: the resumed learner's scalars"
-    );
+    let fused_l = common::assert_engines_agree(&cfg, od, ad, 20, 12, &format!("{variant:?}"));
     // The multipliers moved: the comparison covered their steps.
     let s = fused_l.content().scalars;
     assert!(s.iter().any(|(_, v)| *v != 0.0), "{s:?}");

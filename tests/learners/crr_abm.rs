@@ -27,6 +27,21 @@ fn vec1(t: Tensor<1>) -> Vec<f32> {
 }
 
 #[test]
+fn the_fused_engine_equals_burn_autodiff_for_crr() {
+    // CRR with its critics on burn's autodiff and on the fused engine: the TD step, the
+    // advantage's baseline at m samples of π and the weighted likelihood agree update by
+    // update, and a saved fused learner resumes bit for bit.
+    let cfg = TrainConfig {
+        algo: Algo::Crr,
+        critic_hidden: vec![24, 12],
+        batch_size: 16,
+        var_window: 5,
+        ..TrainConfig::default()
+    };
+    common::assert_engines_agree(&cfg, 5, 2, 16, 9, "CRR");
+}
+
+#[test]
 fn crr_weights_match_a_hand_computation() {
     // B = 4 states, m = 2 samples of π each.
     let q_data = [0.5f32, -1.0, 3.0, -2.0];

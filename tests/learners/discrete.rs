@@ -896,3 +896,74 @@ fn a_short_run_of_every_discrete_learner_gives_the_recorded_scores() {
         );
     }
 }
+
+#[test]
+fn the_torso_equals_burns_conv2d_in_value_and_gradient() {
+    // The torso's first layer is a matmul on the shared im2col input (`frames_tensor`); it
+    // must compute what three `Conv2d::forward` layers compute, and give the same gradients.
+    use anneal_learners::discrete::cnn::{frames_nchw, frames_tensor, NatureCnn};
+    let ad = dev().autodiff();
+    let net = NatureCnn::init(4, 3, &ad);
+    let mut rng = rand::rngs::StdRng::seed_from_u64(11);
+    let frames: Vec<u8> = (0..2 * OBS_LEN).map(|_| rng.random()).collect();
+    let ours = net.torso.forward(frames_tensor(&frames, &ad));
+    let reference = net.torso.forward_conv2d(frames_nchw(&frames, &ad));
+    assert_eq!(ours.dims(), [2, 3136]);
+    let (a, b) = (v2(ours.clone()), v2(reference.clone()));
+    let scale = b.iter().fold(0.0f64, |m, x| m.max(x.abs()));
+    assert!(
+        scale > 0.01,
+        "the reference output is not all zero: {scale}"
+    );
+    let worst = a
+        .iter()
+        .zip(&b)
+        .map(|(x, y)| (x - y).abs())
+        .fold(0.0, f64::max);
+    assert!(
+        worst <= 1e-5 * scale,
+        "outputs differ by {worst} (scale {scale})"
+    );
+    // The same weighted sum of both outputs: every layer's weight and bias gradient agrees.
+    let w: Vec<f32> = (0..2 * 3136).map(|_| rng.random_range(-1.0..1.0)).collect();
+    let w = Tensor::<2>::from_data(TensorData::new(w, [2, 3136]), &ad);
+    let g1 = (ours * w.clone()).sum().backward();
+    let g2 = (reference * w).sum().backward();
+    let close = |name: &str, x: Vec<f32>, y: Vec<f32>| {
+        let scale = y.iter().fold(0.0f32, |m, v| m.max(v.abs()));
+        let worst = x
+            .iter()
+            .zip(&y)
+            .map(|(a, b)| (a - b).abs())
+            .fold(0.0, f32::max);
+        assert!(scale > 0.0, "{name}: a zero gradient");
+        assert!(
+            worst <= 1e-4 * scale,
+            "{name}: gradients differ by {worst} (scale {scale})"
+        );
+    };
+    for (name, conv) in [
+        ("c1", &net.torso.c1),
+        ("c2", &net.torso.c2),
+        ("c3", &net.torso.c3),
+    ] {
+        let vw = |g| {
+            conv.weight
+                .grad(g)
+                .expect("a gradient")
+                .into_data()
+                .to_vec::<f32>()
+                .unwrap()
+        };
+        close(&format!("{name}.weight"), vw(&g1), vw(&g2));
+        let bias = conv.bias.as_ref().expect("a bias");
+        let vb = |g| {
+            bias.grad(g)
+                .expect("a gradient")
+                .into_data()
+                .to_vec::<f32>()
+                .unwrap()
+        };
+        close(&format!("{name}.bias"), vb(&g1), vb(&g2));
+    }
+}

@@ -154,3 +154,89 @@ pub fn random_batch(batch: &mut Batch, rng: &mut impl Rng) {
         };
     }
 }
+
+/// The learner of `cfg.algo` twice, its critics on burn's autodiff and on the fused engine, on
+/// the same `updates` random batches: every figure, parameter and scalar agrees to 1e-4,
+/// update by update. The fused learner saved at update `save_at` and loaded into one built from
+/// another seed goes on bit for bit as the one that was not saved (its Adam state and scalars
+/// travel). Returns the fused learner.
+pub fn assert_engines_agree(
+    cfg: &anneal_learners::TrainConfig,
+    od: usize,
+    ad: usize,
+    updates: u64,
+    save_at: u64,
+    what: &str,
+) -> Box<dyn Algorithm> {
+    use anneal_learners::registry;
+    let dev = burn::prelude::Device::flex();
+    let algo = cfg.algo;
+    cfg.validate().expect("a valid config");
+    let mut burn_l = registry::build(cfg, algo, od, ad, 7, &dev, false);
+    let mut fused_l = registry::build(cfg, algo, od, ad, 7, &dev, true);
+    assert_eq!(
+        burn_l.content().floats,
+        fused_l.content().floats,
+        "{what}: same start"
+    );
+    let mut rng = rand::rngs::StdRng::seed_from_u64(5);
+    let mut batch = Batch::new(cfg.batch_size, od, ad);
+    let mut noise = burn_l.noise();
+    let ckpt = tempfile::tempdir().unwrap();
+    let mut resumed: Option<Box<dyn Algorithm>> = None;
+    for j in 0..updates {
+        if j == save_at {
+            fused_l.save(ckpt.path()).unwrap();
+            let mut r = registry::build(cfg, algo, od, ad, 99, &dev, true);
+            r.load(ckpt.path()).unwrap();
+            resumed = Some(r);
+        }
+        random_batch(&mut batch, &mut rng);
+        noise.fill(1, j);
+        let x = burn_l.update(j, &batch, &noise);
+        let y = fused_l.update(j, &batch, &noise);
+        if let Some(r) = resumed.as_mut() {
+            r.update(j, &batch, &noise);
+        }
+        for (name, u, v) in [
+            ("bc_loss", x.bc_loss, y.bc_loss),
+            ("critic_loss", x.critic_loss, y.critic_loss),
+            ("actor_loss", x.actor_loss, y.actor_loss),
+            ("q_mean", x.q_mean, y.q_mean),
+            ("kl", x.kl, y.kl),
+            ("var_q", x.var_q, y.var_q),
+        ] {
+            assert!(
+                (u - v).abs() <= 1e-4 * (1.0 + u.abs()),
+                "{what} update {j}: {name} {u} (burn) vs {v} (fused)"
+            );
+        }
+        let (p, q) = (burn_l.content(), fused_l.content());
+        let worst = p
+            .floats
+            .iter()
+            .zip(&q.floats)
+            .map(|(a, b)| (a - b).abs())
+            .fold(0.0f32, f32::max);
+        assert!(
+            worst < 1e-4,
+            "{what} update {j}: parameters differ by up to {worst}"
+        );
+        for ((name, u), (_, v)) in p.scalars.iter().zip(&q.scalars) {
+            assert!(
+                (u - v).abs() < 1e-4,
+                "{what} update {j}: {name} {u} (burn) vs {v} (fused)"
+            );
+        }
+    }
+    let (r, f) = (resumed.expect("saved").content(), fused_l.content());
+    assert!(
+        r.floats == f.floats,
+        "{what}: the resumed learner's networks differ"
+    );
+    assert_eq!(
+        r.scalars, f.scalars,
+        "{what}: the resumed learner's scalars"
+    );
+    fused_l
+}

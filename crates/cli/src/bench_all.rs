@@ -234,8 +234,10 @@ pub fn run(a: BenchAllArgs) -> Result<()> {
         },
         python: None,
         threads: None,
-        algos: "continuation,cql,bcq,bear,crr,abm,brac".into(),
+        algos: "continuation,cql,bc,bcq,bear,crr,abm,brac".into(),
+        peers: "pytorch,jax,d3rlpy".into(),
         cql_updates: if a.quick { 3 } else { 30 },
+        atari_updates: if a.quick { 2 } else { 20 },
     })
     .context("bench train")?;
     let train = read_json(&json_path("train"))?;
@@ -269,6 +271,26 @@ pub fn run(a: BenchAllArgs) -> Result<()> {
     Ok(())
 }
 
+/// The short commit of the working tree the report was run on ("unknown" outside git).
+pub(crate) fn commit() -> String {
+    std::process::Command::new("git")
+        .args(["rev-parse", "--short", "HEAD"])
+        .output()
+        .ok()
+        .filter(|o| o.status.success())
+        .map(|o| String::from_utf8_lossy(&o.stdout).trim().to_string())
+        .unwrap_or_else(|| "unknown".into())
+}
+
+/// The time now, `YYYY-MM-DD HH:MM UTC`.
+pub(crate) fn utc_now() -> String {
+    std::process::Command::new("date")
+        .args(["-u", "+%Y-%m-%d %H:%M UTC"])
+        .output()
+        .map(|o| String::from_utf8_lossy(&o.stdout).trim().to_string())
+        .unwrap_or_default()
+}
+
 fn report(
     a: &BenchAllArgs,
     rounds: usize,
@@ -280,18 +302,8 @@ fn report(
 ) -> String {
     let mut s = String::new();
     let machine = &env["machine"];
-    let git = std::process::Command::new("git")
-        .args(["rev-parse", "--short", "HEAD"])
-        .output()
-        .ok()
-        .filter(|o| o.status.success())
-        .map(|o| String::from_utf8_lossy(&o.stdout).trim().to_string())
-        .unwrap_or_else(|| "unknown".into());
-    let when = std::process::Command::new("date")
-        .args(["-u", "+%Y-%m-%d %H:%M UTC"])
-        .output()
-        .map(|o| String::from_utf8_lossy(&o.stdout).trim().to_string())
-        .unwrap_or_default();
+    let git = commit();
+    let when = utc_now();
     let sidecar = python_versions(
         &sim_bridge::default_python(),
         &["gymnasium", "mujoco", "numpy"],
@@ -412,32 +424,67 @@ fn report(
     let _ = writeln!(s, "\n## Training updates/s (`anneal bench train`)\n");
     let _ = writeln!(
         s,
-        "One full update of the continuation learner (β by MLE, K = 4 critics 400-300 with their targets, the linear actor), batch 100, {} threads on both sides, {} timed updates per configuration; the peer is the same update written in PyTorch eager (`scripts/peers/bench_train_torch.py`). The CQL(H) rows time the baseline's update (N = 10 proposals of each kind per state, SAC actor; on the fused engine the data's and the proposals' rows go through the critics in one pass) against the same update in PyTorch; the BCQ, BEAR, CRR, ABM and BRAC rows time theirs on burn-flex with no peer (the peer exists for the continuation update and CQL); {} timed updates per baseline. GFLOP/s counts the critics' matmuls of the continuation and CQL updates only; 'of the limit' divides it by the machine's sgemm rate on the critics' largest product on all threads (below). The targets are issue 21's: the continuation update ≥ 2× PyTorch eager, every baseline ≥ 1.5× its peer.\n",
+        "One full update of the continuation learner (β by MLE, K = 4 critics 400-300 with their targets, the linear actor), batch 100, {} threads on both sides, {} timed updates per configuration, against the same update written in PyTorch eager (`scripts/peers/bench_train_torch.py`) and in JAX under one `jit` (`scripts/peers/bench_train_jax.py`). The CQL(H) rows time the baseline's update (N = 10 proposals of each kind per state, SAC actor; on the fused engine the data's and the proposals' rows go through the critics in one pass) against the same update in PyTorch and against d3rlpy's CQL; the CRR rows (critics on the fused engine, or on burn-flex) and the BC, BCQ and BEAR rows (burn-flex) time theirs against d3rlpy's learners configured to the same critics, batch and sample counts (`scripts/peers/bench_train_d3rlpy.py`, whose docstring and JSON name what d3rlpy cannot match and which way each difference cuts); ABM and BRAC (burn-flex) have no peer; {} timed updates per baseline. GFLOP/s counts the critics' matmuls of the continuation and CQL updates only; 'of the limit' divides it by the machine's sgemm rate on the critics' largest product on all threads (below). The targets are issue 21's: the continuation update ≥ 2× PyTorch eager and ≥ 1.5× JAX-jit, every baseline ≥ 1.5× its peers.\n",
         train["threads"], train["updates"], train["cql_updates"]
     );
     let _ = writeln!(
         s,
-        "| sizes | learner | updates/s | GFLOP/s | of the limit | PyTorch updates/s | ratio | target |"
+        "| sizes | learner | updates/s | GFLOP/s | of the limit | peers, updates/s | anneal's ratio | target |"
     );
     let _ = writeln!(s, "|---|---|---|---|---|---|---|---|");
     let limit = train["sgemm_gflops_peak"].as_f64();
+    let mut missing = std::collections::BTreeSet::new();
     for row in train["rows"].as_array().into_iter().flatten() {
-        let rr = row["ratio_vs_pytorch"].as_f64();
-        let peer = match (
-            row["pytorch_updates_per_s"].as_f64(),
-            row["peer_error"].as_str(),
-        ) {
-            (Some(p), _) => format!("{p:.1}"),
-            (None, Some(e)) => format!("peer missing ({})", e.lines().next().unwrap_or("")),
-            _ => "no peer".into(),
+        let peers = row["peers"].as_array().cloned().unwrap_or_default();
+        let mut rates = Vec::new();
+        let mut ratios = Vec::new();
+        // (peer, ratio) for the verdict
+        let mut by_peer: Vec<(String, Option<f64>)> = Vec::new();
+        for p in &peers {
+            let label = p["label"].as_str().unwrap_or("?");
+            let r = p["ratio"].as_f64();
+            match p["updates_per_s"].as_f64() {
+                Some(u) => {
+                    rates.push(format!("{label} {u:.1}"));
+                    ratios.push(format!("{} vs {label}", ratio(r)));
+                }
+                None => {
+                    rates.push(format!("{label}: missing"));
+                    if let Some(e) = p["error"].as_str() {
+                        missing.insert(e.lines().next().unwrap_or("").to_string());
+                    }
+                }
+            }
+            by_peer.push((p["peer"].as_str().unwrap_or("?").to_string(), r));
+        }
+        let algo = row["algo"].as_str().unwrap_or("?");
+        let b = row["backend"].as_str().unwrap_or("?");
+        let backend = match algo {
+            "cql" => format!("CQL(H), {b}"),
+            "continuation" => b.to_string(),
+            a => format!("{}, {b}", a.to_uppercase()),
         };
-        let backend = match (row["algo"].as_str(), row["backend"].as_str()) {
-            (Some("cql"), Some(b)) => format!("CQL(H), {b}"),
-            (Some(a), Some(b)) if a != "continuation" => format!("{}, {b}", a.to_uppercase()),
-            (_, Some(b)) => b.to_string(),
-            _ => "?".into(),
+        // The engine each algorithm runs on by default carries its target.
+        let default_engine = if matches!(algo, "continuation" | "cql" | "crr") {
+            "fused"
+        } else {
+            "flex"
         };
-        let backend = backend.as_str();
+        let target = if b != default_engine || by_peer.is_empty() {
+            "-".to_string()
+        } else {
+            by_peer
+                .iter()
+                .map(|(p, r)| {
+                    let want = match (algo, p.as_str()) {
+                        ("continuation", "pytorch") => 2.0,
+                        _ => 1.5,
+                    };
+                    format!("≥ {want}× {p}: {}", verdict(*r, want))
+                })
+                .collect::<Vec<_>>()
+                .join("; ")
+        };
         let _ = writeln!(
             s,
             "| {} ({}+{}) | {} | {} | {} | {} | {} | {} | {} |",
@@ -451,13 +498,17 @@ fn report(
                 (Some(g), Some(l)) if l > 0.0 => format!("{:.0} %", 100.0 * g / l),
                 _ => "-".into(),
             },
-            peer,
-            ratio(rr),
-            match backend {
-                "fused" => format!("≥ 2×: {}", verdict(rr, 2.0)),
-                "CQL(H), fused" => format!("≥ 1.5×: {}", verdict(rr, 1.5)),
-                _ => "-".into(),
-            }
+            if rates.is_empty() {
+                "no peer".to_string()
+            } else {
+                rates.join("; ")
+            },
+            if ratios.is_empty() {
+                "-".to_string()
+            } else {
+                ratios.join("; ")
+            },
+            target
         );
     }
     if let (Some(one), Some(peak)) = (
@@ -470,13 +521,44 @@ fn report(
             train["threads"]
         );
     }
-    if train["rows"]
-        .as_array()
-        .is_some_and(|r| r.iter().any(|r| !r["peer_error"].is_null()))
-    {
+    let atari = &train["atari"];
+    if !atari.is_null() {
+        let p = &atari["peers"][0];
+        let r = p["ratio"].as_f64();
         let _ = writeln!(
             s,
-            "\nThe PyTorch peer needs torch: `scripts/peers/install-torch` puts it in `.venv-peers` (PyPI serves only the CUDA build for Linux, about 5 GB; it runs on the CPU)."
+            "\nThe Atari continuation update (β, π and K = {} Nature-DQN CNNs trained, the K targets, π and β forward at s′; batch {}, {} actions, random frames; {} timed updates), anneal on burn-flex against the same update in PyTorch eager (`scripts/peers/bench_train_atari_torch.py`); the target is issue 21's ≥ 1.5×:\n",
+            atari["num_critics"], atari["batch"], atari["actions"], atari["updates"]
+        );
+        let _ = writeln!(s, "| update | anneal updates/s (s each) | PyTorch eager updates/s (s each) | ratio | target |");
+        let _ = writeln!(s, "|---|---|---|---|---|");
+        let each = |x: Option<f64>| {
+            x.map(|x| format!("{x:.2} ({:.3} s)", 1.0 / x))
+                .unwrap_or_else(|| "-".into())
+        };
+        let _ = writeln!(
+            s,
+            "| Atari continuation, flex | {} | {} | {} | ≥ 1.5×: {} |",
+            each(atari["updates_per_s"].as_f64()),
+            match (p["updates_per_s"].as_f64(), p["error"].as_str()) {
+                (Some(u), _) => each(Some(u)),
+                (None, Some(e)) => {
+                    missing.insert(e.lines().next().unwrap_or("").to_string());
+                    "missing".into()
+                }
+                _ => "-".into(),
+            },
+            ratio(r),
+            verdict(r, 1.5)
+        );
+    }
+    for m in &missing {
+        let _ = writeln!(s, "\n{m}.");
+    }
+    if !missing.is_empty() {
+        let _ = writeln!(
+            s,
+            "\nThe peers live in `.venv-peers`, out of the test path: `scripts/peers/install-torch` (PyPI serves only the CUDA build of torch for Linux, about 5 GB; it runs on the CPU), then `scripts/peers/install-jax` and `scripts/peers/install-d3rlpy`."
         );
     }
 

@@ -1,7 +1,10 @@
-//! `anneal bench train`: full updates/s of the learner (behavior, critics, actor, targets;
-//! batch 100, K = 4, critics 400-300) on Hopper and Walker2d sizes, for the Flex and NdArray
-//! backends, against the PyTorch CPU peer (`scripts/peers/bench_train_torch.py`) measured in
-//! the same run with the same thread count. Prints a table; `--json FILE` writes the figures.
+//! `anneal bench train`: full updates/s of each learner (behavior, critics, actor, targets;
+//! batch 100, K = 4, critics 400-300) on Hopper and Walker2d sizes, for the fused and burn-flex
+//! engines, against the peers measured in the same run with the same thread count: the same
+//! updates written in PyTorch eager (`scripts/peers/bench_train_torch.py`: continuation, CQL)
+//! and in JAX under `jit` (`bench_train_jax.py`: continuation), and d3rlpy's own learners
+//! configured to the same networks (`bench_train_d3rlpy.py`: BC, BCQ, BEAR, CQL, CRR). Prints
+//! a table; `--json FILE` writes the figures.
 
 use anneal_datasets::sample::Batch;
 use anneal_learners::{Algo, Backend, TrainConfig};
@@ -10,6 +13,84 @@ use clap::Args;
 use rand::{Rng, SeedableRng};
 use std::path::PathBuf;
 use std::time::Instant;
+
+/// A peer of the training benchmark: a Python script in `scripts/peers/`, run with the peers'
+/// venv, printing one JSON line with `updates_per_s`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Peer {
+    PyTorch,
+    Jax,
+    D3rlpy,
+}
+
+impl Peer {
+    pub const ALL: [Peer; 3] = [Peer::PyTorch, Peer::Jax, Peer::D3rlpy];
+
+    pub fn name(self) -> &'static str {
+        match self {
+            Peer::PyTorch => "pytorch",
+            Peer::Jax => "jax",
+            Peer::D3rlpy => "d3rlpy",
+        }
+    }
+
+    /// The column label of the tables.
+    pub fn label(self) -> &'static str {
+        match self {
+            Peer::PyTorch => "PyTorch eager",
+            Peer::Jax => "JAX jit",
+            Peer::D3rlpy => "d3rlpy",
+        }
+    }
+
+    fn script(self) -> &'static str {
+        match self {
+            Peer::PyTorch => "scripts/peers/bench_train_torch.py",
+            Peer::Jax => "scripts/peers/bench_train_jax.py",
+            Peer::D3rlpy => "scripts/peers/bench_train_d3rlpy.py",
+        }
+    }
+
+    /// The script that installs this peer into `.venv-peers`.
+    pub fn install(self) -> &'static str {
+        match self {
+            Peer::PyTorch => "scripts/peers/install-torch",
+            Peer::Jax => "scripts/peers/install-jax",
+            Peer::D3rlpy => "scripts/peers/install-d3rlpy",
+        }
+    }
+
+    /// The Python module whose absence means the peer is not installed.
+    fn module(self) -> &'static str {
+        match self {
+            Peer::PyTorch => "torch",
+            Peer::Jax => "jax",
+            Peer::D3rlpy => "d3rlpy",
+        }
+    }
+
+    /// Whether this peer has `algo`'s update.
+    pub fn has(self, algo: Algo) -> bool {
+        match self {
+            Peer::PyTorch => matches!(algo, Algo::Continuation | Algo::Cql),
+            Peer::Jax => matches!(algo, Algo::Continuation),
+            Peer::D3rlpy => matches!(
+                algo,
+                Algo::Bc | Algo::Bcq | Algo::Bear | Algo::Cql | Algo::Crr
+            ),
+        }
+    }
+}
+
+impl std::str::FromStr for Peer {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        Peer::ALL
+            .into_iter()
+            .find(|p| p.name() == s)
+            .ok_or_else(|| format!("unknown peer {s:?} (pytorch, jax, d3rlpy)"))
+    }
+}
 
 #[derive(Args, Debug)]
 pub struct BenchTrainArgs {
@@ -36,11 +117,21 @@ pub struct BenchTrainArgs {
     #[arg(long)]
     pub threads: Option<usize>,
     /// Algorithms to measure (comma-separated): `continuation` and `cql` (CQL(H), N = 10) on
-    /// every --backends, and the baselines `bcq`, `bear`, `crr`, `abm`, `brac` (on burn-flex:
-    /// the fused engine serves the continuation family's and CQL's critics only). The PyTorch
-    /// peer exists for continuation and cql.
+    /// every --backends, `crr` likewise, and `bc` and the baselines `bcq`, `bear`, `abm`,
+    /// `brac` (on burn-flex: the fused engine serves the continuation family's, CQL's and
+    /// CRR's critics only).
     #[arg(long, default_value = "continuation")]
     pub algos: String,
+    /// Peers to run beside each algorithm that has them (comma-separated: `pytorch`, `jax`,
+    /// `d3rlpy`; `none` for none). A peer that is not installed is reported, not fatal.
+    #[arg(long, default_value = "pytorch,jax,d3rlpy")]
+    pub peers: String,
+    /// Also time the Atari continuation update (β, π and K = 4 Nature-DQN CNNs trained, the
+    /// K targets, π and β forward at s′; batch 32, 6 actions) on burn-flex against the same
+    /// update in PyTorch eager (`scripts/peers/bench_train_atari_torch.py`), this many updates.
+    /// 0: not measured.
+    #[arg(long, default_value_t = 0)]
+    pub atari_updates: u64,
     /// Timed updates of each baseline per configuration (a CQL update costs ~30× a
     /// continuation update).
     #[arg(long, default_value_t = 30)]
@@ -67,13 +158,14 @@ fn flops_per_update(obs: usize, act: usize, cfg: &TrainConfig, algo: Algo) -> f6
     (3 * trained_rows + 3) as f64 * fwd as f64
 }
 
-/// Whether `bench_train_torch.py` has this algorithm.
-fn has_peer(algo: Algo) -> bool {
+/// Whether the critics' matmul FLOPs of `algo`'s update are counted (the continuation update
+/// and CQL; the other baselines' networks differ in shape from update to update).
+fn counts_flops(algo: Algo) -> bool {
     matches!(algo, Algo::Continuation | Algo::Cql)
 }
 
 #[allow(clippy::too_many_arguments)]
-fn measure(
+pub(crate) fn measure(
     algo: Algo,
     backend: Backend,
     obs: usize,
@@ -114,29 +206,124 @@ fn measure(
     Ok(n as f64 / t.elapsed().as_secs_f64())
 }
 
-fn peer(
+/// Actions of the Atari rows (Pong's and Breakout's full sets are 6 and 4; 6 costs more).
+const ATARI_ACTIONS: usize = 6;
+
+/// Updates/s of the Atari continuation update on `backend`, past behavior cloning, on one
+/// batch of 32 random frame stacks.
+fn measure_atari(backend: Backend, warmup: u64, n: u64) -> Result<f64> {
+    use anneal_learners::discrete::{DiscreteAlgo, DiscreteConfig, DiscreteLearner};
+    let device = backend.device()?;
+    let cfg = DiscreteConfig::default();
+    let mut l = DiscreteLearner::new(&cfg, DiscreteAlgo::Continuation, ATARI_ACTIONS, 0, &device);
+    let mut rng = rand::rngs::StdRng::seed_from_u64(1);
+    let mut batch = anneal_datasets::frames::FrameBatch::new(cfg.batch_size);
+    for v in batch.obs.iter_mut().chain(batch.next_obs.iter_mut()) {
+        *v = rng.random_range(0..=255u8);
+    }
+    for i in 0..cfg.batch_size {
+        batch.actions[i] = rng.random_range(0..ATARI_ACTIONS as u32);
+        batch.rewards[i] = rng.random_range(-1.0..1.0);
+    }
+    let j0 = l.schedule().bc_updates;
+    for j in 0..warmup {
+        l.update(j0 + j, &batch);
+    }
+    let t = Instant::now();
+    for j in 0..n {
+        l.update(j0 + warmup + j, &batch);
+    }
+    Ok(n as f64 / t.elapsed().as_secs_f64())
+}
+
+/// The PyTorch peer of [`measure_atari`]: its updates/s, or why there is none.
+fn atari_peer(
+    python: &std::path::Path,
+    n: u64,
+    warmup: u64,
+    threads: usize,
+) -> Result<f64, String> {
+    let script = repo_root().join("scripts/peers/bench_train_atari_torch.py");
+    let out = std::process::Command::new(python)
+        .arg(&script)
+        .args(["--actions", &ATARI_ACTIONS.to_string()])
+        .args(["--updates", &n.to_string(), "--warmup", &warmup.to_string()])
+        .args(["--threads", &threads.to_string()])
+        .output()
+        .map_err(|e| format!("cannot run {}: {e}", python.display()))?;
+    if !out.status.success() {
+        let err = String::from_utf8_lossy(&out.stderr);
+        if err.contains("No module named 'torch'") {
+            return Err(format!(
+                "the PyTorch eager peer is missing: {} has no torch (install it with {})",
+                python.display(),
+                Peer::PyTorch.install()
+            ));
+        }
+        return Err(format!(
+            "the Atari PyTorch peer failed: {}",
+            err.lines().last().unwrap_or("")
+        ));
+    }
+    let v: serde_json::Value =
+        serde_json::from_slice(&out.stdout).map_err(|e| format!("Atari peer output: {e}"))?;
+    v["updates_per_s"]
+        .as_f64()
+        .ok_or_else(|| "Atari peer output has no updates_per_s".into())
+}
+
+/// The repository root: the `anneal` package is the workspace root (Cargo.toml).
+pub(crate) fn repo_root() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+}
+
+/// The peers' Python: `--python`, then $ANNEAL_PEER_PYTHON, then `.venv-peers/bin/python`
+/// (the `scripts/peers/install-*` venv), then `.venv/bin/python`.
+pub(crate) fn peer_python(arg: Option<PathBuf>) -> PathBuf {
+    arg.or_else(|| std::env::var_os("ANNEAL_PEER_PYTHON").map(PathBuf::from))
+        .unwrap_or_else(|| {
+            let root = repo_root();
+            let peers = root.join(".venv-peers/bin/python");
+            if peers.exists() {
+                peers
+            } else {
+                root.join(".venv/bin/python")
+            }
+        })
+}
+
+/// One run of `peer`'s script on `algo` at `cfg`'s batch, critic count and widths:
+/// its updates/s, or why there is none.
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn peer(
+    which: Peer,
     python: &std::path::Path,
     algo: Algo,
     obs: usize,
     act: usize,
-    args: &BenchTrainArgs,
+    cfg: &TrainConfig,
+    updates: u64,
+    warmup: u64,
     threads: usize,
 ) -> Result<f64, String> {
-    let updates = if algo.is_baseline() {
-        args.cql_updates
-    } else {
-        args.updates
-    };
-    let script =
-        PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("scripts/peers/bench_train_torch.py");
+    let script = repo_root().join(which.script());
+    let hidden = cfg
+        .critic_hidden
+        .iter()
+        .map(|h| h.to_string())
+        .collect::<Vec<_>>()
+        .join(",");
     let out = std::process::Command::new(python)
         .arg(&script)
         .args(["--obs", &obs.to_string(), "--act", &act.to_string()])
+        .args(["--batch", &cfg.batch_size.to_string()])
+        .args(["--critics", &cfg.num_critics.to_string()])
+        .args(["--hidden", &hidden])
         .args([
             "--updates",
             &updates.to_string(),
             "--warmup",
-            &args.warmup.min(updates).to_string(),
+            &warmup.min(updates).to_string(),
         ])
         .args(["--threads", &threads.to_string()])
         .args(["--algo", &algo.to_string()])
@@ -144,22 +331,56 @@ fn peer(
         .map_err(|e| format!("cannot run {}: {e}", python.display()))?;
     if !out.status.success() {
         let err = String::from_utf8_lossy(&out.stderr);
-        if err.contains("No module named 'torch'") {
+        if err.contains(&format!("No module named '{}'", which.module())) {
             return Err(format!(
-                "the PyTorch peer is missing: {} has no torch (install it with scripts/peers/install-torch)",
-                python.display()
+                "the {} peer is missing: {} has no {} (install it with {})",
+                which.label(),
+                python.display(),
+                which.module(),
+                which.install()
             ));
         }
         return Err(format!(
-            "the peer failed: {}",
+            "the {} peer failed: {}",
+            which.label(),
             err.lines().last().unwrap_or("")
         ));
     }
-    let v: serde_json::Value =
-        serde_json::from_slice(&out.stdout).map_err(|e| format!("peer output: {e}"))?;
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout)
+        .map_err(|e| format!("{} peer output: {e}", which.label()))?;
     v["updates_per_s"]
         .as_f64()
-        .ok_or_else(|| "peer output has no updates_per_s".into())
+        .ok_or_else(|| format!("{} peer output has no updates_per_s", which.label()))
+}
+
+/// The median of `v` (upper median for an even count); NaN when empty.
+pub(crate) fn median(mut v: Vec<f64>) -> f64 {
+    if v.is_empty() {
+        return f64::NAN;
+    }
+    v.sort_by(|a, b| a.total_cmp(b));
+    v[v.len() / 2]
+}
+
+/// The thread count both sides use: `--threads`, then RAYON_NUM_THREADS, then the cores.
+pub(crate) fn thread_count(arg: Option<usize>) -> usize {
+    arg.or_else(|| {
+        std::env::var("RAYON_NUM_THREADS")
+            .ok()
+            .and_then(|v| v.parse().ok())
+    })
+    .unwrap_or_else(|| {
+        std::thread::available_parallelism()
+            .map(|n| n.get())
+            .unwrap_or(1)
+    })
+}
+
+/// One peer's figures for one row.
+#[derive(Default)]
+struct PeerRates {
+    rounds: Vec<f64>,
+    error: Option<String>,
 }
 
 pub fn run(args: BenchTrainArgs) -> Result<()> {
@@ -167,32 +388,8 @@ pub fn run(args: BenchTrainArgs) -> Result<()> {
         bc_updates: 1000,
         ..TrainConfig::default()
     };
-    let threads = args
-        .threads
-        .or_else(|| {
-            std::env::var("RAYON_NUM_THREADS")
-                .ok()
-                .and_then(|v| v.parse().ok())
-        })
-        .unwrap_or_else(|| {
-            std::thread::available_parallelism()
-                .map(|n| n.get())
-                .unwrap_or(1)
-        });
-    // The repository root: the `anneal` package is the workspace root (Cargo.toml).
-    let root = PathBuf::from(env!("CARGO_MANIFEST_DIR"));
-    let python = args
-        .python
-        .clone()
-        .or_else(|| std::env::var_os("ANNEAL_PEER_PYTHON").map(PathBuf::from))
-        .unwrap_or_else(|| {
-            let peers = root.join(".venv-peers/bin/python");
-            if peers.exists() {
-                peers
-            } else {
-                root.join(".venv/bin/python")
-            }
-        });
+    let threads = thread_count(args.threads);
+    let python = peer_python(args.python.clone());
     let backends: Vec<Backend> = args
         .backends
         .split(',')
@@ -203,12 +400,17 @@ pub fn run(args: BenchTrainArgs) -> Result<()> {
         .split(',')
         .map(|a| a.trim().parse::<Algo>().map_err(anyhow::Error::msg))
         .collect::<Result<_>>()?;
-    if let Some(a) = algos
-        .iter()
-        .find(|a| matches!(a, Algo::Constant | Algo::Bc))
-    {
+    let peers: Vec<Peer> = if args.peers.trim() == "none" {
+        Vec::new()
+    } else {
+        args.peers
+            .split(',')
+            .map(|p| p.trim().parse::<Peer>().map_err(anyhow::Error::msg))
+            .collect::<Result<_>>()?
+    };
+    if let Some(a) = algos.iter().find(|a| matches!(a, Algo::Constant)) {
         anyhow::bail!(
-            "bench train measures continuation and the baselines cql, bcq, bear, crr, abm, \
+            "bench train measures continuation, bc and the baselines cql, bcq, bear, crr, abm, \
              brac, not {a} (constant is the continuation update with λ = 1)"
         );
     }
@@ -217,14 +419,10 @@ pub fn run(args: BenchTrainArgs) -> Result<()> {
         cfg.num_critics, cfg.critic_hidden, cfg.batch_size, threads, args.updates, args.cql_updates
     );
     println!(
-        "{:<10} {:<18} {:>10} {:>10} {:>14}",
-        "env", "learner", "updates/s", "GFLOP/s", "vs PyTorch"
+        "{:<10} {:<18} {:>10} {:>10}   peers (updates/s, anneal's ratio)",
+        "env", "learner", "updates/s", "GFLOP/s"
     );
     let mut rows = Vec::new();
-    let median = |mut v: Vec<f64>| {
-        v.sort_by(|a, b| a.total_cmp(b));
-        v[v.len() / 2]
-    };
     for &algo in &algos {
         // The baselines without a fused path run on burn's autodiff only (on the fused
         // backend they would run the same code).
@@ -238,22 +436,22 @@ pub fn run(args: BenchTrainArgs) -> Result<()> {
         } else {
             args.updates
         };
+        let its_peers: Vec<Peer> = peers.iter().copied().filter(|p| p.has(algo)).collect();
         for (env, obs, act) in [("Hopper", 11usize, 3usize), ("Walker2d", 17, 6)] {
-            // Counted for the continuation update and CQL only.
-            let flops = if has_peer(algo) {
+            let flops = if counts_flops(algo) {
                 flops_per_update(obs, act, &cfg, algo)
             } else {
                 f64::NAN
             };
             // Interleaved rounds, median of each: a change in machine load hits all alike.
-            let mut torch_rates = Vec::new();
-            let mut torch_err = None;
+            let mut peer_rates: Vec<PeerRates> =
+                its_peers.iter().map(|_| PeerRates::default()).collect();
             let mut rates: Vec<Vec<f64>> = vec![Vec::new(); bks.len()];
             for _ in 0..args.rounds.max(1) {
-                if has_peer(algo) {
-                    match peer(&python, algo, obs, act, &args, threads) {
-                        Ok(r) => torch_rates.push(r),
-                        Err(e) => torch_err = Some(e),
+                for (p, pr) in its_peers.iter().zip(peer_rates.iter_mut()) {
+                    match peer(*p, &python, algo, obs, act, &cfg, n, args.warmup, threads) {
+                        Ok(r) => pr.rounds.push(r),
+                        Err(e) => pr.error = Some(e),
                     }
                 }
                 for (i, b) in bks.iter().enumerate() {
@@ -263,57 +461,123 @@ pub fn run(args: BenchTrainArgs) -> Result<()> {
                     );
                 }
             }
-            let torch_rate = (!torch_rates.is_empty()).then(|| median(torch_rates.clone()));
             let label = |b: &str| {
-                if algo.is_baseline() {
-                    format!("{algo}/{b}")
-                } else {
+                if algo == Algo::Continuation {
                     b.to_string()
+                } else {
+                    format!("{algo}/{b}")
                 }
             };
-            match (torch_rate, &torch_err) {
-                (Some(r), _) => println!(
-                    "{env:<10} {:<18} {r:>10.1} {:>10.1} {:>14}",
-                    label("pytorch"),
-                    r * flops / 1e9,
-                    "1.00×"
-                ),
-                (None, Some(e)) => println!("{env:<10} {:<18} {e}", label("pytorch")),
-                (None, None) => {}
+            for (p, pr) in its_peers.iter().zip(&peer_rates) {
+                match (pr.rounds.is_empty(), &pr.error) {
+                    (false, _) => println!(
+                        "{env:<10} {:<18} {:>10.1} {:>10}",
+                        label(p.name()),
+                        median(pr.rounds.clone()),
+                        if flops.is_nan() {
+                            "-".to_string()
+                        } else {
+                            format!("{:.1}", median(pr.rounds.clone()) * flops / 1e9)
+                        }
+                    ),
+                    (true, Some(e)) => println!("{env:<10} {:<18} {e}", label(p.name())),
+                    (true, None) => {}
+                }
             }
             for (i, b) in bks.iter().enumerate() {
                 let rate = median(rates[i].clone());
-                let ratio = torch_rate.map(|t| rate / t);
                 let name = format!("{b:?}").to_lowercase();
                 let gf = if flops.is_nan() {
                     "-".to_string()
                 } else {
                     format!("{:.1}", rate * flops / 1e9)
                 };
-                println!(
-                    "{env:<10} {:<18} {rate:>10.1} {gf:>10} {:>14}",
-                    label(&name),
-                    ratio.map(|r| format!("{r:.2}×")).unwrap_or_else(|| {
-                        if has_peer(algo) {
-                            "peer missing"
+                let versus: Vec<String> = its_peers
+                    .iter()
+                    .zip(&peer_rates)
+                    .map(|(p, pr)| {
+                        if pr.rounds.is_empty() {
+                            format!("{} missing", p.name())
                         } else {
-                            "no peer"
+                            format!("{:.2}× {}", rate / median(pr.rounds.clone()), p.name())
                         }
-                        .into()
                     })
+                    .collect();
+                println!(
+                    "{env:<10} {:<18} {rate:>10.1} {gf:>10}   {}",
+                    label(&name),
+                    if versus.is_empty() {
+                        "no peer".to_string()
+                    } else {
+                        versus.join(", ")
+                    }
                 );
+                let peer_docs: Vec<serde_json::Value> = its_peers
+                    .iter()
+                    .zip(&peer_rates)
+                    .map(|(p, pr)| {
+                        let m = (!pr.rounds.is_empty()).then(|| median(pr.rounds.clone()));
+                        serde_json::json!({
+                            "peer": p.name(), "label": p.label(),
+                            "updates_per_s": m, "rounds": pr.rounds,
+                            "ratio": m.map(|m| rate / m), "error": pr.error,
+                        })
+                    })
+                    .collect();
                 rows.push(serde_json::json!({
                     "algo": algo.to_string(),
                     "env": env, "obs_dim": obs, "act_dim": act, "backend": name,
                     "updates_per_s": rate, "rounds": rates[i],
-                    "gflops": has_peer(algo).then(|| rate * flops / 1e9),
-                    "flops_per_update": has_peer(algo).then_some(flops), "pytorch_updates_per_s": torch_rate,
-                    "pytorch_rounds": torch_rates, "ratio_vs_pytorch": ratio, "peer_error": torch_err,
+                    "gflops": counts_flops(algo).then(|| rate * flops / 1e9),
+                    "flops_per_update": counts_flops(algo).then_some(flops),
+                    "peers": peer_docs,
                 }));
             }
         }
     }
-    println!("medians of {} interleaved rounds; targets: the continuation update ≥ 2× PyTorch, a baseline ≥ 1.5×; GFLOP/s counts the critics' matmuls only", args.rounds.max(1));
+    let mut atari = serde_json::Value::Null;
+    if args.atari_updates > 0 {
+        let n = args.atari_updates;
+        let warmup = args.warmup.min(n).max(1);
+        let mut ours = Vec::new();
+        let mut theirs = PeerRates::default();
+        let with_peer = peers.contains(&Peer::PyTorch);
+        for _ in 0..args.rounds.max(1) {
+            if with_peer {
+                match atari_peer(&python, n, warmup, threads) {
+                    Ok(r) => theirs.rounds.push(r),
+                    Err(e) => theirs.error = Some(e),
+                }
+            }
+            ours.push(
+                measure_atari(Backend::Flex, warmup, n).context("measuring the Atari update")?,
+            );
+        }
+        let rate = median(ours.clone());
+        let peer_rate = (!theirs.rounds.is_empty()).then(|| median(theirs.rounds.clone()));
+        println!(
+            "{:<10} {:<18} {rate:>10.2} {:>10}   {}",
+            "Atari",
+            "continuation/flex",
+            "-",
+            match (peer_rate, &theirs.error) {
+                (Some(p), _) => format!("{:.2}× pytorch ({p:.2} /s)", rate / p),
+                (None, Some(e)) => e.clone(),
+                (None, None) => "no peer".into(),
+            }
+        );
+        atari = serde_json::json!({
+            "algo": "continuation", "backend": "flex", "batch": 32, "actions": ATARI_ACTIONS,
+            "num_critics": anneal_learners::discrete::DiscreteConfig::default().num_critics,
+            "updates": n, "updates_per_s": rate, "rounds": ours,
+            "peers": [serde_json::json!({
+                "peer": "pytorch", "label": Peer::PyTorch.label(),
+                "updates_per_s": peer_rate, "rounds": theirs.rounds,
+                "ratio": peer_rate.map(|p| rate / p), "error": theirs.error,
+            })],
+        });
+    }
+    println!("medians of {} interleaved rounds; targets: the continuation update ≥ 2× PyTorch and ≥ 1.5× JAX, a baseline ≥ 1.5× its peers; GFLOP/s counts the critics' matmuls only", args.rounds.max(1));
     // The machine's sgemm rate for the critics' largest product, for the GFLOP/s above.
     let peak_1 = anneal_learners::fused::sgemm_gflops(cfg.batch_size, 300, 400, 200, 5);
     println!(
@@ -325,6 +589,7 @@ pub fn run(args: BenchTrainArgs) -> Result<()> {
     if let Some(p) = &args.json {
         let doc = serde_json::json!({
             "threads": threads, "updates": args.updates, "cql_updates": args.cql_updates, "rows": rows,
+            "atari": atari,
             "sgemm_gflops_one_core": peak_1, "sgemm_gflops_peak": peak_1 * threads as f64,
         });
         std::fs::write(p, serde_json::to_string_pretty(&doc)?)

@@ -6,6 +6,7 @@ mod atari;
 mod bench_all;
 mod bench_env;
 mod bench_eval;
+mod bench_scaling;
 mod bench_train;
 mod compare;
 mod data;
@@ -100,8 +101,12 @@ enum BenchCmd {
     Env(bench_env::BenchEnvArgs),
     /// Batch evaluation through the bridge against a plain gymnasium loop with a numpy policy.
     Eval(bench_eval::BenchEvalArgs),
-    /// Full learner updates/s (Flex and NdArray backends) against a PyTorch CPU peer.
+    /// Full learner updates/s (fused and burn-flex engines) against PyTorch, JAX and d3rlpy
+    /// peers.
     Train(bench_train::BenchTrainArgs),
+    /// The continuation update's updates/s against the batch and the critics' width, for
+    /// anneal and its PyTorch and JAX peers: a markdown table, a figure and the JSON.
+    Scaling(bench_scaling::BenchScalingArgs),
 }
 
 /// A closed stdout (`anneal dataset info F | head -1`) ends the command quietly, as it ends
@@ -192,6 +197,7 @@ fn run(cli: Cli) -> Result<()> {
             BenchCmd::Env(a) => bench_env::run(a),
             BenchCmd::Eval(a) => bench_eval::run(a),
             BenchCmd::Train(a) => bench_train::run(a),
+            BenchCmd::Scaling(a) => bench_scaling::run(a),
         },
     }
 }

@@ -158,13 +158,16 @@ impl Abm {
 
         let figures = update_figures(
             &terms.bc_loss,
-            &side.critic_loss,
+            &side.critic_loss.figure(&ctx.device),
             &actor_loss,
             q_pi,
             terms.kl.clone(),
             vec![kl_prior.detach().mean()],
         );
-        let mut grads = (terms.bc_loss + side.critic_loss + prior_loss + actor_loss).backward();
+        let mut grads = side
+            .critic_loss
+            .add_to(terms.bc_loss + prior_loss + actor_loss)
+            .backward();
         pol.step(&mut grads);
         critics.step(&mut grads, cfg.polyak);
         self.prior.step(&mut grads);

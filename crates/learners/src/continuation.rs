@@ -123,9 +123,8 @@ impl Continuation {
             phase,
         );
         let y = critics.td_target(ctx, batch, next);
-        // The actor's view of the critics, before their step.
-        let view = critics.at_policy(ctx, batch, &t);
-        let critic_loss = critics.fit(ctx, batch, &t, y);
+        // The actor's view of the critics before their step, and their step.
+        let (view, critic_loss) = critics.view_and_fit(ctx, batch, &t, y);
 
         // ── Line 11: the actor, maximise mean_k E_{a~π} Q_k(s, a) − τ KL(π ‖ β). ──
         let actor_loss = match tau {
@@ -300,42 +299,41 @@ impl Critics {
         }
     }
 
-    /// The critics at ã for the actor: burn through a no-grad view (only ∂Q/∂a reaches θ);
-    /// fused as `ã · ∂Q/∂a` with the engine's input gradient, whose gradient by θ is that of
-    /// `mean_k Q_k(s, ã)`.
-    fn at_policy(&mut self, ctx: &Ctx, batch: &Batch, t: &PolicyTerms) -> ActorView {
-        match self {
-            Critics::Burn(c) => {
-                let q_pi = c.no_grad().forward(t.s.clone(), t.a_pi.clone()); // [K, B]
-                ActorView {
-                    objective: q_pi.clone().mean_dim(0).squeeze_dim::<1>(0),
-                    q: QAtPi::Tensor(q_pi.detach()),
-                }
-            }
-            Critics::Fused(f) => {
-                let (b, od, ad) = (batch.size, ctx.obs_dim, ctx.act_dim);
-                let a_pi = to_vec(t.a_pi.clone().inner());
-                let x_pi = concat_rows(&batch.obs, od, &a_pi, ad, b);
-                let (q_pi, g) = f.q_and_input_grad(&x_pi, od);
-                let g = ctx.tensor2(&g, b, ad, &ctx.device);
-                ActorView {
-                    objective: t.a_pi.clone().mul(g).sum_dim(1).squeeze_dim::<1>(1),
-                    q: QAtPi::Numbers(q_pi, f.num_critics()),
-                }
-            }
-        }
-    }
-
-    /// `Σ_k mean (Q_k(s, a) − y)²` at the data's actions.
-    fn fit(&mut self, ctx: &Ctx, batch: &Batch, t: &PolicyTerms, y: Target) -> CriticLoss {
+    /// The actor's view: the critics at ã before their step, burn through a no-grad view
+    /// (only ∂Q/∂a reaches θ), fused as `ã · ∂Q/∂a` with the engine's input gradient, whose
+    /// gradient by θ is that of `mean_k Q_k(s, ã)`. Then the critics' fit,
+    /// `Σ_k mean (Q_k(s, a) − y)²` at the data's actions: on burn a loss in the graph, on the
+    /// fused engine one step taken in the same pass over the ensemble as the view.
+    fn view_and_fit(
+        &mut self,
+        ctx: &Ctx,
+        batch: &Batch,
+        t: &PolicyTerms,
+        y: Target,
+    ) -> (ActorView, CriticLoss) {
         match (self, y) {
             (Critics::Burn(c), Target::Tensor(y)) => {
-                CriticLoss::InGraph(c.td_loss(t.s.clone(), t.a.clone(), y).0)
+                let q_pi = c.no_grad().forward(t.s.clone(), t.a_pi.clone()); // [K, B]
+                let view = ActorView {
+                    objective: q_pi.clone().mean_dim(0).squeeze_dim::<1>(0),
+                    q: QAtPi::Tensor(q_pi.detach()),
+                };
+                let loss = CriticLoss::InGraph(c.td_loss(t.s.clone(), t.a.clone(), y).0);
+                (view, loss)
             }
             (Critics::Fused(f), Target::Numbers(y)) => {
                 let (b, od, ad) = (batch.size, ctx.obs_dim, ctx.act_dim);
+                let a_pi = to_vec(t.a_pi.clone().inner());
+                let x_pi = concat_rows(&batch.obs, od, &a_pi, ad, b);
                 let x = concat_rows(&batch.obs, od, &batch.actions, ad, b);
-                CriticLoss::Stepped(f.train_step(&x, &y, &Critics::fused_adam(ctx)))
+                let (loss, q_pi, g) =
+                    f.train_step_and_input_grad(&x, &y, &x_pi, od, &Critics::fused_adam(ctx));
+                let g = ctx.tensor2(&g, b, ad, &ctx.device);
+                let view = ActorView {
+                    objective: t.a_pi.clone().mul(g).sum_dim(1).squeeze_dim::<1>(1),
+                    q: QAtPi::Numbers(q_pi, f.num_critics()),
+                };
+                (view, CriticLoss::Stepped(loss))
             }
             _ => unreachable!("a TD target of the other engine"),
         }

@@ -19,7 +19,10 @@
 //!   the update.
 //!
 //! The advantage's baseline sees the critics before this update's step, like the TD target.
-//! The critics run through burn's autodiff (not the fused engine).
+//! The critics are [`Critics`]: burn's autodiff, or on the default backend the fused CPU
+//! engine (`crate::fused`: the target critics at (s', a'), one forward pass of the online
+//! critics over the m·B samples and ã, then their step on the data's rows, whose forward pass
+//! gives Q(s, a) before the step). `tests/learners/crr_abm.rs` checks both engines agree.
 
 use crate::algorithm::{baseline_phase, warmup_schedule, Algorithm, Content, Noise, UpdateStats};
 use crate::config::{Algo, TrainConfig};
@@ -27,8 +30,8 @@ use crate::gaussian;
 use crate::models::{export, PolicyExport};
 use crate::monitor::{Phase, TauSchedule};
 use crate::parts::{
-    next_side, policy_terms, read_figures, repeat_rows, update_figures, BurnCritics, Ctx, Draws,
-    Policies, PolicyTerms, POLICY_FILES,
+    concat_rows, next_side, policy_terms, read_figures, repeat_rows, to_vec, update_figures,
+    BurnCritics, CriticLoss, Critics, Ctx, Draws, Policies, PolicyTerms, POLICY_FILES,
 };
 use crate::LearnerError;
 use anneal_datasets::sample::Batch;
@@ -64,8 +67,8 @@ pub fn crr_weights(
 
 /// The critic side CRR and ABM share (`crate::abm` uses it too).
 pub(crate) struct CriticSide {
-    /// `Σ_k mean (Q_k(s, a) − y)²`, autodiff.
-    pub(crate) critic_loss: Tensor<1>,
+    /// `Σ_k mean (Q_k(s, a) − y)²`: in the graph (burn), or its value (fused, stepped).
+    pub(crate) critic_loss: CriticLoss,
     /// `mean_k Q_k(s, a)` at the data's actions, plain `[B]`.
     pub(crate) q_data: Tensor<1>,
     /// `mean_k Q_k(s, a_j)`, `a_j ~ π(·|s)`, plain `[B, m]`.
@@ -89,9 +92,8 @@ pub(crate) fn critic_side(
     m: usize,
     with_pi: bool,
 ) -> CriticSide {
-    let (b, ad) = (batch.size, ctx.act_dim);
+    let b = batch.size;
     let k = ctx.cfg.num_critics;
-    let p = ctx.plain.clone();
 
     // ── y = r + γ (1 − terminal) mean_k Q̄_k(s', a'). ──
     let next = next_side(
@@ -111,20 +113,9 @@ pub(crate) fn critic_side(
     let (critic_loss, q) = critics.td_loss(terms.s.clone(), terms.a.clone(), y); // q: [K, B]
 
     // ── The baseline's samples a_j = μ(s) + σ ε_j, rows (state, sample). ──
-    let mut d = Draws::new(&noise.extra);
-    let eps = ctx.tensor2(d.take(b * m * ad), b * m, ad, &p);
-    let actor = pol.actor.module.valid();
     let s = terms.s.clone().inner();
-    let s_rep = repeat_rows(s.clone(), m);
-    let a_j = actor.mean(s_rep.clone()) + actor.log_std().exp().unsqueeze::<2>() * eps;
-    let (s_all, a_all) = if with_pi {
-        (
-            Tensor::cat(vec![s_rep, s], 0),
-            Tensor::cat(vec![a_j, terms.a_pi.clone().inner()], 0),
-        )
-    } else {
-        (s_rep, a_j)
-    };
+    let (s_rep, a_j) = baseline_samples(ctx, pol, &s, noise, m);
+    let (s_all, a_all) = baseline_rows(s_rep, a_j, s, terms, with_pi);
     let q_all = critics.q().valid().forward(s_all, a_all); // [K, B·m (+ B)]
     let q_samples = q_all
         .clone()
@@ -133,10 +124,121 @@ pub(crate) fn critic_side(
         .reshape([b, m]);
     let q_pi = with_pi.then(|| q_all.slice([0..k, b * m..b * m + b]));
     CriticSide {
-        critic_loss,
+        critic_loss: CriticLoss::InGraph(critic_loss),
         q_data: q.detach().inner().mean_dim(0).squeeze_dim::<1>(0),
         q_samples,
         q_pi,
+    }
+}
+
+/// The baseline's samples a_j = μ(s) + σ ε_j at rows (state, sample), `[B·m, A]` from
+/// `eps`, on plain tensors.
+fn baseline_samples(
+    ctx: &Ctx,
+    pol: &Policies,
+    s: &Tensor<2>,
+    noise: &Noise,
+    m: usize,
+) -> (Tensor<2>, Tensor<2>) {
+    let (b, ad) = (s.dims()[0], ctx.act_dim);
+    let mut d = Draws::new(&noise.extra);
+    let eps = ctx.tensor2(d.take(b * m * ad), b * m, ad, &ctx.plain);
+    let actor = pol.actor.module.valid();
+    let s_rep = repeat_rows(s.clone(), m);
+    let a_j = actor.mean(s_rep.clone()) + actor.log_std().exp().unsqueeze::<2>() * eps;
+    (s_rep, a_j)
+}
+
+/// The rows the critics see for the baseline: the m·B samples, then (with `with_pi`) ã.
+fn baseline_rows(
+    s_rep: Tensor<2>,
+    a_j: Tensor<2>,
+    s: Tensor<2>,
+    terms: &PolicyTerms,
+    with_pi: bool,
+) -> (Tensor<2>, Tensor<2>) {
+    if with_pi {
+        (
+            Tensor::cat(vec![s_rep, s], 0),
+            Tensor::cat(vec![a_j, terms.a_pi.clone().inner()], 0),
+        )
+    } else {
+        (s_rep, a_j)
+    }
+}
+
+impl Critics {
+    /// CRR's critic side ([`critic_side`]) on either engine, with Q at ã.
+    fn crr_side(
+        &mut self,
+        ctx: &Ctx,
+        pol: &Policies,
+        batch: &Batch,
+        noise: &Noise,
+        terms: &PolicyTerms,
+        m: usize,
+    ) -> CriticSide {
+        let f = match self {
+            Critics::Burn(c) => return critic_side(ctx, pol, c, batch, noise, terms, m, true),
+            Critics::Fused(f) => f,
+        };
+        let (b, od, ad) = (batch.size, ctx.obs_dim, ctx.act_dim);
+        let k = f.num_critics();
+        let p = ctx.plain.clone();
+        // ── y = r + γ (1 − terminal) mean_k Q̄_k(s', a'). ──
+        let next = next_side(
+            ctx,
+            &pol.actor.module,
+            &pol.behavior.module,
+            batch,
+            noise,
+            Phase::BehaviorCloning,
+        );
+        let x2 = concat_rows(&batch.next_obs, od, &to_vec(next.a2), ad, b);
+        let q2 = f.target_mean(&x2);
+        let gamma = ctx.cfg.gamma as f32;
+        let y: Vec<f32> = (0..b)
+            .map(|i| batch.rewards[i] + gamma * (1.0 - batch.terminal[i]) * q2[i])
+            .collect();
+        // ── The critics before their step at the m·B samples and at ã, one pass. ──
+        let s = terms.s.clone().inner();
+        let (s_rep, a_j) = baseline_samples(ctx, pol, &s, noise, m);
+        let (s_all, a_all) = baseline_rows(s_rep, a_j, s, terms, true);
+        let rows = b * m + b;
+        let x_all = concat_rows(&to_vec(s_all), od, &to_vec(a_all), ad, rows);
+        let q_all = f.forward_all(&x_all, rows, false); // k-major [K × rows]
+        let mut q_samples = vec![0.0f32; b * m];
+        let mut q_pi = vec![0.0f32; k * b];
+        for c in 0..k {
+            let qc = &q_all[c * rows..(c + 1) * rows];
+            for (acc, q) in q_samples.iter_mut().zip(&qc[..b * m]) {
+                *acc += q / k as f32;
+            }
+            q_pi[c * b..(c + 1) * b].copy_from_slice(&qc[b * m..]);
+        }
+        // ── The step on Σ_k mean (Q_k(s, a) − y)², with Q_k(s, a) before it. ──
+        let x = concat_rows(&batch.obs, od, &batch.actions, ad, b);
+        let per_critic = f.train_step_with(&x, b, &Critics::fused_adam(ctx), |_, q, dq| {
+            let mut loss = 0.0f64;
+            for r in 0..b {
+                let d = q[r] - y[r];
+                loss += (d as f64) * (d as f64);
+                dq[r] = 2.0 * d / b as f32;
+            }
+            (loss / b as f64, q.to_vec())
+        });
+        let mut q_data = vec![0.0f32; b];
+        for (_, q) in &per_critic {
+            for (acc, v) in q_data.iter_mut().zip(q) {
+                *acc += v / k as f32;
+            }
+        }
+        CriticSide {
+            critic_loss: CriticLoss::Stepped(per_critic.iter().map(|(l, _)| l).sum()),
+            q_data: Tensor::from_data(TensorData::new(q_data, [b]), &p),
+            q_samples: Tensor::from_data(TensorData::new(q_samples, [b, m]), &p),
+            q_pi: Some(Tensor::from_data(TensorData::new(q_pi, [k, b]), &p)),
+        }
     }
 }
 
@@ -144,15 +246,16 @@ pub(crate) fn critic_side(
 pub struct Crr {
     pub ctx: Ctx,
     pub pol: Policies,
-    pub critics: BurnCritics,
+    pub critics: Critics,
     pub schedule: TauSchedule,
 }
 
 impl Crr {
-    pub fn new(ctx: Ctx, seed: u64) -> Self {
+    /// With `fused` the critics run on the fused CPU engine.
+    pub fn new(ctx: Ctx, seed: u64, fused: bool) -> Self {
         Crr {
             pol: Policies::init(&ctx, seed),
-            critics: BurnCritics::init(&ctx, seed),
+            critics: Critics::init(&ctx, seed, fused),
             schedule: warmup_schedule(0, ctx.cfg.tau_every),
             ctx,
         }
@@ -169,16 +272,7 @@ impl Crr {
             noise,
             true,
         );
-        let side = critic_side(
-            ctx,
-            pol,
-            critics,
-            batch,
-            noise,
-            &terms,
-            ctx.cfg.crr.samples,
-            true,
-        );
+        let side = critics.crr_side(ctx, pol, batch, noise, &terms, ctx.cfg.crr.samples);
         let f = crr_weights(
             side.q_data,
             side.q_samples,
@@ -192,13 +286,16 @@ impl Crr {
         let q_pi = Tensor::from_inner(side.q_pi.expect("asked for Q at ã"));
         let figures = update_figures(
             &terms.bc_loss,
-            &side.critic_loss,
+            &side.critic_loss.figure(&ctx.device),
             &actor_loss,
             q_pi,
             terms.kl.clone(),
             vec![],
         );
-        let mut grads = (terms.bc_loss + side.critic_loss + actor_loss).backward();
+        let mut grads = side
+            .critic_loss
+            .add_to(terms.bc_loss + actor_loss)
+            .backward();
         pol.step(&mut grads);
         critics.step(&mut grads, ctx.cfg.polyak);
         read_figures::<0>(figures).0
@@ -228,11 +325,11 @@ impl Algorithm for Crr {
     }
     fn save(&self, dir: &Path) -> Result<(), LearnerError> {
         self.pol.save(dir)?;
-        self.critics.save(dir)
+        self.critics.save(&self.ctx, dir)
     }
     fn load(&mut self, dir: &Path) -> Result<(), LearnerError> {
         self.pol.load(dir)?;
-        self.critics.load(dir)
+        self.critics.load(&self.ctx, dir)
     }
     fn acting_files(&self) -> &'static [&'static str] {
         &POLICY_FILES
@@ -246,7 +343,7 @@ impl Algorithm for Crr {
     fn content(&self) -> Content {
         let mut floats = Vec::new();
         self.pol.push_floats(&mut floats);
-        self.critics.push_floats(&mut floats);
+        self.critics.push_floats(&self.ctx, &mut floats);
         Content {
             floats,
             scalars: Vec::new(),

@@ -174,19 +174,28 @@ impl Critic {
         }
     }
 
-    /// Backward from `∂/∂q = dq [B]` (in `dz[last]`): weight gradients when `weights`, and
-    /// `∂/∂x` into `dx` when `input`.
-    fn backward(&mut self, x: &[f32], bsz: usize, sizes: &[usize], weights: bool, input: bool) {
+    /// Backward from `∂/∂q = dq` at the `bsz` rows of the last forward pass (in `dz[last]`):
+    /// the weight gradients from its first `wrows` rows (none when 0), and `∂/∂x` of rows
+    /// `from..bsz` into `dx` when `input = Some(from)`. One pass can so serve the critic loss
+    /// (the data's rows) and the actor's input gradient (π's rows) together.
+    fn backward(
+        &mut self,
+        x: &[f32],
+        bsz: usize,
+        sizes: &[usize],
+        wrows: usize,
+        input: Option<usize>,
+    ) {
         let layers = sizes.len() - 1;
         for l in (0..layers).rev() {
             let (inp, out) = (sizes[l], sizes[l + 1]);
-            if weights {
+            if wrows > 0 {
                 let a: &[f32] = if l == 0 { x } else { &self.h[l - 1] };
                 // ∂W = aᵀ ∂z: [inp × out] = [inp × B] · [B × out].
                 mm(
                     inp,
                     out,
-                    bsz,
+                    wrows,
                     &mut self.gw[l],
                     false,
                     a,
@@ -198,7 +207,7 @@ impl Critic {
                 );
                 let gb = &mut self.gb[l];
                 gb.fill(0.0);
-                for r in 0..bsz {
+                for r in 0..wrows {
                     for (g, d) in gb.iter_mut().zip(&self.dz[l][r * out..(r + 1) * out]) {
                         *g += d;
                     }
@@ -221,19 +230,18 @@ impl Critic {
                     1,
                     out as isize,
                 );
+                // A select, not a branch, so that the loop vectorises.
                 for (d, h) in dprev[..bsz * inp].iter_mut().zip(&self.h[l - 1]) {
-                    if *h <= 0.0 {
-                        *d = 0.0;
-                    }
+                    *d = if *h > 0.0 { *d } else { 0.0 };
                 }
-            } else if input {
+            } else if let Some(from) = input {
                 mm(
-                    bsz,
+                    bsz - from,
                     inp,
                     out,
                     &mut self.dx,
                     false,
-                    &self.dz[0],
+                    &self.dz[0][from * out..],
                     out as isize,
                     1,
                     &self.w[0],
@@ -249,17 +257,14 @@ impl Critic {
         let bc2 = (1.0 - opt.beta2.powi(t)).sqrt();
         let factor = bc2 / (1.0 - opt.beta1.powi(t));
         let eps = opt.eps * bc2;
-        let (b1, b2) = (opt.beta1, opt.beta2);
-        let upd = |p: &mut [f32], g: &[f32], m: &mut [f32], v: &mut [f32]| {
-            for i in 0..p.len() {
-                let gi = g[i];
-                let mi = b1 * m[i] + (1.0 - b1) * gi;
-                let vi = b2 * v[i] + (1.0 - b2) * gi * gi;
-                m[i] = mi;
-                v[i] = vi;
-                p[i] -= opt.lr * (mi * factor) / (vi.sqrt() + eps);
-            }
+        let c = AdamStep {
+            b1: opt.beta1,
+            b2: opt.beta2,
+            lr: opt.lr,
+            factor,
+            eps,
         };
+        let upd = |p: &mut [f32], g: &[f32], m: &mut [f32], v: &mut [f32]| c.run(p, g, m, v);
         for l in 0..self.w.len() {
             upd(
                 &mut self.w[l],
@@ -278,14 +283,74 @@ impl Critic {
 
     fn polyak(&mut self, rho: f32) {
         for l in 0..self.w.len() {
-            for (t, o) in self.tw[l].iter_mut().zip(&self.w[l]) {
-                *t = (1.0 - rho) * *t + rho * o;
-            }
-            for (t, o) in self.tb[l].iter_mut().zip(&self.b[l]) {
-                *t = (1.0 - rho) * *t + rho * o;
-            }
+            polyak_into(&mut self.tw[l], &self.w[l], rho);
+            polyak_into(&mut self.tb[l], &self.b[l], rho);
         }
     }
+}
+
+/// One Adam step's constants (bias corrections folded into `factor` and `eps`).
+#[derive(Clone, Copy)]
+struct AdamStep {
+    b1: f32,
+    b2: f32,
+    lr: f32,
+    factor: f32,
+    eps: f32,
+}
+
+impl AdamStep {
+    #[inline(always)]
+    fn body(self, p: &mut [f32], g: &[f32], m: &mut [f32], v: &mut [f32]) {
+        let n = p.len();
+        let (g, m, v) = (&g[..n], &mut m[..n], &mut v[..n]);
+        for i in 0..n {
+            let gi = g[i];
+            let mi = self.b1 * m[i] + (1.0 - self.b1) * gi;
+            let vi = self.b2 * v[i] + (1.0 - self.b2) * gi * gi;
+            m[i] = mi;
+            v[i] = vi;
+            p[i] -= self.lr * (mi * self.factor) / (vi.sqrt() + self.eps);
+        }
+    }
+
+    /// The same loop compiled for AVX2 where the CPU has it (8 lanes instead of SSE's 4).
+    /// No FMA is formed (Rust contracts no float ops), so the bits are the SSE loop's.
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2")]
+    unsafe fn body_avx2(self, p: &mut [f32], g: &[f32], m: &mut [f32], v: &mut [f32]) {
+        self.body(p, g, m, v)
+    }
+
+    fn run(self, p: &mut [f32], g: &[f32], m: &mut [f32], v: &mut [f32]) {
+        #[cfg(target_arch = "x86_64")]
+        if std::arch::is_x86_feature_detected!("avx2") {
+            // SAFETY: the CPU has AVX2 (checked above).
+            return unsafe { self.body_avx2(p, g, m, v) };
+        }
+        self.body(p, g, m, v)
+    }
+}
+
+/// `t ← (1 − ρ) t + ρ o`, on AVX2 where the CPU has it (the same bits as without).
+fn polyak_into(t: &mut [f32], o: &[f32], rho: f32) {
+    #[inline(always)]
+    fn body(t: &mut [f32], o: &[f32], rho: f32) {
+        for (t, o) in t.iter_mut().zip(o) {
+            *t = (1.0 - rho) * *t + rho * o;
+        }
+    }
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2")]
+    unsafe fn body_avx2(t: &mut [f32], o: &[f32], rho: f32) {
+        body(t, o, rho)
+    }
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx2") {
+        // SAFETY: the CPU has AVX2 (checked above).
+        return unsafe { body_avx2(t, o, rho) };
+    }
+    body(t, o, rho)
 }
 
 /// The K critics, their targets and Adam state, for batches of `batch` rows.
@@ -296,6 +361,8 @@ pub struct FusedCritics {
     critics: Vec<Critic>,
     /// Adam steps taken.
     pub step: u64,
+    /// Scratch for the stacked rows of [`Self::train_step_and_input_grad`].
+    stacked: Vec<f32>,
 }
 
 fn tensor_vec<const D: usize>(t: Tensor<D>) -> Vec<f32> {
@@ -365,6 +432,7 @@ impl FusedCritics {
             batch,
             critics,
             step: 0,
+            stacked: Vec::new(),
         }
     }
 
@@ -428,18 +496,59 @@ impl FusedCritics {
             .collect()
     }
 
-    /// The actor's view: `Q_k(x)` for every critic (`[K × B]`, k-major) and
-    /// `∂ mean_k Q_k / ∂x` restricted to columns `from..` of x (the action): `[B × (in − from)]`.
-    pub fn q_and_input_grad(&mut self, x: &[f32], from: usize) -> (Vec<f32>, Vec<f32>) {
+    /// The continuation update's two uses of the online critics in one pass of `2B` rows
+    /// through each: the actor's view at `x_pi` (`Q_k(x_pi)` and `∂ mean_k Q_k / ∂x_pi`) and
+    /// one Adam step on `Σ_k mean_b (Q_k(x_b) − y_b)²`. The forward pass and `∂z W_lᵀ` run
+    /// once over the data's rows and π's rows stacked; the weight gradients take the data's
+    /// rows only, the input gradient π's rows only, and every row sees the weights before the
+    /// step. Returns (the critic loss before the step, `Q_k(x_pi)` k-major `[K × B]`,
+    /// `∂ mean_k Q_k / ∂x_pi` at columns `from..`, `[B × (in − from)]`).
+    // Rows index three arrays at once (`q`, `y`, `dq`).
+    #[allow(clippy::needless_range_loop)]
+    pub fn train_step_and_input_grad(
+        &mut self,
+        x: &[f32],
+        y: &[f32],
+        x_pi: &[f32],
+        from: usize,
+        opt: &Adam,
+    ) -> (f64, Vec<f32>, Vec<f32>) {
         let (bsz, sizes) = (self.batch, self.sizes.clone());
+        debug_assert_eq!(x.len(), bsz * sizes[0]);
+        debug_assert_eq!(x_pi.len(), bsz * sizes[0]);
+        let mut both = std::mem::take(&mut self.stacked);
+        both.clear();
+        both.extend_from_slice(x);
+        both.extend_from_slice(x_pi);
+        self.step += 1;
+        let step = self.step;
         let k = self.critics.len() as f32;
-        self.critics.par_iter_mut().for_each(|c| {
-            c.forward(x, bsz, &sizes, false);
-            let last = sizes.len() - 2;
-            c.dz[last][..bsz].fill(1.0 / k);
-            c.backward(x, bsz, &sizes, false, true);
-        });
-        (self.outputs(bsz), self.summed_input_grad(bsz, from))
+        let last = sizes.len() - 2;
+        let losses: Vec<f64> = self
+            .critics
+            .par_iter_mut()
+            .map(|c| {
+                c.forward(&both, 2 * bsz, &sizes, false);
+                let (q, dq) = (&c.h[last], &mut c.dz[last]);
+                let mut loss = 0.0f64;
+                for r in 0..bsz {
+                    let d = q[r] - y[r];
+                    loss += (d as f64) * (d as f64);
+                    dq[r] = 2.0 * d / bsz as f32;
+                }
+                dq[bsz..2 * bsz].fill(1.0 / k);
+                c.backward(&both, 2 * bsz, &sizes, bsz, Some(bsz));
+                c.adam(opt, step);
+                loss / bsz as f64
+            })
+            .collect();
+        self.stacked = both;
+        let q_pi = self
+            .critics
+            .iter()
+            .flat_map(|c| c.h[last][bsz..2 * bsz].iter().copied())
+            .collect();
+        (losses.iter().sum(), q_pi, self.summed_input_grad(bsz, from))
     }
 
     /// Every critic's output at the first `rows` rows of its last forward pass, k-major.
@@ -466,23 +575,6 @@ impl FusedCritics {
         g
     }
 
-    /// One Adam step on `Σ_k mean_b (Q_k(x_b) − y_b)²`; returns that loss (before the step).
-    // Rows index three arrays at once (`q`, `y`, `dq`).
-    #[allow(clippy::needless_range_loop)]
-    pub fn train_step(&mut self, x: &[f32], y: &[f32], opt: &Adam) -> f64 {
-        let bsz = self.batch;
-        let losses = self.train_step_with(x, bsz, opt, |_, q, dq| {
-            let mut loss = 0.0f64;
-            for r in 0..bsz {
-                let d = q[r] - y[r];
-                loss += (d as f64) * (d as f64);
-                dq[r] = 2.0 * d / bsz as f32;
-            }
-            loss / bsz as f64
-        });
-        losses.iter().sum()
-    }
-
     /// One Adam step on a loss the caller states by its gradient: the online critics at
     /// `x [rows, in]`, then `grad(k, q_k, dq_k)` with `q_k [rows]` fills `dq_k = ∂L/∂q_k` and
     /// returns what the caller wants back of critic k (its loss terms); then the backward pass
@@ -504,7 +596,7 @@ impl FusedCritics {
                 c.forward(x, rows, &sizes, false);
                 let last = sizes.len() - 2;
                 let r = grad(k, &c.h[last][..rows], &mut c.dz[last][..rows]);
-                c.backward(x, rows, &sizes, true, false);
+                c.backward(x, rows, &sizes, rows, None);
                 c.adam(opt, step);
                 r
             })
@@ -529,7 +621,7 @@ impl FusedCritics {
         let last = sizes.len() - 2;
         self.critics.par_iter_mut().enumerate().for_each(|(k, c)| {
             c.dz[last][..rows].copy_from_slice(&w[k * rows..(k + 1) * rows]);
-            c.backward(x, rows, &sizes, false, true);
+            c.backward(x, rows, &sizes, 0, Some(0));
         });
         self.summed_input_grad(rows, from)
     }

@@ -291,7 +291,7 @@ impl BurnCritics {
 }
 
 /// A critic ensemble on one of two engines, for the algorithms whose critics the fused engine
-/// serves (the continuation family and CQL). Both give the same math (`tests/learners/
+/// serves (the continuation family, CQL and CRR). Both give the same math (`tests/learners/
 /// continuation.rs` and `tests/learners/cql.rs` check them against each other update by
 /// update); each keeps its own arithmetic, so each engine's numbers are its own. Each algorithm
 /// writes its own calls on it (`impl Critics` in its module); the checkpoint files, the modules
@@ -398,8 +398,8 @@ impl Critics {
                         dir,
                         format!(
                             "{FUSED_STATE} is missing (was the run trained with another \
-                             --backend? A CQL run from before CQL's critics ran on the fused \
-                             engine resumes with --backend flex)"
+                             --backend? A CQL or CRR run from before its critics ran on the \
+                             fused engine resumes with --backend flex)"
                         ),
                     )
                 })?)
@@ -432,6 +432,26 @@ pub enum QAtPi {
 pub enum CriticLoss {
     InGraph(Tensor<1>),
     Stepped(f64),
+}
+
+impl CriticLoss {
+    /// The loss as a one-element tensor for the update's figures (the fused engine's number
+    /// on `device`, outside any graph).
+    pub fn figure(&self, device: &Device) -> Tensor<1> {
+        match self {
+            CriticLoss::InGraph(t) => t.clone(),
+            CriticLoss::Stepped(x) => Tensor::from_floats([*x as f32], device),
+        }
+    }
+
+    /// `total` plus the loss when it is in the graph (burn's critics step on the backward
+    /// pass of the sum; the fused engine's have stepped already).
+    pub fn add_to(self, total: Tensor<1>) -> Tensor<1> {
+        match self {
+            CriticLoss::InGraph(t) => total + t,
+            CriticLoss::Stepped(_) => total,
+        }
+    }
 }
 
 /// The critics' figures from their values at π's sample, k-major `[K × B]`: the mean over

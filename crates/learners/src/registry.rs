@@ -40,16 +40,19 @@ pub fn build(
         Algo::Cql => Box::new(Cql::new(ctx, seed, fused)),
         Algo::Bcq => Box::new(Bcq::new(ctx, seed)),
         Algo::Bear => Box::new(Bear::new(ctx, seed)),
-        Algo::Crr => Box::new(Crr::new(ctx, seed)),
+        Algo::Crr => Box::new(Crr::new(ctx, seed, fused)),
         Algo::Abm => Box::new(Abm::new(ctx, seed)),
         Algo::Brac => Box::new(Brac::new(ctx, seed)),
     }
 }
 
 /// Whether `algo`'s critics run on the fused CPU engine with the `fused` backend: the
-/// continuation family's (not BC, which has none) and CQL's.
+/// continuation family's (not BC, which has none), CQL's and CRR's.
 pub fn has_fused_critics(algo: Algo) -> bool {
-    matches!(algo, Algo::Continuation | Algo::Constant | Algo::Cql)
+    matches!(
+        algo,
+        Algo::Continuation | Algo::Constant | Algo::Cql | Algo::Crr
+    )
 }
 
 /// What a checkpoint acts with in evaluation: π's Gaussian (every algorithm but BCQ), or

@@ -77,7 +77,7 @@ impl DiscreteAlgorithm for Bcq {
     }
 
     /// BCQ's Q with the disallowed actions at −1e8.
-    fn scores(&self, sh: &Shared, x: Tensor<4>) -> Tensor<2> {
+    fn scores(&self, sh: &Shared, x: Tensor<2>) -> Tensor<2> {
         let (q, logits) = self.0.online.valid().forward(x);
         let mask = l::bcq_mask(l::log_softmax(logits), sh.cfg.bcq_threshold);
         q.mask_fill(mask.bool_not(), -1e8)

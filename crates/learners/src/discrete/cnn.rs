@@ -68,7 +68,35 @@ impl Torso {
             c3: conv(rng, 64, 64, 3, 1, device),
         }
     }
-    pub fn forward(&self, x: Tensor<4>) -> Tensor<2> {
+    /// `[B, 3136]` for the network input of [`frames_tensor`] (conv1's im2col of the frame
+    /// stacks). The same function as `Conv2d::forward` three times with a ReLU after each
+    /// (`Self::forward_conv2d`, the reference the tests compare it to), with the first layer
+    /// as one matmul on the im2col matrix that every network of an update shares: burn's
+    /// convolution lays out its input anew in each call and computes its weight gradient as a
+    /// convolution of unusual shape, which on the CPU backends cost more than the matmul.
+    /// The parameters are the `Conv2d` modules' own, so records and checkpoints are unchanged.
+    pub fn forward(&self, x: Tensor<2>) -> Tensor<2> {
+        use burn::tensor::activation::relu;
+        let rows = x.dims()[0];
+        let b = rows / (C1_SIDE * C1_SIDE);
+        let wt = self.c1.weight.val(); // [32, 4, 8, 8]
+        let [cout, cin, k, _] = wt.dims();
+        let mut z = x.matmul(wt.reshape([cout, cin * k * k]).transpose()); // [B·400, 32]
+        if let Some(bias) = &self.c1.bias {
+            z = z + bias.val().unsqueeze::<2>();
+        }
+        // Channels-last rows back to NCHW for the next convolutions.
+        let h = relu(z)
+            .reshape([b, C1_SIDE, C1_SIDE, cout])
+            .permute([0, 3, 1, 2]);
+        let h = relu(self.c2.forward(h));
+        let h = relu(self.c3.forward(h));
+        h.reshape([b, CONV_OUT])
+    }
+
+    /// The reference: burn's `Conv2d::forward` on every layer, for frames `[B, 4, 84, 84]`
+    /// scaled to [0, 1] ([`frames_nchw`]).
+    pub fn forward_conv2d(&self, x: Tensor<4>) -> Tensor<2> {
         use burn::tensor::activation::relu;
         let h = relu(self.c1.forward(x));
         let h = relu(self.c2.forward(h));
@@ -97,15 +125,53 @@ impl NatureCnn {
         crate::models::stable_ids(net, seed)
     }
 
-    /// `[B, outputs]` for stacked frames `[B, 4, 84, 84]` already scaled to [0, 1].
-    pub fn forward(&self, x: Tensor<4>) -> Tensor<2> {
+    /// `[B, outputs]` for the network input of [`frames_tensor`].
+    pub fn forward(&self, x: Tensor<2>) -> Tensor<2> {
         let h = burn::tensor::activation::relu(self.fc.forward(self.torso.forward(x)));
         self.out.forward(h)
     }
 }
 
-/// u8 frames `[B × 4 × 84 × 84]` (row-major) → a `[B, 4, 84, 84]` tensor in [0, 1].
-pub fn frames_tensor(frames: &[u8], device: &Device) -> Tensor<4> {
+/// Side of the first convolution's output (84 → 20 with kernel 8, stride 4).
+pub const C1_SIDE: usize = 20;
+/// Kernel and stride of the first convolution.
+const C1_K: usize = 8;
+const C1_STRIDE: usize = 4;
+/// Columns of the network input: one 8 × 8 patch of each of the 4 frames.
+pub const C1_COLS: usize = STACK * C1_K * C1_K;
+
+/// The network input for u8 frames `[B × 4 × 84 × 84]` (row-major): the first convolution's
+/// im2col of the frames scaled to [0, 1], `[B·20·20, 256]`, row `(b, oy, ox)`, column
+/// `(c, ky, kx)` = `frames[b, c, 4 oy + ky, 4 ox + kx] / 255` (the order of a `Conv2d` weight
+/// `[32, 4, 8, 8]` flattened). Built once per batch and shared by every network that reads it.
+pub fn frames_tensor(frames: &[u8], device: &Device) -> Tensor<2> {
+    assert_eq!(frames.len() % OBS_LEN, 0, "frames are not whole stacks");
+    let b = frames.len() / OBS_LEN;
+    let rows = b * C1_SIDE * C1_SIDE;
+    let mut v = vec![0f32; rows * C1_COLS];
+    let scale = 1.0 / 255.0;
+    for (bi, stack) in frames.chunks_exact(OBS_LEN).enumerate() {
+        for oy in 0..C1_SIDE {
+            for ox in 0..C1_SIDE {
+                let row = &mut v[((bi * C1_SIDE + oy) * C1_SIDE + ox) * C1_COLS..][..C1_COLS];
+                for c in 0..STACK {
+                    for ky in 0..C1_K {
+                        let src = c * SIDE * SIDE + (C1_STRIDE * oy + ky) * SIDE + C1_STRIDE * ox;
+                        let dst = &mut row[(c * C1_K + ky) * C1_K..][..C1_K];
+                        for (d, &x) in dst.iter_mut().zip(&stack[src..src + C1_K]) {
+                            *d = x as f32 * scale;
+                        }
+                    }
+                }
+            }
+        }
+    }
+    Tensor::from_data(TensorData::new(v, [rows, C1_COLS]), device)
+}
+
+/// u8 frames `[B × 4 × 84 × 84]` (row-major) → a `[B, 4, 84, 84]` tensor in [0, 1], the input
+/// of [`Torso::forward_conv2d`].
+pub fn frames_nchw(frames: &[u8], device: &Device) -> Tensor<4> {
     assert_eq!(frames.len() % OBS_LEN, 0, "frames are not whole stacks");
     let b = frames.len() / OBS_LEN;
     let v: Vec<f32> = frames.iter().map(|&x| x as f32 * (1.0 / 255.0)).collect();

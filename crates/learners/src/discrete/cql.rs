@@ -66,7 +66,7 @@ impl DiscreteAlgorithm for Cql {
     }
 
     /// Q.
-    fn scores(&self, _: &Shared, x: Tensor<4>) -> Tensor<2> {
+    fn scores(&self, _: &Shared, x: Tensor<2>) -> Tensor<2> {
         self.0.online.valid().forward(x)
     }
 

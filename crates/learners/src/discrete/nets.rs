@@ -61,7 +61,7 @@ pub trait DiscreteAlgorithm {
     /// Hard copy of every online network into its target.
     fn copy_targets(&mut self);
     /// The numbers greedy acting takes the argmax of, `[n, A]`, for stacked frames `x`.
-    fn scores(&self, sh: &Shared, x: Tensor<4>) -> Tensor<2>;
+    fn scores(&self, sh: &Shared, x: Tensor<2>) -> Tensor<2>;
     /// Its records (modules and Adam states) into `dir`.
     fn write_files(&self, dir: &Path) -> Result<(), LearnerError>;
     /// What [`DiscreteAlgorithm::write_files`] wrote (targets and Adam states optional).
@@ -108,7 +108,7 @@ impl QEnsemble {
         }
     }
     /// `[K, B, A]`.
-    pub fn forward(&self, x: Tensor<4>) -> Tensor<3> {
+    pub fn forward(&self, x: Tensor<2>) -> Tensor<3> {
         let outs: Vec<Tensor<2>> = self.nets.iter().map(|n| n.forward(x.clone())).collect();
         Tensor::stack(outs, 0)
     }
@@ -138,7 +138,7 @@ impl BcqNet {
         crate::models::stable_ids(net, seed)
     }
     /// `(Q [B, A], imitation logits [B, A])`.
-    pub fn forward(&self, x: Tensor<4>) -> (Tensor<2>, Tensor<2>) {
+    pub fn forward(&self, x: Tensor<2>) -> (Tensor<2>, Tensor<2>) {
         use burn::tensor::activation::relu;
         let h = self.torso.forward(x);
         let q = self.q_out.forward(relu(self.q_fc.forward(h.clone())));
@@ -146,7 +146,7 @@ impl BcqNet {
         (q, i)
     }
     /// Q alone (the target network's use: its imitation head is never read).
-    pub fn forward_q(&self, x: Tensor<4>) -> Tensor<2> {
+    pub fn forward_q(&self, x: Tensor<2>) -> Tensor<2> {
         let h = self.torso.forward(x);
         self.q_out
             .forward(burn::tensor::activation::relu(self.q_fc.forward(h)))

@@ -164,7 +164,7 @@ impl DiscreteAlgorithm for PolicyFamily {
     }
 
     /// log π.
-    fn scores(&self, _: &Shared, x: Tensor<4>) -> Tensor<2> {
+    fn scores(&self, _: &Shared, x: Tensor<2>) -> Tensor<2> {
         l::log_softmax(self.actor.valid().forward(x))
     }
 

@@ -100,7 +100,7 @@ impl DiscreteAlgorithm for Rem {
     }
 
     /// The mean over the heads.
-    fn scores(&self, sh: &Shared, x: Tensor<4>) -> Tensor<2> {
+    fn scores(&self, sh: &Shared, x: Tensor<2>) -> Tensor<2> {
         heads(sh, self.0.online.valid().forward(x))
             .mean_dim(2)
             .squeeze_dim::<2>(2)

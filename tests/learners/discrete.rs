@@ -952,7 +952,7 @@ fn the_torso_equals_burns_conv2d_in_value_and_gradient() {
                 .grad(g)
                 .expect("a gradient")
                 .into_data()
-                .to_vec::<f32>()
+                .try_to_vec::<f32>()
                 .unwrap()
         };
         close(&format!("{name}.weight"), vw(&g1), vw(&g2));
@@ -961,7 +961,7 @@ fn the_torso_equals_burns_conv2d_in_value_and_gradient() {
             bias.grad(g)
                 .expect("a gradient")
                 .into_data()
-                .to_vec::<f32>()
+                .try_to_vec::<f32>()
                 .unwrap()
         };
         close(&format!("{name}.bias"), vb(&g1), vb(&g2));

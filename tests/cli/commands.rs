@@ -97,6 +97,126 @@ fn sim_check_reports_an_unknown_env_clearly() {
 }
 
 #[test]
+fn bench_train_reports_each_engine_and_a_missing_peer_without_failing() {
+    let dir = tempfile::tempdir().unwrap();
+    let json = dir.path().join("train.json");
+    let out = anneal()
+        .args([
+            "bench",
+            "train",
+            "--algos",
+            "continuation,crr",
+            "--updates",
+            "3",
+        ])
+        .args(["--cql-updates", "2", "--warmup", "1", "--rounds", "1"])
+        .args([
+            "--peers",
+            "pytorch",
+            "--python",
+            "/nonexistent/python",
+            "--json",
+        ])
+        .arg(&json)
+        .output()
+        .unwrap();
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        out.status.success(),
+        "{text}\n{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let doc: serde_json::Value = serde_json::from_slice(&std::fs::read(&json).unwrap()).unwrap();
+    let rows = doc["rows"].as_array().unwrap();
+    // continuation on fused and flex, CRR on fused and flex, each on two sizes.
+    assert_eq!(rows.len(), 8, "{rows:?}");
+    for r in rows {
+        assert!(r["updates_per_s"].as_f64().unwrap() > 0.0, "{r}");
+        let peers = r["peers"].as_array().unwrap();
+        if r["algo"] == "continuation" {
+            // PyTorch has this update; its Python does not exist: an error, not a number.
+            assert_eq!(peers.len(), 1, "{r}");
+            assert!(peers[0]["updates_per_s"].is_null(), "{r}");
+            assert!(
+                peers[0]["error"]
+                    .as_str()
+                    .unwrap()
+                    .contains("/nonexistent/python"),
+                "{r}"
+            );
+            assert!(r["gflops"].as_f64().unwrap() > 0.0, "{r}");
+        } else {
+            // The PyTorch peer has no CRR (d3rlpy's was not asked for).
+            assert!(peers.is_empty(), "{r}");
+        }
+    }
+    assert!(text.contains("pytorch missing"), "{text}");
+    // A peer that does not exist is refused by name.
+    let out = anneal()
+        .args(["bench", "train", "--peers", "tensorflow"])
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("unknown peer \"tensorflow\""));
+}
+
+#[test]
+fn bench_scaling_writes_a_table_a_figure_and_the_json() {
+    let dir = tempfile::tempdir().unwrap();
+    let md = dir.path().join("scaling.md");
+    let out = anneal()
+        .args([
+            "bench",
+            "scaling",
+            "--batches",
+            "8,16",
+            "--widths",
+            "16,16;8",
+        ])
+        .args([
+            "--rounds",
+            "1",
+            "--seconds",
+            "0.01",
+            "--peers",
+            "none",
+            "--out",
+        ])
+        .arg(&md)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let doc: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(md.with_extension("json")).unwrap()).unwrap();
+    let cells = doc["cells"].as_array().unwrap();
+    assert_eq!(cells.len(), 4, "{cells:?}");
+    for c in cells {
+        assert!(c["updates_per_s"].as_f64().unwrap() > 0.0, "{c}");
+    }
+    // The larger batch costs more FLOPs per update.
+    assert!(cells[1]["flops_per_update"].as_f64() > cells[0]["flops_per_update"].as_f64());
+    let png = std::fs::read(md.with_extension("png")).unwrap();
+    assert_eq!(&png[1..4], b"PNG");
+    let text = std::fs::read_to_string(&md).unwrap();
+    assert!(
+        text.contains("| 16-16 | 8 |") && text.contains("| 8 | 16 |"),
+        "{text}"
+    );
+    // A width that is not a number is refused.
+    let out = anneal()
+        .args(["bench", "scaling", "--widths", "16,x", "--out"])
+        .arg(&md)
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("--widths"));
+}
+
+#[test]
 fn bench_env_writes_figures_and_ratios() {
     let dir = std::env::temp_dir().join(format!("anneal-bench-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();

@@ -1,7 +1,8 @@
 //! `anneal bench train`: full updates/s of each learner (behavior, critics, actor, targets;
 //! batch 100, K = 4, critics 400-300) on Hopper and Walker2d sizes, for the fused and burn-flex
 //! engines, against the peers measured in the same run with the same thread count: the same
-//! updates written in PyTorch eager (`scripts/peers/bench_train_torch.py`: continuation, CQL)
+//! updates written in PyTorch eager (`scripts/peers/bench_train_torch.py`: continuation, CQL,
+//! ABM, BRAC)
 //! and in JAX under `jit` (`bench_train_jax.py`: continuation), and d3rlpy's own learners
 //! configured to the same networks (`bench_train_d3rlpy.py`: BC, BCQ, BEAR, CQL, CRR). Prints
 //! a table; `--json FILE` writes the figures.
@@ -72,7 +73,10 @@ impl Peer {
     /// Whether this peer has `algo`'s update.
     pub fn has(self, algo: Algo) -> bool {
         match self {
-            Peer::PyTorch => matches!(algo, Algo::Continuation | Algo::Cql),
+            Peer::PyTorch => matches!(
+                algo,
+                Algo::Continuation | Algo::Cql | Algo::Abm | Algo::Brac
+            ),
             Peer::Jax => matches!(algo, Algo::Continuation),
             Peer::D3rlpy => matches!(
                 algo,

@@ -75,7 +75,7 @@ fn phase_one_fits_beta_alone_then_beta_is_frozen() {
     let mut toy = common::Toy::new(2_000, 1);
     let mut cfg = small(100);
     cfg.brac.behavior_updates = 50;
-    let mut l = Brac::new(Ctx::new(&cfg, common::OBS, common::ACT, &dev()), 2);
+    let mut l = Brac::new(Ctx::new(&cfg, common::OBS, common::ACT, &dev()), 2, true);
     let (pi0, beta0) = (l.actor(), l.behavior());
     toy.train(&mut l, 50, 2);
     let (pi1, beta1) = (l.actor(), l.behavior());
@@ -110,7 +110,7 @@ fn learns(variant: BracVariant) {
         behavior_updates: 300,
         ..BracConfig::default()
     };
-    let mut l = Brac::new(Ctx::new(&cfg, common::OBS, common::ACT, &dev()), 3);
+    let mut l = Brac::new(Ctx::new(&cfg, common::OBS, common::ACT, &dev()), 3, true);
     toy.train(&mut l, cfg.total_updates, 3);
     let p = l.actor().unwrap();
     let starts = toy.starts();
@@ -137,4 +137,31 @@ fn brac_fixed_learns_a_policy_clearly_better_than_the_data_on_a_known_task() {
 #[test]
 fn brac_adaptive_learns_a_policy_clearly_better_than_the_data_on_a_known_task() {
     learns(BracVariant::Adaptive);
+}
+
+#[test]
+fn the_fused_engine_equals_burn_autodiff_for_brac_fixed_and_adaptive() {
+    // BRAC with its critics on burn's autodiff and on the fused engine, across the end of the
+    // behavior phase: the value penalty's TD step, the actor on min_k Q_k and (adaptive) α's
+    // dual step agree update by update, and a saved fused learner resumes bit for bit.
+    for variant in [BracVariant::Fixed, BracVariant::Adaptive] {
+        let cfg = TrainConfig {
+            algo: Algo::Brac,
+            brac: BracConfig {
+                variant,
+                behavior_updates: 4,
+                epsilon: 0.05,
+                ..BracConfig::default()
+            },
+            critic_hidden: vec![24, 12],
+            batch_size: 16,
+            var_window: 5,
+            ..TrainConfig::default()
+        };
+        let fused = common::assert_engines_agree(&cfg, 5, 2, 16, 9, &format!("BRAC {variant:?}"));
+        if variant == BracVariant::Adaptive {
+            let s = fused.content().scalars;
+            assert!(s.iter().any(|(_, v)| v.abs() > 1e-6), "α moved: {s:?}");
+        }
+    }
 }

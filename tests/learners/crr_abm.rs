@@ -42,6 +42,23 @@ fn the_fused_engine_equals_burn_autodiff_for_crr() {
 }
 
 #[test]
+fn the_fused_engine_equals_burn_autodiff_for_abm() {
+    // ABM with its critics on burn's autodiff and on the fused engine: the TD step, the
+    // advantage's samples, the prior, SVG(0) through the critics and η's dual step agree
+    // update by update, and a saved fused learner resumes bit for bit.
+    let cfg = TrainConfig {
+        algo: Algo::Abm,
+        critic_hidden: vec![24, 12],
+        batch_size: 16,
+        var_window: 5,
+        ..TrainConfig::default()
+    };
+    let fused = common::assert_engines_agree(&cfg, 5, 2, 16, 9, "ABM");
+    let s = fused.content().scalars;
+    assert!(s.iter().any(|(n, _)| *n == LOG_ETA), "η is compared: {s:?}");
+}
+
+#[test]
 fn crr_weights_match_a_hand_computation() {
     // B = 4 states, m = 2 samples of π each.
     let q_data = [0.5f32, -1.0, 3.0, -2.0];

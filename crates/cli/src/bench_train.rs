@@ -121,9 +121,9 @@ pub struct BenchTrainArgs {
     #[arg(long)]
     pub threads: Option<usize>,
     /// Algorithms to measure (comma-separated): `continuation` and `cql` (CQL(H), N = 10) on
-    /// every --backends, `crr` likewise, and `bc` and the baselines `bcq`, `bear`, `abm`,
-    /// `brac` (on burn-flex: the fused engine serves the continuation family's, CQL's and
-    /// CRR's critics only).
+    /// every --backends, `crr`, `abm` and `brac` likewise, and `bc`, `bcq` and `bear` (on
+    /// burn-flex: the fused engine serves the continuation family's, CQL's, CRR's, ABM's and
+    /// BRAC's critics).
     #[arg(long, default_value = "continuation")]
     pub algos: String,
     /// Peers to run beside each algorithm that has them (comma-separated: `pytorch`, `jax`,

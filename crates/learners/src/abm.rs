@@ -26,6 +26,11 @@
 //! - Target critics: Polyak (update period 1). One backward pass over
 //!   `bc_loss + critic_loss + prior_loss + actor_loss` serves all optimisers.
 //!
+//! The critics are `crate::parts::Critics`: burn's autodiff, or on the default backend the
+//! fused CPU engine, which takes the critics' step on the data's rows and the actor's view at
+//! ã in one pass of 2B rows (`crate::crr`'s critic side). `tests/learners/crr_abm.rs` checks
+//! both engines agree.
+//!
 //! Where this differs from the ABM paper besides the advantage: the K = 4 critics of the
 //! ensemble, their mean everywhere (the paper has one critic), and the linear Gaussian policy
 //! and prior of C.2 (the paper's are MLPs). `UpdateStats::kl` is KL(π ‖ β), the figure every
@@ -33,13 +38,13 @@
 
 use crate::algorithm::{baseline_phase, warmup_schedule, Algorithm, Content, Noise, UpdateStats};
 use crate::config::{Algo, TrainConfig};
-use crate::crr::{advantages, critic_side};
+use crate::crr::{advantages, Want};
 use crate::gaussian;
 use crate::models::{export, GaussianPolicy, PolicyExport};
 use crate::monitor::{Phase, TauSchedule};
 use crate::parts::{
-    floats_of, init_policy, policy_terms, read_figures, update_figures, BurnCritics, Ctx,
-    NamedScalar, Policies, ScalarAdam, Trained, POLICY_FILES,
+    floats_of, init_policy, policy_terms, read_figures, update_figures, Critics, Ctx, NamedScalar,
+    Policies, ScalarAdam, Trained, POLICY_FILES,
 };
 use crate::LearnerError;
 use anneal_datasets::sample::Batch;
@@ -84,7 +89,7 @@ pub fn eta_dual_step(log_eta: &mut ScalarAdam, mean_kl: f64, epsilon: f64, lr: f
 pub struct Abm {
     pub ctx: Ctx,
     pub pol: Policies,
-    pub critics: BurnCritics,
+    pub critics: Critics,
     /// π_prior, trained at `abm_prior_lr`.
     pub prior: Trained<GaussianPolicy>,
     pub log_eta: NamedScalar,
@@ -93,11 +98,12 @@ pub struct Abm {
 
 impl Abm {
     /// The prior from seed + 17.
-    pub fn new(ctx: Ctx, seed: u64) -> Self {
+    /// With `fused` the critics run on the fused CPU engine.
+    pub fn new(ctx: Ctx, seed: u64, fused: bool) -> Self {
         let prior = init_policy(&ctx, seed.wrapping_add(17));
         Abm {
             pol: Policies::init(&ctx, seed),
-            critics: BurnCritics::init(&ctx, seed),
+            critics: Critics::init(&ctx, seed, fused),
             prior: Trained::new(&ctx, prior, ctx.cfg.abm.prior_lr),
             log_eta: NamedScalar::new(LOG_ETA, 0.0),
             schedule: warmup_schedule(0, ctx.cfg.tau_every),
@@ -117,15 +123,14 @@ impl Abm {
             noise,
             true,
         );
-        let side = critic_side(
+        let side = critics.crr_side(
             ctx,
             pol,
-            critics,
             batch,
             noise,
             &terms,
             ctx.cfg.abm.samples,
-            false,
+            Want::ActorGrad,
         );
         let w = abm_weights(side.q_data, side.q_samples);
 
@@ -143,16 +148,14 @@ impl Abm {
             .value
             .clamp(LOG_ETA_RANGE.0, LOG_ETA_RANGE.1);
         let eta = log_eta.exp();
-        let q_pi = critics
-            .no_grad()
-            .forward(terms.s.clone(), terms.a_pi.clone()); // [K, B]
+        let q_pi = Tensor::from_inner(side.q_pi.expect("asked for Q at ã")); // [K, B]
         let kl_prior = gaussian::kl(
             terms.mu.clone(),
             terms.log_std.clone(),
             prior_mu.detach(),
             prior_ls.detach(),
         );
-        let actor_loss = (q_pi.clone().mean_dim(0).squeeze_dim::<1>(0).neg()
+        let actor_loss = (side.actor_q.expect("asked for the actor's term").neg()
             + kl_prior.clone().mul_scalar(eta))
         .mean();
 
@@ -171,7 +174,12 @@ impl Abm {
         pol.step(&mut grads);
         critics.step(&mut grads, cfg.polyak);
         self.prior.step(&mut grads);
-        let (stats, [kl_to_prior]) = read_figures::<1>(figures);
+        let (mut stats, [kl_to_prior]) = read_figures::<1>(figures);
+        if let Some(q) = side.mean_q_pi {
+            // The fused engine's actor loss in the graph is a surrogate with the gradient of
+            // `mean_k Q_k(s, ã)`; the figure is the value of the real one.
+            stats.actor_loss = -q + eta * kl_to_prior;
+        }
 
         // ── η's dual step on this update's KL(π ‖ prior). ──
         let (eps, lr, adam_eps) = (cfg.abm.epsilon, cfg.actor_lr, cfg.adam_eps);
@@ -203,13 +211,13 @@ impl Algorithm for Abm {
     }
     fn save(&self, dir: &Path) -> Result<(), LearnerError> {
         self.pol.save(dir)?;
-        self.critics.save(dir)?;
+        self.critics.save(&self.ctx, dir)?;
         self.prior.save(dir, "prior")?;
         self.log_eta.save(dir)
     }
     fn load(&mut self, dir: &Path) -> Result<(), LearnerError> {
         self.pol.load(dir)?;
-        self.critics.load(dir)?;
+        self.critics.load(&self.ctx, dir)?;
         self.prior.load(dir, "prior")?;
         self.log_eta.load(dir)
     }
@@ -225,7 +233,7 @@ impl Algorithm for Abm {
     fn content(&self) -> Content {
         let mut floats = Vec::new();
         self.pol.push_floats(&mut floats);
-        self.critics.push_floats(&mut floats);
+        self.critics.push_floats(&self.ctx, &mut floats);
         floats_of(&self.prior.module, &mut floats);
         Content {
             floats,

@@ -21,6 +21,10 @@
 //! paper's Constant has neither; the Gaussian policy's log-std is learned through D̂), and K = 4
 //! critics where the official code has 2. The closed-form KL(π ‖ β) is still reported in
 //! `metrics.csv`, as for every algorithm.
+//!
+//! The critics are `crate::parts::Critics`: burn's autodiff, or on the default backend the
+//! fused CPU engine (`Critics::brac_side`; the actor's view on min_k Q_k as CQL's,
+//! `crate::parts::fused_min_view`). `tests/learners/brac.rs` checks both engines agree.
 
 use crate::algorithm::{baseline_phase, warmup_schedule, Algorithm, Content, Noise, UpdateStats};
 use crate::config::{Algo, BracVariant, TrainConfig};
@@ -28,8 +32,9 @@ use crate::gaussian;
 use crate::models::{export, PolicyExport};
 use crate::monitor::{Phase, TauSchedule};
 use crate::parts::{
-    behavior_loss, mean_groups, next_side, policy_terms, read_figures, repeat_rows, update_figures,
-    BurnCritics, Ctx, Draws, NamedScalar, Policies, POLICY_FILES,
+    behavior_loss, concat_rows, fused_min_view, mean_groups, min_over_critics, next_side,
+    policy_terms, read_figures, repeat_rows, to_vec, update_figures, CriticLoss, Critics, Ctx,
+    Draws, NamedScalar, Policies, PolicyTerms, POLICY_FILES,
 };
 use crate::LearnerError;
 use anneal_datasets::sample::Batch;
@@ -61,7 +66,7 @@ pub const LOG_ALPHA: &str = "brac_log_alpha";
 pub struct Brac {
     pub ctx: Ctx,
     pub pol: Policies,
-    pub critics: BurnCritics,
+    pub critics: Critics,
     /// log α, for `BracVariant::Adaptive` (from ln `brac_alpha`).
     pub log_alpha: Option<NamedScalar>,
     /// Phase 1: `brac_behavior_updates` updates of β alone.
@@ -69,11 +74,12 @@ pub struct Brac {
 }
 
 impl Brac {
-    pub fn new(ctx: Ctx, seed: u64) -> Self {
+    /// With `fused` the critics run on the fused CPU engine.
+    pub fn new(ctx: Ctx, seed: u64, fused: bool) -> Self {
         let cfg = &ctx.cfg;
         Brac {
             pol: Policies::init(&ctx, seed),
-            critics: BurnCritics::init(&ctx, seed),
+            critics: Critics::init(&ctx, seed, fused),
             log_alpha: (cfg.brac.variant == BracVariant::Adaptive)
                 .then(|| NamedScalar::new(LOG_ALPHA, cfg.brac.alpha.max(1e-8).ln())),
             schedule: warmup_schedule(cfg.brac.behavior_updates, cfg.tau_every),
@@ -132,13 +138,7 @@ impl Brac {
             gaussian::log_prob(behavior.mean(s2_rep), behavior.log_std(), a2_n),
             n,
         );
-        let q2 = critics
-            .target
-            .forward(s2, a2)
-            .min_dim(0)
-            .squeeze_dim::<1>(0);
-        let y = ctx.bootstrap(batch, q2 - d2.mul_scalar(alpha));
-        let (critic_loss, _) = critics.td_loss(terms.s.clone(), terms.a.clone(), y);
+        let side = critics.brac_side(ctx, batch, &terms, s2, a2, d2.mul_scalar(alpha));
 
         // ── Actor: policy regularisation with D̂(s) from reparameterised samples. ──
         let s_rep = repeat_rows(terms.s.clone(), n);
@@ -152,26 +152,26 @@ impl Brac {
             gaussian::log_prob(beta_mean, beta_ls, a_n),
             n,
         );
-        let q_pi = critics
-            .no_grad()
-            .forward(terms.s.clone(), terms.a_pi.clone()); // [K, B]
-        let actor_loss = (q_pi.clone().min_dim(0).squeeze_dim::<1>(0).neg()
-            + d.clone().mul_scalar(alpha))
-        .mean();
+        let actor_loss = (side.actor_q.neg() + d.clone().mul_scalar(alpha)).mean();
 
         let figures = update_figures(
             &terms.bc_loss,
-            &critic_loss,
+            &side.critic_loss.figure(&ctx.device),
             &actor_loss,
-            q_pi,
+            side.q_pi,
             terms.kl,
             vec![d.detach().mean()],
         );
         // β is frozen now: its loss (a figure here) is left out of the sum; it takes no step.
-        let mut grads = (critic_loss + actor_loss).backward();
+        let mut grads = side.critic_loss.add_to(actor_loss).backward();
         pol.step(&mut grads);
         critics.step(&mut grads, cfg.polyak);
-        let (stats, [divergence]) = read_figures::<1>(figures);
+        let (mut stats, [divergence]) = read_figures::<1>(figures);
+        if let Some(min_q) = side.mean_min_q {
+            // The fused engine's actor loss in the graph is a surrogate with the gradient of
+            // `min_k Q_k(s, ã)`; the figure is the value of the real one.
+            stats.actor_loss = -min_q + alpha * divergence;
+        }
         if let Some(s) = self.log_alpha.as_mut() {
             let g = alpha_dual_grad(alpha, cfg.brac.epsilon, divergence);
             s.adam
@@ -231,7 +231,7 @@ impl Algorithm for Brac {
     }
     fn save(&self, dir: &Path) -> Result<(), LearnerError> {
         self.pol.save(dir)?;
-        self.critics.save(dir)?;
+        self.critics.save(&self.ctx, dir)?;
         match &self.log_alpha {
             Some(s) => s.save(dir),
             None => Ok(()),
@@ -239,7 +239,7 @@ impl Algorithm for Brac {
     }
     fn load(&mut self, dir: &Path) -> Result<(), LearnerError> {
         self.pol.load(dir)?;
-        self.critics.load(dir)?;
+        self.critics.load(&self.ctx, dir)?;
         match &mut self.log_alpha {
             Some(s) => s.load(dir),
             None => Ok(()),
@@ -257,7 +257,7 @@ impl Algorithm for Brac {
     fn content(&self) -> Content {
         let mut floats = Vec::new();
         self.pol.push_floats(&mut floats);
-        self.critics.push_floats(&mut floats);
+        self.critics.push_floats(&self.ctx, &mut floats);
         Content {
             floats,
             scalars: self
@@ -265,6 +265,85 @@ impl Algorithm for Brac {
                 .iter()
                 .map(|s| (LOG_ALPHA, s.adam.value))
                 .collect(),
+        }
+    }
+}
+
+/// BRAC's critic side of one update (after the behavior phase).
+struct BracSide {
+    /// `Σ_k mean (Q_k(s, a) − y)²`: in the graph (burn), or its value (fused, stepped).
+    critic_loss: CriticLoss,
+    /// `Q_k(s, ã)` before the critics' step, `[K, B]`, outside the graph (the figures).
+    q_pi: Tensor<2>,
+    /// The actor's term: `min_k Q_k(s, ã)` through a no-grad view (burn), or the surrogate
+    /// `ã · ∂ min_k Q_k / ∂a` with its gradient (fused).
+    actor_q: Tensor<1>,
+    /// The fused engine's `mean_b min_k Q_k(s, ã)`, the value its surrogate stands for.
+    mean_min_q: Option<f64>,
+}
+
+impl Critics {
+    /// The value penalty's TD step, `y = r + γ (1 − terminal) (min_k Q̄_k(s', a') − penalty)`
+    /// with `penalty = α D̂(s')` (plain `[B]`), and the critics at ã before their step.
+    fn brac_side(
+        &mut self,
+        ctx: &Ctx,
+        batch: &Batch,
+        terms: &PolicyTerms,
+        s2: Tensor<2>,
+        a2: Tensor<2>,
+        penalty: Tensor<1>,
+    ) -> BracSide {
+        match self {
+            Critics::Burn(c) => {
+                let q2 = c.target.forward(s2, a2).min_dim(0).squeeze_dim::<1>(0);
+                let y = ctx.bootstrap(batch, q2 - penalty);
+                let (critic_loss, _) = c.td_loss(terms.s.clone(), terms.a.clone(), y);
+                let q_pi = c.no_grad().forward(terms.s.clone(), terms.a_pi.clone()); // [K, B]
+                BracSide {
+                    critic_loss: CriticLoss::InGraph(critic_loss),
+                    actor_q: q_pi.clone().min_dim(0).squeeze_dim::<1>(0),
+                    q_pi,
+                    mean_min_q: None,
+                }
+            }
+            Critics::Fused(f) => {
+                let (b, od, ad) = (batch.size, ctx.obs_dim, ctx.act_dim);
+                let k = f.num_critics();
+                let x2 = concat_rows(&batch.next_obs, od, &to_vec(a2), ad, b);
+                let q2 = min_over_critics(&f.forward_all(&x2, b, true), k);
+                let pen = to_vec(penalty);
+                let gamma = ctx.cfg.gamma as f32;
+                let y: Vec<f32> = (0..b)
+                    .map(|i| {
+                        batch.rewards[i] + gamma * (1.0 - batch.terminal[i]) * (q2[i] - pen[i])
+                    })
+                    .collect();
+                // The actor's view before the step, then the step.
+                let (q_pi, actor_q) = fused_min_view(f, ctx, batch, &terms.a_pi, true);
+                let x = concat_rows(&batch.obs, od, &batch.actions, ad, b);
+                let losses = f.train_step_with(&x, b, &Critics::fused_adam(ctx), |_, q, dq| {
+                    let mut loss = 0.0f64;
+                    for r in 0..b {
+                        let d = q[r] - y[r];
+                        loss += (d as f64) * (d as f64);
+                        dq[r] = 2.0 * d / b as f32;
+                    }
+                    loss / b as f64
+                });
+                let min_q = min_over_critics(&q_pi, k);
+                let mean_min_q = min_q.iter().map(|&x| x as f64).sum::<f64>() / b as f64;
+                let q_pi = Tensor::from_inner(Tensor::<2>::from_data(
+                    TensorData::new(q_pi, [k, b]),
+                    &ctx.plain,
+                ));
+                BracSide {
+                    critic_loss: CriticLoss::Stepped(losses.iter().sum()),
+                    q_pi,
+                    actor_q,
+                    mean_min_q: Some(mean_min_q),
+                }
+            }
         }
     }
 }

@@ -34,9 +34,9 @@ use crate::models::{export, PolicyExport};
 use crate::monitor::{Phase, TauSchedule};
 pub use crate::parts::ScalarAdam;
 use crate::parts::{
-    concat_rows, ensemble_figures, next_side, policy_terms, read_figures, read_json, repeat_rows,
-    to_vec, update_figures, write_json, CriticLoss, Critics, Ctx, NextSide, Policies, PolicyTerms,
-    QAtPi, POLICY_FILES,
+    concat_rows, ensemble_figures, fused_min_view, min_over_critics, next_side, policy_terms,
+    read_figures, read_json, repeat_rows, to_vec, update_figures, write_json, CriticLoss, Critics,
+    Ctx, NextSide, Policies, PolicyTerms, QAtPi, POLICY_FILES,
 };
 use crate::LearnerError;
 use anneal_datasets::sample::Batch;
@@ -296,14 +296,6 @@ impl Cql {
     }
 }
 
-/// `min_k q_{k, r}` of a k-major `[K × B]` for each row r.
-fn min_over_critics(q: &[f32], k: usize) -> Vec<f32> {
-    let b = q.len() / k;
-    (0..b)
-        .map(|r| (0..k).map(|c| q[c * b + r]).fold(f32::INFINITY, f32::min))
-        .collect()
-}
-
 /// CQL's calls on the critic ensemble, one per engine.
 impl Critics {
     /// The critics' part of one CQL update: the TD target `y = r + γ (1 − terminal) min_k
@@ -394,22 +386,7 @@ impl Critics {
                     .map(|i| batch.rewards[i] + gamma * (1.0 - batch.terminal[i]) * q2[i])
                     .collect();
                 // The actor's view, before the critics' step: ∂ min_k Q_k / ∂a at ã.
-                let a_pi = to_vec(terms.a_pi.clone().inner());
-                let x_pi = concat_rows(&batch.obs, od, &a_pi, ad, b);
-                let q_pi = f.forward_all(&x_pi, b, false);
-                let actor_q = if actor_grad {
-                    let mut w = vec![0.0f32; k * b];
-                    for r in 0..b {
-                        let best = (0..k)
-                            .min_by(|&c, &d| q_pi[c * b + r].total_cmp(&q_pi[d * b + r]))
-                            .expect("K ≥ 1");
-                        w[best * b + r] = 1.0;
-                    }
-                    let g = ctx.tensor2(&f.input_grad(&x_pi, b, od, &w), b, ad, &ctx.device);
-                    terms.a_pi.clone().mul(g).sum_dim(1).squeeze_dim::<1>(1)
-                } else {
-                    Tensor::zeros([b], &ctx.device)
-                };
+                let (q_pi, actor_q) = fused_min_view(f, ctx, batch, &terms.a_pi, actor_grad);
                 // The data's rows, then every proposal row (kind, state, sample) at its state.
                 let kinds = props.kinds.len();
                 let obs_rep = to_vec(props.s_rep.clone());

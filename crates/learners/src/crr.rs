@@ -26,6 +26,7 @@
 
 use crate::algorithm::{baseline_phase, warmup_schedule, Algorithm, Content, Noise, UpdateStats};
 use crate::config::{Algo, TrainConfig};
+use crate::fused::FusedCritics;
 use crate::gaussian;
 use crate::models::{export, PolicyExport};
 use crate::monitor::{Phase, TauSchedule};
@@ -75,6 +76,20 @@ pub(crate) struct CriticSide {
     pub(crate) q_samples: Tensor<2>,
     /// `Q_k(s, ã)` at π's reparameterised sample, plain `[K, B]`, when asked for.
     pub(crate) q_pi: Option<Tensor<2>>,
+    /// With [`Want::ActorGrad`]: the actor's term `mean_k Q_k(s, ã)` through a no-grad view
+    /// (burn), or the surrogate `ã · ∂ mean_k Q_k / ∂a` with its gradient (fused).
+    pub(crate) actor_q: Option<Tensor<1>>,
+    /// The fused engine's `mean Q(s, ã)`, the value its surrogate stands for.
+    pub(crate) mean_q_pi: Option<f64>,
+}
+
+/// What the critic side computes at ã besides the TD step and the advantage's baseline.
+#[derive(Clone, Copy, PartialEq, Eq)]
+pub(crate) enum Want {
+    /// `Q_k(s, ã)` for the figures (CRR).
+    QAtPi,
+    /// `Q_k(s, ã)` and the actor's term through the critics (ABM's SVG(0)).
+    ActorGrad,
 }
 
 /// The critics' TD loss on the mean of the target critics at `a' ~ π(·|s')`, and the critics
@@ -128,6 +143,8 @@ pub(crate) fn critic_side(
         q_data: q.detach().inner().mean_dim(0).squeeze_dim::<1>(0),
         q_samples,
         q_pi,
+        actor_q: None,
+        mean_q_pi: None,
     }
 }
 
@@ -168,8 +185,10 @@ fn baseline_rows(
 }
 
 impl Critics {
-    /// CRR's critic side ([`critic_side`]) on either engine, with Q at ã.
-    fn crr_side(
+    /// CRR's and ABM's critic side ([`critic_side`]) on either engine, with what `want` asks
+    /// for at ã.
+    #[allow(clippy::too_many_arguments)] // the parts of one update, each used
+    pub(crate) fn crr_side(
         &mut self,
         ctx: &Ctx,
         pol: &Policies,
@@ -177,29 +196,29 @@ impl Critics {
         noise: &Noise,
         terms: &PolicyTerms,
         m: usize,
+        want: Want,
     ) -> CriticSide {
         let f = match self {
-            Critics::Burn(c) => return critic_side(ctx, pol, c, batch, noise, terms, m, true),
+            Critics::Burn(c) if want == Want::QAtPi => {
+                return critic_side(ctx, pol, c, batch, noise, terms, m, true)
+            }
+            Critics::Burn(c) => {
+                let mut side = critic_side(ctx, pol, c, batch, noise, terms, m, false);
+                let q_pi = c.no_grad().forward(terms.s.clone(), terms.a_pi.clone()); // [K, B]
+                side.actor_q = Some(q_pi.clone().mean_dim(0).squeeze_dim::<1>(0));
+                side.q_pi = Some(q_pi.detach().inner());
+                return side;
+            }
             Critics::Fused(f) => f,
         };
+        if want == Want::ActorGrad {
+            return fused_actor_side(f, ctx, pol, batch, noise, terms, m);
+        }
         let (b, od, ad) = (batch.size, ctx.obs_dim, ctx.act_dim);
         let k = f.num_critics();
         let p = ctx.plain.clone();
         // ── y = r + γ (1 − terminal) mean_k Q̄_k(s', a'). ──
-        let next = next_side(
-            ctx,
-            &pol.actor.module,
-            &pol.behavior.module,
-            batch,
-            noise,
-            Phase::BehaviorCloning,
-        );
-        let x2 = concat_rows(&batch.next_obs, od, &to_vec(next.a2), ad, b);
-        let q2 = f.target_mean(&x2);
-        let gamma = ctx.cfg.gamma as f32;
-        let y: Vec<f32> = (0..b)
-            .map(|i| batch.rewards[i] + gamma * (1.0 - batch.terminal[i]) * q2[i])
-            .collect();
+        let y = fused_td_target(f, ctx, pol, batch, noise);
         // ── The critics before their step at the m·B samples and at ã, one pass. ──
         let s = terms.s.clone().inner();
         let (s_rep, a_j) = baseline_samples(ctx, pol, &s, noise, m);
@@ -238,7 +257,76 @@ impl Critics {
             q_data: Tensor::from_data(TensorData::new(q_data, [b]), &p),
             q_samples: Tensor::from_data(TensorData::new(q_samples, [b, m]), &p),
             q_pi: Some(Tensor::from_data(TensorData::new(q_pi, [k, b]), &p)),
+            actor_q: None,
+            mean_q_pi: None,
         }
+    }
+}
+
+/// `y = r + γ (1 − terminal) mean_k Q̄_k(s', a')` on the fused engine's target critics.
+fn fused_td_target(
+    f: &mut FusedCritics,
+    ctx: &Ctx,
+    pol: &Policies,
+    batch: &Batch,
+    noise: &Noise,
+) -> Vec<f32> {
+    let (b, od, ad) = (batch.size, ctx.obs_dim, ctx.act_dim);
+    let next = next_side(
+        ctx,
+        &pol.actor.module,
+        &pol.behavior.module,
+        batch,
+        noise,
+        Phase::BehaviorCloning,
+    );
+    let x2 = concat_rows(&batch.next_obs, od, &to_vec(next.a2), ad, b);
+    let q2 = f.target_mean(&x2);
+    let gamma = ctx.cfg.gamma as f32;
+    (0..b)
+        .map(|i| batch.rewards[i] + gamma * (1.0 - batch.terminal[i]) * q2[i])
+        .collect()
+}
+
+/// ABM's critic side on the fused engine: the TD target, the critics (before their step) at
+/// the m·B samples, then one pass of 2B rows that takes the critics' step on the data's rows
+/// and the actor's view at ã (`FusedCritics::train_step_and_input_grad`).
+fn fused_actor_side(
+    f: &mut FusedCritics,
+    ctx: &Ctx,
+    pol: &Policies,
+    batch: &Batch,
+    noise: &Noise,
+    terms: &PolicyTerms,
+    m: usize,
+) -> CriticSide {
+    let (b, od, ad) = (batch.size, ctx.obs_dim, ctx.act_dim);
+    let k = f.num_critics();
+    let p = ctx.plain.clone();
+    let y = fused_td_target(f, ctx, pol, batch, noise);
+    let s = terms.s.clone().inner();
+    let (s_rep, a_j) = baseline_samples(ctx, pol, &s, noise, m);
+    let x_j = concat_rows(&to_vec(s_rep), od, &to_vec(a_j), ad, b * m);
+    let q_j = f.forward_all(&x_j, b * m, false);
+    let mut q_samples = vec![0.0f32; b * m];
+    for c in 0..k {
+        for (acc, q) in q_samples.iter_mut().zip(&q_j[c * b * m..(c + 1) * b * m]) {
+            *acc += q / k as f32;
+        }
+    }
+    let x = concat_rows(&batch.obs, od, &batch.actions, ad, b);
+    let x_pi = concat_rows(&batch.obs, od, &to_vec(terms.a_pi.clone().inner()), ad, b);
+    let (loss, q_pi, g) = f.train_step_and_input_grad(&x, &y, &x_pi, od, &Critics::fused_adam(ctx));
+    let q_data = f.last_mean(b);
+    let g = ctx.tensor2(&g, b, ad, &ctx.device);
+    let mean_q_pi = q_pi.iter().map(|&x| x as f64).sum::<f64>() / q_pi.len() as f64;
+    CriticSide {
+        critic_loss: CriticLoss::Stepped(loss),
+        q_data: Tensor::from_data(TensorData::new(q_data, [b]), &p),
+        q_samples: Tensor::from_data(TensorData::new(q_samples, [b, m]), &p),
+        q_pi: Some(Tensor::from_data(TensorData::new(q_pi, [k, b]), &p)),
+        actor_q: Some(terms.a_pi.clone().mul(g).sum_dim(1).squeeze_dim::<1>(1)),
+        mean_q_pi: Some(mean_q_pi),
     }
 }
 
@@ -272,7 +360,15 @@ impl Crr {
             noise,
             true,
         );
-        let side = critics.crr_side(ctx, pol, batch, noise, &terms, ctx.cfg.crr.samples);
+        let side = critics.crr_side(
+            ctx,
+            pol,
+            batch,
+            noise,
+            &terms,
+            ctx.cfg.crr.samples,
+            Want::QAtPi,
+        );
         let f = crr_weights(
             side.q_data,
             side.q_samples,

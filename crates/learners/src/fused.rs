@@ -551,6 +551,16 @@ impl FusedCritics {
         (losses.iter().sum(), q_pi, self.summed_input_grad(bsz, from))
     }
 
+    /// `mean_k Q_k` at the first `rows` rows of the last forward pass (after
+    /// [`Self::train_step_and_input_grad`]: the data's rows, before the step).
+    pub fn last_mean(&self, rows: usize) -> Vec<f32> {
+        let last = self.sizes.len() - 2;
+        let k = self.critics.len() as f32;
+        (0..rows)
+            .map(|r| self.critics.iter().map(|c| c.h[last][r]).sum::<f32>() / k)
+            .collect()
+    }
+
     /// Every critic's output at the first `rows` rows of its last forward pass, k-major.
     fn outputs(&self, rows: usize) -> Vec<f32> {
         let last = self.sizes.len() - 2;

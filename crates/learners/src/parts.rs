@@ -291,7 +291,7 @@ impl BurnCritics {
 }
 
 /// A critic ensemble on one of two engines, for the algorithms whose critics the fused engine
-/// serves (the continuation family, CQL and CRR). Both give the same math (`tests/learners/
+/// serves (the continuation family, CQL, CRR, ABM and BRAC). Both give the same math (`tests/learners/
 /// continuation.rs` and `tests/learners/cql.rs` check them against each other update by
 /// update); each keeps its own arithmetic, so each engine's numbers are its own. Each algorithm
 /// writes its own calls on it (`impl Critics` in its module); the checkpoint files, the modules
@@ -398,8 +398,8 @@ impl Critics {
                         dir,
                         format!(
                             "{FUSED_STATE} is missing (was the run trained with another \
-                             --backend? A CQL or CRR run from before its critics ran on the \
-                             fused engine resumes with --backend flex)"
+                             --backend? A CQL, CRR, ABM or BRAC run from before its critics ran \
+                             on the fused engine resumes with --backend flex)"
                         ),
                     )
                 })?)
@@ -415,6 +415,45 @@ impl Critics {
             }
         }
     }
+}
+
+/// The fused engine's view of the critics at π's sample ã, before their step, for an actor
+/// that maximises `min_k Q_k(s, ã)` (CQL, BRAC): every critic's value, k-major `[K × B]`, and
+/// the surrogate `ã · ∂ min_k Q_k / ∂a` per row `[B]` (autodiff), whose gradient by θ is that
+/// of `min_k Q_k(s, ã)` (zeros, and no backward pass, without `with_grad`).
+pub fn fused_min_view(
+    f: &mut FusedCritics,
+    ctx: &Ctx,
+    batch: &Batch,
+    a_pi: &Tensor<2>,
+    with_grad: bool,
+) -> (Vec<f32>, Tensor<1>) {
+    let (b, od, ad) = (batch.size, ctx.obs_dim, ctx.act_dim);
+    let k = f.num_critics();
+    let x_pi = concat_rows(&batch.obs, od, &to_vec(a_pi.clone().inner()), ad, b);
+    let q_pi = f.forward_all(&x_pi, b, false);
+    let actor_q = if with_grad {
+        let mut w = vec![0.0f32; k * b];
+        for r in 0..b {
+            let best = (0..k)
+                .min_by(|&c, &d| q_pi[c * b + r].total_cmp(&q_pi[d * b + r]))
+                .expect("K ≥ 1");
+            w[best * b + r] = 1.0;
+        }
+        let g = ctx.tensor2(&f.input_grad(&x_pi, b, od, &w), b, ad, &ctx.device);
+        a_pi.clone().mul(g).sum_dim(1).squeeze_dim::<1>(1)
+    } else {
+        Tensor::zeros([b], &ctx.device)
+    };
+    (q_pi, actor_q)
+}
+
+/// `min_k q_{k, r}` of a k-major `[K × B]` for each row r.
+pub fn min_over_critics(q: &[f32], k: usize) -> Vec<f32> {
+    let b = q.len() / k;
+    (0..b)
+        .map(|r| (0..k).map(|c| q[c * b + r]).fold(f32::INFINITY, f32::min))
+        .collect()
 }
 
 /// `Q_k(s, ã)`, `[K, B]`.

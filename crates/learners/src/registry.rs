@@ -41,17 +41,17 @@ pub fn build(
         Algo::Bcq => Box::new(Bcq::new(ctx, seed)),
         Algo::Bear => Box::new(Bear::new(ctx, seed)),
         Algo::Crr => Box::new(Crr::new(ctx, seed, fused)),
-        Algo::Abm => Box::new(Abm::new(ctx, seed)),
-        Algo::Brac => Box::new(Brac::new(ctx, seed)),
+        Algo::Abm => Box::new(Abm::new(ctx, seed, fused)),
+        Algo::Brac => Box::new(Brac::new(ctx, seed, fused)),
     }
 }
 
 /// Whether `algo`'s critics run on the fused CPU engine with the `fused` backend: the
-/// continuation family's (not BC, which has none), CQL's and CRR's.
+/// continuation family's (not BC, which has none), CQL's, CRR's, ABM's and BRAC's.
 pub fn has_fused_critics(algo: Algo) -> bool {
     matches!(
         algo,
-        Algo::Continuation | Algo::Constant | Algo::Cql | Algo::Crr
+        Algo::Continuation | Algo::Constant | Algo::Cql | Algo::Crr | Algo::Abm | Algo::Brac
     )
 }
 

@@ -40,19 +40,6 @@ pub struct BenchScalingArgs {
     pub threads: Option<usize>,
 }
 
-/// The matmul FLOPs of one continuation update at `cfg`'s sizes (as `bench train` counts).
-fn flops(obs: usize, act: usize, cfg: &TrainConfig) -> f64 {
-    let mut sizes = vec![obs + act];
-    sizes.extend(&cfg.critic_hidden);
-    sizes.push(1);
-    let fwd: usize = sizes
-        .windows(2)
-        .map(|w| 2 * cfg.batch_size * w[0] * w[1])
-        .sum::<usize>()
-        * cfg.num_critics;
-    6.0 * fwd as f64
-}
-
 fn parse_list(s: &str, what: &str) -> Result<Vec<usize>> {
     s.split(',')
         .map(|v| {
@@ -72,14 +59,7 @@ pub fn run(a: BenchScalingArgs) -> Result<()> {
         .split(';')
         .map(|w| parse_list(w, "--widths"))
         .collect::<Result<_>>()?;
-    let peers: Vec<Peer> = if a.peers.trim() == "none" {
-        Vec::new()
-    } else {
-        a.peers
-            .split(',')
-            .map(|p| p.trim().parse::<Peer>().map_err(anyhow::Error::msg))
-            .collect::<Result<_>>()?
-    };
+    let peers = bench_train::parse_peers(&a.peers)?;
     if let Some(p) = peers.iter().find(|p| !p.has(Algo::Continuation)) {
         anyhow::bail!("the {} peer has no continuation update", p.name());
     }
@@ -97,7 +77,7 @@ pub fn run(a: BenchScalingArgs) -> Result<()> {
                 critic_hidden: w.clone(),
                 ..TrainConfig::default()
             };
-            let fl = flops(obs, act, &cfg);
+            let fl = bench_train::flops_per_update(obs, act, &cfg, Algo::Continuation);
             // A first estimate of the rate sets the update count of every timing.
             let est =
                 bench_train::measure(Algo::Continuation, Backend::Fused, obs, act, &cfg, 1, 2)

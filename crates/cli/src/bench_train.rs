@@ -146,7 +146,7 @@ pub struct BenchTrainArgs {
 /// forward), the target critics' forward on (s', a') (1×), the actor's pass through the
 /// critics with the input gradient only (≈ 2×).
 /// For CQL the trained pass covers the batch and its 3N proposals per state.
-fn flops_per_update(obs: usize, act: usize, cfg: &TrainConfig, algo: Algo) -> f64 {
+pub(crate) fn flops_per_update(obs: usize, act: usize, cfg: &TrainConfig, algo: Algo) -> f64 {
     let mut sizes = vec![obs + act];
     sizes.extend(&cfg.critic_hidden);
     sizes.push(1);
@@ -274,6 +274,16 @@ fn atari_peer(
     v["updates_per_s"]
         .as_f64()
         .ok_or_else(|| "Atari peer output has no updates_per_s".into())
+}
+
+/// `--peers`: comma-separated peer names, or `none`.
+pub(crate) fn parse_peers(s: &str) -> Result<Vec<Peer>> {
+    if s.trim() == "none" {
+        return Ok(Vec::new());
+    }
+    s.split(',')
+        .map(|p| p.trim().parse::<Peer>().map_err(anyhow::Error::msg))
+        .collect()
 }
 
 /// The repository root: the `anneal` package is the workspace root (Cargo.toml).
@@ -404,14 +414,7 @@ pub fn run(args: BenchTrainArgs) -> Result<()> {
         .split(',')
         .map(|a| a.trim().parse::<Algo>().map_err(anyhow::Error::msg))
         .collect::<Result<_>>()?;
-    let peers: Vec<Peer> = if args.peers.trim() == "none" {
-        Vec::new()
-    } else {
-        args.peers
-            .split(',')
-            .map(|p| p.trim().parse::<Peer>().map_err(anyhow::Error::msg))
-            .collect::<Result<_>>()?
-    };
+    let peers = parse_peers(&args.peers)?;
     if let Some(a) = algos.iter().find(|a| matches!(a, Algo::Constant)) {
         anyhow::bail!(
             "bench train measures continuation, bc and the baselines cql, bcq, bear, crr, abm, \

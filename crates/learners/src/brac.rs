@@ -323,13 +323,7 @@ impl Critics {
                 let (q_pi, actor_q) = fused_min_view(f, ctx, batch, &terms.a_pi, true);
                 let x = concat_rows(&batch.obs, od, &batch.actions, ad, b);
                 let losses = f.train_step_with(&x, b, &Critics::fused_adam(ctx), |_, q, dq| {
-                    let mut loss = 0.0f64;
-                    for r in 0..b {
-                        let d = q[r] - y[r];
-                        loss += (d as f64) * (d as f64);
-                        dq[r] = 2.0 * d / b as f32;
-                    }
-                    loss / b as f64
+                    crate::fused::td_loss_grad(q, &y, dq)
                 });
                 let min_q = min_over_critics(&q_pi, k);
                 let mean_min_q = min_q.iter().map(|&x| x as f64).sum::<f64>() / b as f64;

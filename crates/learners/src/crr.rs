@@ -26,7 +26,7 @@
 
 use crate::algorithm::{baseline_phase, warmup_schedule, Algorithm, Content, Noise, UpdateStats};
 use crate::config::{Algo, TrainConfig};
-use crate::fused::FusedCritics;
+use crate::fused::{td_loss_grad, FusedCritics};
 use crate::gaussian;
 use crate::models::{export, PolicyExport};
 use crate::monitor::{Phase, TauSchedule};
@@ -226,34 +226,19 @@ impl Critics {
         let rows = b * m + b;
         let x_all = concat_rows(&to_vec(s_all), od, &to_vec(a_all), ad, rows);
         let q_all = f.forward_all(&x_all, rows, false); // k-major [K × rows]
-        let mut q_samples = vec![0.0f32; b * m];
+        let q_samples = mean_over_critics(&q_all, k, rows, b * m);
         let mut q_pi = vec![0.0f32; k * b];
         for c in 0..k {
-            let qc = &q_all[c * rows..(c + 1) * rows];
-            for (acc, q) in q_samples.iter_mut().zip(&qc[..b * m]) {
-                *acc += q / k as f32;
-            }
-            q_pi[c * b..(c + 1) * b].copy_from_slice(&qc[b * m..]);
+            q_pi[c * b..(c + 1) * b].copy_from_slice(&q_all[c * rows + b * m..(c + 1) * rows]);
         }
         // ── The step on Σ_k mean (Q_k(s, a) − y)², with Q_k(s, a) before it. ──
         let x = concat_rows(&batch.obs, od, &batch.actions, ad, b);
         let per_critic = f.train_step_with(&x, b, &Critics::fused_adam(ctx), |_, q, dq| {
-            let mut loss = 0.0f64;
-            for r in 0..b {
-                let d = q[r] - y[r];
-                loss += (d as f64) * (d as f64);
-                dq[r] = 2.0 * d / b as f32;
-            }
-            (loss / b as f64, q.to_vec())
+            td_loss_grad(q, &y, dq)
         });
-        let mut q_data = vec![0.0f32; b];
-        for (_, q) in &per_critic {
-            for (acc, v) in q_data.iter_mut().zip(q) {
-                *acc += v / k as f32;
-            }
-        }
+        let q_data = f.last_mean(b);
         CriticSide {
-            critic_loss: CriticLoss::Stepped(per_critic.iter().map(|(l, _)| l).sum()),
+            critic_loss: CriticLoss::Stepped(per_critic.iter().sum()),
             q_data: Tensor::from_data(TensorData::new(q_data, [b]), &p),
             q_samples: Tensor::from_data(TensorData::new(q_samples, [b, m]), &p),
             q_pi: Some(Tensor::from_data(TensorData::new(q_pi, [k, b]), &p)),
@@ -261,6 +246,17 @@ impl Critics {
             mean_q_pi: None,
         }
     }
+}
+
+/// `mean_k q_{k, r}` of the first `first` rows of a k-major `[K × rows]`.
+fn mean_over_critics(q: &[f32], k: usize, rows: usize, first: usize) -> Vec<f32> {
+    let mut out = vec![0.0f32; first];
+    for c in 0..k {
+        for (acc, v) in out.iter_mut().zip(&q[c * rows..c * rows + first]) {
+            *acc += v / k as f32;
+        }
+    }
+    out
 }
 
 /// `y = r + γ (1 − terminal) mean_k Q̄_k(s', a')` on the fused engine's target critics.
@@ -307,13 +303,7 @@ fn fused_actor_side(
     let s = terms.s.clone().inner();
     let (s_rep, a_j) = baseline_samples(ctx, pol, &s, noise, m);
     let x_j = concat_rows(&to_vec(s_rep), od, &to_vec(a_j), ad, b * m);
-    let q_j = f.forward_all(&x_j, b * m, false);
-    let mut q_samples = vec![0.0f32; b * m];
-    for c in 0..k {
-        for (acc, q) in q_samples.iter_mut().zip(&q_j[c * b * m..(c + 1) * b * m]) {
-            *acc += q / k as f32;
-        }
-    }
+    let q_samples = mean_over_critics(&f.forward_all(&x_j, b * m, false), k, b * m, b * m);
     let x = concat_rows(&batch.obs, od, &batch.actions, ad, b);
     let x_pi = concat_rows(&batch.obs, od, &to_vec(terms.a_pi.clone().inner()), ad, b);
     let (loss, q_pi, g) = f.train_step_and_input_grad(&x, &y, &x_pi, od, &Critics::fused_adam(ctx));

@@ -353,6 +353,19 @@ fn polyak_into(t: &mut [f32], o: &[f32], rho: f32) {
     body(t, o, rho)
 }
 
+/// One critic's TD loss `mean_b (q_b − y_b)²` over the rows of `y`, and its gradient by the
+/// critic's outputs into `dq` (`2 (q_b − y_b) / B`).
+pub fn td_loss_grad(q: &[f32], y: &[f32], dq: &mut [f32]) -> f64 {
+    let b = y.len();
+    let mut loss = 0.0f64;
+    for ((d_out, &qr), &yr) in dq[..b].iter_mut().zip(&q[..b]).zip(y) {
+        let d = qr - yr;
+        loss += (d as f64) * (d as f64);
+        *d_out = 2.0 * d / b as f32;
+    }
+    loss / b as f64
+}
+
 /// The K critics, their targets and Adam state, for batches of `batch` rows.
 #[derive(Clone)]
 pub struct FusedCritics {
@@ -503,8 +516,6 @@ impl FusedCritics {
     /// rows only, the input gradient π's rows only, and every row sees the weights before the
     /// step. Returns (the critic loss before the step, `Q_k(x_pi)` k-major `[K × B]`,
     /// `∂ mean_k Q_k / ∂x_pi` at columns `from..`, `[B × (in − from)]`).
-    // Rows index three arrays at once (`q`, `y`, `dq`).
-    #[allow(clippy::needless_range_loop)]
     pub fn train_step_and_input_grad(
         &mut self,
         x: &[f32],
@@ -530,16 +541,11 @@ impl FusedCritics {
             .map(|c| {
                 c.forward(&both, 2 * bsz, &sizes, false);
                 let (q, dq) = (&c.h[last], &mut c.dz[last]);
-                let mut loss = 0.0f64;
-                for r in 0..bsz {
-                    let d = q[r] - y[r];
-                    loss += (d as f64) * (d as f64);
-                    dq[r] = 2.0 * d / bsz as f32;
-                }
+                let loss = td_loss_grad(q, &y[..bsz], dq);
                 dq[bsz..2 * bsz].fill(1.0 / k);
                 c.backward(&both, 2 * bsz, &sizes, bsz, Some(bsz));
                 c.adam(opt, step);
-                loss / bsz as f64
+                loss
             })
             .collect();
         self.stacked = both;

@@ -313,12 +313,8 @@ impl Critics {
                 let x2 = concat_rows(&batch.next_obs, od, &to_vec(a2), ad, b);
                 let q2 = min_over_critics(&f.forward_all(&x2, b, true), k);
                 let pen = to_vec(penalty);
-                let gamma = ctx.cfg.gamma as f32;
-                let y: Vec<f32> = (0..b)
-                    .map(|i| {
-                        batch.rewards[i] + gamma * (1.0 - batch.terminal[i]) * (q2[i] - pen[i])
-                    })
-                    .collect();
+                let v: Vec<f32> = q2.iter().zip(&pen).map(|(q, p)| q - p).collect();
+                let y = ctx.bootstrap_numbers(batch, &v);
                 // The actor's view before the step, then the step.
                 let (q_pi, actor_q) = fused_min_view(f, ctx, batch, &terms.a_pi, true);
                 let x = concat_rows(&batch.obs, od, &batch.actions, ad, b);

@@ -286,15 +286,10 @@ impl Critics {
                 let kl2 = next.kl.map(|(_, k)| to_vec(k));
                 let x2 = concat_rows(&batch.next_obs, od, &to_vec(next.a2), ad, b);
                 let q2 = f.target_mean(&x2);
-                let gamma = ctx.cfg.gamma as f32;
-                Target::Numbers(
-                    (0..b)
-                        .map(|i| {
-                            let v = q2[i] - kl2.as_ref().map_or(0.0, |k| tau_v * k[i]);
-                            batch.rewards[i] + gamma * (1.0 - batch.terminal[i]) * v
-                        })
-                        .collect(),
-                )
+                let v: Vec<f32> = (0..b)
+                    .map(|i| q2[i] - kl2.as_ref().map_or(0.0, |k| tau_v * k[i]))
+                    .collect();
+                Target::Numbers(ctx.bootstrap_numbers(batch, &v))
             }
         }
     }
@@ -328,9 +323,8 @@ impl Critics {
                 let x = concat_rows(&batch.obs, od, &batch.actions, ad, b);
                 let (loss, q_pi, g) =
                     f.train_step_and_input_grad(&x, &y, &x_pi, od, &Critics::fused_adam(ctx));
-                let g = ctx.tensor2(&g, b, ad, &ctx.device);
                 let view = ActorView {
-                    objective: t.a_pi.clone().mul(g).sum_dim(1).squeeze_dim::<1>(1),
+                    objective: ctx.actor_surrogate(&t.a_pi, &g),
                     q: QAtPi::Numbers(q_pi, f.num_critics()),
                 };
                 (view, CriticLoss::Stepped(loss))

@@ -381,10 +381,7 @@ impl Critics {
                 // The TD target through the target critics.
                 let x2 = concat_rows(&batch.next_obs, od, &to_vec(next.a2), ad, b);
                 let q2 = min_over_critics(&f.forward_all(&x2, b, true), k);
-                let gamma = cfg.gamma as f32;
-                let y: Vec<f32> = (0..b)
-                    .map(|i| batch.rewards[i] + gamma * (1.0 - batch.terminal[i]) * q2[i])
-                    .collect();
+                let y = ctx.bootstrap_numbers(batch, &q2);
                 // The actor's view, before the critics' step: ∂ min_k Q_k / ∂a at ã.
                 let (q_pi, actor_q) = fused_min_view(f, ctx, batch, &terms.a_pi, actor_grad);
                 // The data's rows, then every proposal row (kind, state, sample) at its state.

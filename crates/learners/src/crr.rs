@@ -31,8 +31,9 @@ use crate::gaussian;
 use crate::models::{export, PolicyExport};
 use crate::monitor::{Phase, TauSchedule};
 use crate::parts::{
-    concat_rows, next_side, policy_terms, read_figures, repeat_rows, to_vec, update_figures,
-    BurnCritics, CriticLoss, Critics, Ctx, Draws, Policies, PolicyTerms, POLICY_FILES,
+    concat_rows, ensemble_figures, next_side, policy_terms, read_figures, repeat_rows, to_vec,
+    update_figures, BurnCritics, CriticLoss, Critics, Ctx, Draws, Policies, PolicyTerms,
+    POLICY_FILES,
 };
 use crate::LearnerError;
 use anneal_datasets::sample::Batch;
@@ -277,11 +278,7 @@ fn fused_td_target(
         Phase::BehaviorCloning,
     );
     let x2 = concat_rows(&batch.next_obs, od, &to_vec(next.a2), ad, b);
-    let q2 = f.target_mean(&x2);
-    let gamma = ctx.cfg.gamma as f32;
-    (0..b)
-        .map(|i| batch.rewards[i] + gamma * (1.0 - batch.terminal[i]) * q2[i])
-        .collect()
+    ctx.bootstrap_numbers(batch, &f.target_mean(&x2))
 }
 
 /// ABM's critic side on the fused engine: the TD target, the critics (before their step) at
@@ -308,14 +305,13 @@ fn fused_actor_side(
     let x_pi = concat_rows(&batch.obs, od, &to_vec(terms.a_pi.clone().inner()), ad, b);
     let (loss, q_pi, g) = f.train_step_and_input_grad(&x, &y, &x_pi, od, &Critics::fused_adam(ctx));
     let q_data = f.last_mean(b);
-    let g = ctx.tensor2(&g, b, ad, &ctx.device);
-    let mean_q_pi = q_pi.iter().map(|&x| x as f64).sum::<f64>() / q_pi.len() as f64;
+    let (mean_q_pi, _) = ensemble_figures(&q_pi, k);
     CriticSide {
         critic_loss: CriticLoss::Stepped(loss),
         q_data: Tensor::from_data(TensorData::new(q_data, [b]), &p),
         q_samples: Tensor::from_data(TensorData::new(q_samples, [b, m]), &p),
         q_pi: Some(Tensor::from_data(TensorData::new(q_pi, [k, b]), &p)),
-        actor_q: Some(terms.a_pi.clone().mul(g).sum_dim(1).squeeze_dim::<1>(1)),
+        actor_q: Some(ctx.actor_surrogate(&terms.a_pi, &g)),
         mean_q_pi: Some(mean_q_pi),
     }
 }

@@ -83,6 +83,23 @@ impl Ctx {
         let y = r + not_done * v.mul_scalar(self.cfg.gamma);
         Tensor::from_inner(y).detach()
     }
+
+    /// [`Self::bootstrap`] on numbers (the fused engine's): `r + γ (1 − terminal) v`, `[B]`.
+    pub fn bootstrap_numbers(&self, batch: &Batch, v: &[f32]) -> Vec<f32> {
+        let gamma = self.cfg.gamma as f32;
+        (0..batch.size)
+            .map(|i| batch.rewards[i] + gamma * (1.0 - batch.terminal[i]) * v[i])
+            .collect()
+    }
+
+    /// The actor's surrogate term `ã · g` per row, `[B]`, for the fused engine's input
+    /// gradient `g = ∂Q/∂a` at ã (`[B × A]` numbers): its gradient by θ is that of the
+    /// critics' value the gradient was taken of.
+    pub fn actor_surrogate(&self, a_pi: &Tensor<2>, g: &[f32]) -> Tensor<1> {
+        let b = a_pi.dims()[0];
+        let g = self.tensor2(g, b, self.act_dim, &self.device);
+        a_pi.clone().mul(g).sum_dim(1).squeeze_dim::<1>(1)
+    }
 }
 
 /// A network trained by its own Adam at its own learning rate.
@@ -440,8 +457,7 @@ pub fn fused_min_view(
                 .expect("K ≥ 1");
             w[best * b + r] = 1.0;
         }
-        let g = ctx.tensor2(&f.input_grad(&x_pi, b, od, &w), b, ad, &ctx.device);
-        a_pi.clone().mul(g).sum_dim(1).squeeze_dim::<1>(1)
+        ctx.actor_surrogate(a_pi, &f.input_grad(&x_pi, b, od, &w))
     } else {
         Tensor::zeros([b], &ctx.device)
     };

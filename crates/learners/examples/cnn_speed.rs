@@ -12,16 +12,34 @@ fn main() {
     let mut net = NatureCnn::init(6, 0, &dev);
     let mut opt = AdamConfig::new().init();
     let frames: Vec<u8> = (0..b * OBS_LEN).map(|i| (i * 7 % 251) as u8).collect();
-    for it in 0..12 {
+    let mut times = Vec::new();
+    let mut adam = Vec::new();
+    for _ in 0..40 {
         let t = Instant::now();
         let x = frames_tensor(&frames, &dev);
         let q = net.forward(x);
         let loss = q.powi_scalar(2).mean();
         let mut g = loss.backward();
         let gp = GradientsParams::from_module(&mut g, &net);
+        let ta = Instant::now();
         net = opt.step(1e-4, net, gp);
-        println!("iter {it}: {:.1} ms", t.elapsed().as_secs_f64() * 1e3);
+        let _ = net.out.b.val().into_data();
+        adam.push(ta.elapsed().as_secs_f64() * 1e3);
+        times.push(t.elapsed().as_secs_f64() * 1e3);
     }
+    let mut tail = times[5..].to_vec();
+    tail.sort_by(f64::total_cmp);
+    let mut at = adam[5..].to_vec();
+    at.sort_by(f64::total_cmp);
+    println!(
+        "Adam (with its read-back), median: {:.1} ms",
+        at[at.len() / 2]
+    );
+    println!(
+        "forward+backward+Adam, median of {}: {:.1} ms",
+        tail.len(),
+        tail[tail.len() / 2]
+    );
     let t = Instant::now();
     let x = frames_tensor(&frames, &Device::flex());
     let _ = net.valid().forward(x).into_data();

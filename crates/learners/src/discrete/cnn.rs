@@ -70,11 +70,13 @@ impl Torso {
     }
     /// `[B, 3136]` for the network input of [`frames_tensor`] (conv1's im2col of the frame
     /// stacks). The same function as `Conv2d::forward` three times with a ReLU after each
-    /// (`Self::forward_conv2d`, the reference the tests compare it to), with the first layer
-    /// as one matmul on the im2col matrix that every network of an update shares: burn's
-    /// convolution lays out its input anew in each call and computes its weight gradient as a
-    /// convolution of unusual shape, which on the CPU backends cost more than the matmul.
-    /// The parameters are the `Conv2d` modules' own, so records and checkpoints are unchanged.
+    /// (`Self::forward_conv2d`, the reference the tests compare it to), with every layer as
+    /// one matmul on channels-last rows: the first on the im2col matrix that every network of
+    /// an update shares, the next two on a row gather of the layer below ([`conv_rows`]).
+    /// burn's convolution lays out its input anew in each call and computes its weight
+    /// gradient as a convolution of unusual shape, which on the CPU backends cost more than
+    /// the matmul. The parameters are the `Conv2d` modules' own, so records and checkpoints
+    /// are unchanged.
     pub fn forward(&self, x: Tensor<2>) -> Tensor<2> {
         use burn::tensor::activation::relu;
         let rows = x.dims()[0];
@@ -85,13 +87,15 @@ impl Torso {
         if let Some(bias) = &self.c1.bias {
             z = z + bias.val().unsqueeze::<2>();
         }
-        // Channels-last rows back to NCHW for the next convolutions.
-        let h = relu(z)
-            .reshape([b, C1_SIDE, C1_SIDE, cout])
-            .permute([0, 3, 1, 2]);
-        let h = relu(self.c2.forward(h));
-        let h = relu(self.c3.forward(h));
-        h.reshape([b, CONV_OUT])
+        // Channels-last rows `(b, y, x)` × channels: each next convolution is a row gather
+        // (its im2col, columns `(ky, kx, c)`) and one matmul, and stays channels-last.
+        let h = relu(z);
+        let h = relu(conv_rows(h, &self.c2, b, C1_SIDE, C2_SIDE, 4, 2));
+        let h = relu(conv_rows(h, &self.c3, b, C2_SIDE, C3_SIDE, 3, 1));
+        // `[B·49, 64]` channels-last → the flatten order of NCHW `(c, y, x)`.
+        h.reshape([b, C3_SIDE * C3_SIDE, 64])
+            .swap_dims(1, 2)
+            .reshape([b, CONV_OUT])
     }
 
     /// The reference: burn's `Conv2d::forward` on every layer, for frames `[B, 4, 84, 84]`
@@ -134,6 +138,56 @@ impl NatureCnn {
 
 /// Side of the first convolution's output (84 → 20 with kernel 8, stride 4).
 pub const C1_SIDE: usize = 20;
+/// Sides of the second (20 → 9, kernel 4, stride 2) and third (9 → 7, kernel 3) outputs.
+const C2_SIDE: usize = 9;
+const C3_SIDE: usize = 7;
+
+/// A valid convolution on channels-last rows: `h` is `[B·side_in², cin]` with row
+/// `(b, y, x)`; the result is `[B·side_out², cout]` with row `(b, oy, ox)`, the same function
+/// as `conv.forward` on the NCHW layout. The im2col is one row gather, row `(b, oy, ox, ky, kx)`
+/// = `h[(b, stride·oy + ky, stride·ox + kx)]`, so its backward is one scatter-add.
+fn conv_rows(
+    h: Tensor<2>,
+    conv: &Conv2d,
+    b: usize,
+    side_in: usize,
+    side_out: usize,
+    k: usize,
+    stride: usize,
+) -> Tensor<2> {
+    let cin = h.dims()[1];
+    let mut idx = Vec::with_capacity(b * side_out * side_out * k * k);
+    for bi in 0..b {
+        for oy in 0..side_out {
+            for ox in 0..side_out {
+                for ky in 0..k {
+                    for kx in 0..k {
+                        let y = stride * oy + ky;
+                        let x = stride * ox + kx;
+                        idx.push(((bi * side_in + y) * side_in + x) as i64);
+                    }
+                }
+            }
+        }
+    }
+    let n = idx.len();
+    let device = h.device();
+    let idx = Tensor::<1, Int>::from_data(TensorData::new(idx, [n]), &device);
+    let cols = h
+        .select(0, idx)
+        .reshape([b * side_out * side_out, k * k * cin]);
+    let w = conv.weight.val(); // [cout, cin, k, k]
+    let cout = w.dims()[0];
+    let w = w
+        .permute([0, 2, 3, 1])
+        .reshape([cout, k * k * cin])
+        .transpose();
+    let mut z = cols.matmul(w);
+    if let Some(bias) = &conv.bias {
+        z = z + bias.val().unsqueeze::<2>();
+    }
+    z
+}
 /// Kernel and stride of the first convolution.
 const C1_K: usize = 8;
 const C1_STRIDE: usize = 4;

@@ -20,6 +20,22 @@ One update (policy.rs:64-158):
   lr 6.25e-5, eps 1.5e-4, betas 0.9/0.999); one read-back of the figures. The targets' hard copy
   runs at its real frequency (every 8000 updates, learner.rs), so not in a short run.
 
+With --algo bc, bcq, rem or cql: the Atari baselines' updates instead
+(crates/learners/src/discrete/{policy,bcq,rem,cql}.rs; losses.rs), each one network (and its
+hard-copied target, outside a short run), Adam as above, one backward and one read-back:
+- bc: π by cross-entropy on the data's actions; no β, no critics (PolicyFamily without critics).
+- bcq: discrete BCQ's network (nets.rs `BcqNet`): the shared torso, a Q head and an imitation
+  head, each dense 3136 -> 512 (ReLU) -> A. No grad: the online network at s' (Q and imitation
+  log-probabilities), a' = argmax of Q over the actions with G(a|s')/max G > 0.3 (others
+  -1e8), the target's Q head at s'; y = clip(r) + γ (1 - d) Q_target(s', a'). Loss
+  Huber(Q(s, a), y) + CE(G, a) + 0.01 mean(logits²); figures: both losses and Q at the BCQ
+  action at s.
+- rem: one CNN with rem_heads (200) × A outputs, heads [B, A, K]; α = u / Σ u, u ~ U(0, 1)
+  fresh per update; y = clip(r) + γ (1 - d) max_a Σ_k α_k Q_target,k(s', a); loss
+  Huber(Σ_k α_k Q_k(s, a), y); figures: the loss, max_a mean_k Q, var_k Q at the greedy action.
+- cql: CQL(H) on the DQN loss: y = clip(r) + γ (1 - d) max_a Q_target(s', a); loss
+  Huber(Q(s, a), y) + α (logsumexp Q(s, ·) - Q(s, a)), α = 1; figures: both terms, max_a Q.
+
 With --parts: the seconds of one Nature CNN at the same batch for forward+backward (loss = the
 outputs' sum, no input gradient, as the frames have none), forward alone (no grad), and one Adam
 step over its parameters, and their sum over the update's passes, to show what bounds it.
@@ -38,28 +54,63 @@ from torch import nn
 STACK, SIDE = 4, 84
 
 
-class NatureCnn(nn.Module):
-    def __init__(self, outputs: int) -> None:
+def init_uniform(*modules: nn.Module) -> None:
+    """U(-1/sqrt(fan_in), 1/sqrt(fan_in)) for weights and biases (cnn.rs)."""
+    with torch.no_grad():
+        for m in modules:
+            w = m.weight
+            assert isinstance(w, torch.Tensor)
+            bound = 1.0 / math.sqrt(w[0].numel())  # fan_in
+            w.uniform_(-bound, bound)
+            b = m.bias
+            assert isinstance(b, torch.Tensor)
+            b.uniform_(-bound, bound)
+
+
+class Torso(nn.Module):
+    def __init__(self) -> None:
         super().__init__()
         self.c1 = nn.Conv2d(STACK, 32, 8, stride=4)
         self.c2 = nn.Conv2d(32, 64, 4, stride=2)
         self.c3 = nn.Conv2d(64, 64, 3, stride=1)
-        self.fc = nn.Linear(64 * 7 * 7, 512)
-        self.out = nn.Linear(512, outputs)
-        with torch.no_grad():
-            for m in (self.c1, self.c2, self.c3, self.fc, self.out):
-                w = m.weight
-                bound = 1.0 / math.sqrt(w[0].numel())  # fan_in
-                w.uniform_(-bound, bound)
-                assert m.bias is not None
-                m.bias.uniform_(-bound, bound)
+        init_uniform(self.c1, self.c2, self.c3)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         h = F.relu(self.c1(x))
         h = F.relu(self.c2(h))
-        h = F.relu(self.c3(h))
-        h = F.relu(self.fc(h.flatten(1)))
-        return self.out(h)
+        return F.relu(self.c3(h)).flatten(1)
+
+
+class NatureCnn(nn.Module):
+    def __init__(self, outputs: int) -> None:
+        super().__init__()
+        self.torso = Torso()
+        self.fc = nn.Linear(64 * 7 * 7, 512)
+        self.out = nn.Linear(512, outputs)
+        init_uniform(self.fc, self.out)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.out(F.relu(self.fc(self.torso(x))))
+
+
+class BcqNet(nn.Module):
+    """nets.rs `BcqNet`: the shared torso, a Q head and an imitation head."""
+
+    def __init__(self, outputs: int) -> None:
+        super().__init__()
+        self.torso = Torso()
+        self.q_fc = nn.Linear(64 * 7 * 7, 512)
+        self.q_out = nn.Linear(512, outputs)
+        self.i_fc = nn.Linear(64 * 7 * 7, 512)
+        self.i_out = nn.Linear(512, outputs)
+        init_uniform(self.q_fc, self.q_out, self.i_fc, self.i_out)
+
+    def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        h = self.torso(x)
+        return self.q_out(F.relu(self.q_fc(h))), self.i_out(F.relu(self.i_fc(h)))
+
+    def forward_q(self, x: torch.Tensor) -> torch.Tensor:
+        return self.q_out(F.relu(self.q_fc(self.torso(x))))
 
 
 def frames(u8: torch.Tensor) -> torch.Tensor:
@@ -71,21 +122,17 @@ def adam(params, lr: float, eps: float) -> torch.optim.Adam:
     return torch.optim.Adam(params, lr=lr, betas=(0.9, 0.999), eps=eps)
 
 
-def main() -> None:
-    p = argparse.ArgumentParser()
-    p.add_argument("--actions", type=int, default=6)
-    p.add_argument("--batch", type=int, default=32)
-    p.add_argument("--critics", type=int, default=4)
-    p.add_argument("--updates", type=int, default=20)
-    p.add_argument("--warmup", type=int, default=3)
-    p.add_argument("--threads", type=int, default=2)
-    p.add_argument("--parts", action="store_true", help="also time one CNN's parts")
-    a = p.parse_args()
-    torch.set_num_threads(a.threads)
-    torch.manual_seed(0)
+def bcq_action(q: torch.Tensor, logp: torch.Tensor, threshold: float) -> torch.Tensor:
+    """losses.rs `bcq_action`: argmax of Q over the actions with G(a)/max G > threshold."""
+    allowed = (logp - logp.max(1, keepdim=True).values).exp() > threshold
+    return q.masked_fill(~allowed, -1e8).argmax(1)
+
+
+def continuation_update(a: argparse.Namespace, lr: float, adam_eps: float):
+    """One update of the continuation method past behavior cloning, as a closure of j."""
     K, B, A = a.critics, a.batch, a.actions
     # DiscreteConfig::default (config.rs) and the first τ after behavior cloning (τ0).
-    gamma, tau, lr, adam_eps, target_every = 0.99, 1.0, 6.25e-5, 1.5e-4, 8000
+    gamma, tau, target_every = 0.99, 1.0, 8000
 
     actor = NatureCnn(A)
     beta = NatureCnn(A)
@@ -153,6 +200,118 @@ def main() -> None:
                     t.load_state_dict(c.state_dict())
         return figures.tolist()  # one read-back per update, like the Rust side
 
+    return update
+
+
+def baseline_update(algo: str, a: argparse.Namespace, lr: float, adam_eps: float):
+    """One update of the Atari baseline `algo` (bc, bcq, rem, cql), as a closure of j."""
+    B, A = a.batch, a.actions
+    gamma, threshold, rem_heads, cql_alpha = 0.99, 0.3, 200, 1.0
+    obs = torch.randint(0, 256, (B, STACK, SIDE, SIDE), dtype=torch.uint8)
+    next_obs = torch.randint(0, 256, (B, STACK, SIDE, SIDE), dtype=torch.uint8)
+    act = torch.randint(0, A, (B,))
+    rew = torch.rand(B) * 2 - 1
+    done = torch.zeros(B)
+    col = act.view(B, 1)
+    outputs = A * rem_heads if algo == "rem" else A
+    net: nn.Module = BcqNet(A) if algo == "bcq" else NatureCnn(outputs)
+    target = None
+    if algo != "bc":
+        target = BcqNet(A) if algo == "bcq" else NatureCnn(outputs)
+        target.load_state_dict(net.state_dict())
+        target.requires_grad_(False)
+    opt = adam(net.parameters(), lr, adam_eps)
+
+    def update(j: int) -> list[float]:
+        s = frames(obs)
+        r = rew.clamp(-1.0, 1.0)
+        if algo == "bc":
+            loss = -F.log_softmax(net(s), 1).gather(1, col).mean()
+            figures = loss.detach().view(1)
+        elif algo == "bcq":
+            assert isinstance(net, BcqNet) and isinstance(target, BcqNet)
+            with torch.no_grad():
+                s2 = frames(next_obs)
+                q2, logits2 = net(s2)
+                a2 = bcq_action(q2, F.log_softmax(logits2, 1), threshold)
+                qt = target.forward_q(s2)
+                y = r + gamma * (1 - done) * qt.gather(1, a2.view(B, 1)).view(B)
+            q, logits = net(s)
+            td = F.huber_loss(q.gather(1, col).view(B), y, delta=1.0)
+            imitation = (
+                F.nll_loss(F.log_softmax(logits, 1), act) + 0.01 * logits.pow(2).mean()
+            )
+            loss = td + imitation
+            with torch.no_grad():
+                chosen = bcq_action(q, F.log_softmax(logits, 1), threshold)
+                q_at = q.gather(1, chosen.view(B, 1)).mean()
+                figures = torch.stack([td.detach(), imitation.detach(), q_at])
+        elif algo == "rem":
+            assert target is not None
+            alpha = torch.rand(rem_heads).clamp_min(1.1920929e-07)
+            alpha = alpha / alpha.sum()
+            with torch.no_grad():
+                qt = target(frames(next_obs)).view(B, A, rem_heads)
+                y = r + gamma * (1 - done) * (qt * alpha).sum(2).max(1).values
+            q = net(s).view(B, A, rem_heads)
+            mixed = (q * alpha).sum(2)
+            loss = F.huber_loss(mixed.gather(1, col).view(B), y, delta=1.0)
+            with torch.no_grad():
+                mean = q.mean(2)
+                greedy = mean.argmax(1)
+                at = q.gather(1, greedy.view(B, 1, 1).expand(B, 1, rem_heads)).view(
+                    B, rem_heads
+                )
+                figures = torch.stack(
+                    [
+                        loss.detach(),
+                        mean.max(1).values.mean(),
+                        at.var(1, unbiased=False).mean(),
+                    ]
+                )
+        else:  # cql
+            assert target is not None
+            with torch.no_grad():
+                y = r + gamma * (1 - done) * target(frames(next_obs)).max(1).values
+            q = net(s)
+            q_sa = q.gather(1, col).view(B)
+            td = F.huber_loss(q_sa, y, delta=1.0)
+            gap = (torch.logsumexp(q, 1) - q_sa).mean()
+            loss = td + cql_alpha * gap
+            figures = torch.stack(
+                [td.detach(), gap.detach(), q.detach().max(1).values.mean()]
+            )
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        return figures.tolist()  # one read-back per update, like the Rust side
+
+    return update
+
+
+def main() -> None:
+    p = argparse.ArgumentParser()
+    p.add_argument("--actions", type=int, default=6)
+    p.add_argument("--batch", type=int, default=32)
+    p.add_argument("--critics", type=int, default=4)
+    p.add_argument("--updates", type=int, default=20)
+    p.add_argument("--warmup", type=int, default=3)
+    p.add_argument("--threads", type=int, default=2)
+    p.add_argument(
+        "--algo",
+        choices=["continuation", "bc", "bcq", "rem", "cql"],
+        default="continuation",
+    )
+    p.add_argument("--parts", action="store_true", help="also time one CNN's parts")
+    a = p.parse_args()
+    torch.set_num_threads(a.threads)
+    torch.manual_seed(0)
+    # DiscreteConfig::default (config.rs).
+    lr, adam_eps = 6.25e-5, 1.5e-4
+    if a.algo == "continuation":
+        update = continuation_update(a, lr, adam_eps)
+    else:
+        update = baseline_update(a.algo, a, lr, adam_eps)
     j = 0
     for _ in range(a.warmup):
         update(j)
@@ -164,7 +323,7 @@ def main() -> None:
     dt = time.perf_counter() - t0
     out: dict[str, object] = {
         "peer": "pytorch-eager",
-        "algo": "atari-continuation",
+        "algo": f"atari-{a.algo}",
         "torch": torch.__version__,
         "threads": torch.get_num_threads(),
         "updates": a.updates,
@@ -173,9 +332,10 @@ def main() -> None:
         "seconds_per_update": dt / a.updates,
     }
     if a.parts:
+        K, B, A = a.critics, a.batch, a.actions
         net = NatureCnn(A)
         opt = adam(net.parameters(), lr, adam_eps)
-        x = frames(obs)
+        x = frames(torch.randint(0, 256, (B, STACK, SIDE, SIDE), dtype=torch.uint8))
 
         def timed(f) -> float:
             for _ in range(a.warmup):

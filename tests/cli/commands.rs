@@ -110,9 +110,10 @@ fn bench_train_reports_each_engine_and_a_missing_peer_without_failing() {
             "3",
         ])
         .args(["--cql-updates", "2", "--warmup", "1", "--rounds", "1"])
+        .args(["--atari-updates", "1", "--atari-algos", "bc,rem"])
         .args([
             "--peers",
-            "pytorch",
+            "pytorch,d3rlpy",
             "--python",
             "/nonexistent/python",
             "--json",
@@ -146,11 +147,47 @@ fn bench_train_reports_each_engine_and_a_missing_peer_without_failing() {
             );
             assert!(r["gflops"].as_f64().unwrap() > 0.0, "{r}");
         } else {
-            // The PyTorch peer has no CRR (d3rlpy's was not asked for).
-            assert!(peers.is_empty(), "{r}");
+            // The PyTorch peer has no CRR; d3rlpy has, and its Python does not exist either.
+            assert_eq!(peers.len(), 1, "{r}");
+            assert_eq!(peers[0]["peer"], "d3rlpy", "{r}");
+            assert!(peers[0]["updates_per_s"].is_null(), "{r}");
         }
     }
     assert!(text.contains("pytorch missing"), "{text}");
+    // The Atari rows: BC has both peers, REM PyTorch's only; neither peer's Python exists.
+    let atari = doc["atari"].as_array().unwrap();
+    let algos: Vec<&str> = atari.iter().map(|r| r["algo"].as_str().unwrap()).collect();
+    assert_eq!(algos, ["bc", "rem"], "{atari:?}");
+    for (r, want) in atari
+        .iter()
+        .zip([&["pytorch", "d3rlpy"][..], &["pytorch"][..]])
+    {
+        assert!(r["updates_per_s"].as_f64().unwrap() > 0.0, "{r}");
+        let peers = r["peers"].as_array().unwrap();
+        let names: Vec<&str> = peers.iter().map(|p| p["peer"].as_str().unwrap()).collect();
+        assert_eq!(names, want, "{r}");
+        for p in peers {
+            assert!(p["updates_per_s"].is_null(), "{r}");
+            assert!(
+                p["error"].as_str().unwrap().contains("/nonexistent/python"),
+                "{r}"
+            );
+        }
+    }
+    // Constant is the continuation update; the Atari rows refuse it by name.
+    let out = anneal()
+        .args([
+            "bench",
+            "train",
+            "--atari-updates",
+            "1",
+            "--atari-algos",
+            "constant",
+        ])
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("not constant"));
     // A peer that does not exist is refused by name.
     let out = anneal()
         .args(["bench", "train", "--peers", "tensorflow"])

@@ -238,6 +238,7 @@ pub fn run(a: BenchAllArgs) -> Result<()> {
         peers: "pytorch,jax,d3rlpy".into(),
         cql_updates: if a.quick { 3 } else { 30 },
         atari_updates: if a.quick { 2 } else { 20 },
+        atari_algos: "continuation,bc,bcq,rem,cql".into(),
     })
     .context("bench train")?;
     let train = read_json(&json_path("train"))?;
@@ -521,36 +522,69 @@ fn report(
             train["threads"]
         );
     }
-    let atari = &train["atari"];
-    if !atari.is_null() {
-        let p = &atari["peers"][0];
-        let r = p["ratio"].as_f64();
+    let atari = train["atari"].as_array().cloned().unwrap_or_default();
+    if let Some(first) = atari.first() {
         let _ = writeln!(
             s,
-            "\nThe Atari continuation update (β, π and K = {} Nature-DQN CNNs trained, the K targets, π and β forward at s′; batch {}, {} actions, random frames; {} timed updates), anneal on burn-flex against the same update in PyTorch eager (`scripts/peers/bench_train_atari_torch.py`); the target is issue 21's ≥ 1.5×:\n",
-            atari["num_critics"], atari["batch"], atari["actions"], atari["updates"]
+            "\nThe Atari updates (batch {}, {} actions, random frames; {} timed updates; every network the Nature-DQN CNN), anneal on burn-flex against the same updates in PyTorch eager (`scripts/peers/bench_train_atari_torch.py`) and d3rlpy's DiscreteBC, DiscreteBCQ and DiscreteCQL set to the same networks and optimiser (`bench_train_atari_d3rlpy.py`, whose `differences` say what it cannot match). The continuation update trains β, π and K = {} CNNs and runs the K targets, π and β forward at s′; each baseline trains one network (BCQ's with two heads, REM's with 200 heads) and runs its target at s′. The target is issue 21's ≥ 1.5×:\n",
+            first["batch"], first["actions"], first["updates"], first["num_critics"]
         );
-        let _ = writeln!(s, "| update | anneal updates/s (s each) | PyTorch eager updates/s (s each) | ratio | target |");
+        let _ = writeln!(
+            s,
+            "| update | anneal updates/s (s each) | peers updates/s (s each) | ratio | target |"
+        );
         let _ = writeln!(s, "|---|---|---|---|---|");
         let each = |x: Option<f64>| {
             x.map(|x| format!("{x:.2} ({:.3} s)", 1.0 / x))
                 .unwrap_or_else(|| "-".into())
         };
-        let _ = writeln!(
-            s,
-            "| Atari continuation, flex | {} | {} | {} | ≥ 1.5×: {} |",
-            each(atari["updates_per_s"].as_f64()),
-            match (p["updates_per_s"].as_f64(), p["error"].as_str()) {
-                (Some(u), _) => each(Some(u)),
-                (None, Some(e)) => {
-                    missing.insert(e.lines().next().unwrap_or("").to_string());
-                    "missing".into()
+        for row in &atari {
+            let mut rates = Vec::new();
+            let mut ratios = Vec::new();
+            let mut targets = Vec::new();
+            for p in row["peers"].as_array().cloned().unwrap_or_default() {
+                let label = p["label"].as_str().unwrap_or("?");
+                let r = p["ratio"].as_f64();
+                match p["updates_per_s"].as_f64() {
+                    Some(u) => {
+                        rates.push(format!("{label} {}", each(Some(u))));
+                        ratios.push(format!("{} vs {label}", ratio(r)));
+                    }
+                    None => {
+                        rates.push(format!("{label}: missing"));
+                        if let Some(e) = p["error"].as_str() {
+                            missing.insert(e.lines().next().unwrap_or("").to_string());
+                        }
+                    }
                 }
-                _ => "-".into(),
-            },
-            ratio(r),
-            verdict(r, 1.5)
-        );
+                targets.push(format!(
+                    "≥ 1.5× {}: {}",
+                    p["peer"].as_str().unwrap_or("?"),
+                    verdict(r, 1.5)
+                ));
+            }
+            let none = |v: Vec<String>, empty: &str| {
+                if v.is_empty() {
+                    empty.to_string()
+                } else {
+                    v.join("; ")
+                }
+            };
+            let algo = row["algo"].as_str().unwrap_or("?");
+            let _ = writeln!(
+                s,
+                "| Atari {}, flex | {} | {} | {} | {} |",
+                if algo == "continuation" {
+                    algo.to_string()
+                } else {
+                    algo.to_uppercase()
+                },
+                each(row["updates_per_s"].as_f64()),
+                none(rates, "no peer"),
+                none(ratios, "-"),
+                none(targets, "-")
+            );
+        }
     }
     for m in &missing {
         let _ = writeln!(s, "\n{m}.");

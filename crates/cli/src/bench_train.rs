@@ -4,10 +4,14 @@
 //! updates written in PyTorch eager (`scripts/peers/bench_train_torch.py`: continuation, CQL,
 //! ABM, BRAC)
 //! and in JAX under `jit` (`bench_train_jax.py`: continuation), and d3rlpy's own learners
-//! configured to the same networks (`bench_train_d3rlpy.py`: BC, BCQ, BEAR, CQL, CRR). Prints
-//! a table; `--json FILE` writes the figures.
+//! configured to the same networks (`bench_train_d3rlpy.py`: BC, BCQ, BEAR, CQL, CRR). With
+//! `--atari-updates`, the Atari updates of `--atari-algos` (continuation, BC, BCQ, REM, CQL;
+//! batch 32, Nature-DQN CNNs) on burn-flex against the same updates in PyTorch eager
+//! (`bench_train_atari_torch.py`) and d3rlpy's discrete learners (`bench_train_atari_d3rlpy.py`:
+//! BC, BCQ, CQL). Prints a table; `--json FILE` writes the figures.
 
 use anneal_datasets::sample::Batch;
+use anneal_learners::discrete::DiscreteAlgo;
 use anneal_learners::{Algo, Backend, TrainConfig};
 use anyhow::{Context, Result};
 use clap::Args;
@@ -67,6 +71,25 @@ impl Peer {
             Peer::PyTorch => "torch",
             Peer::Jax => "jax",
             Peer::D3rlpy => "d3rlpy",
+        }
+    }
+
+    /// The script of this peer's Atari updates, if it has any.
+    fn atari_script(self) -> Option<&'static str> {
+        match self {
+            Peer::PyTorch => Some("scripts/peers/bench_train_atari_torch.py"),
+            Peer::Jax => None,
+            Peer::D3rlpy => Some("scripts/peers/bench_train_atari_d3rlpy.py"),
+        }
+    }
+
+    /// Whether this peer has the Atari update of `algo`.
+    pub fn has_atari(self, algo: DiscreteAlgo) -> bool {
+        use DiscreteAlgo as D;
+        match self {
+            Peer::PyTorch => matches!(algo, D::Continuation | D::Bc | D::Bcq | D::Rem | D::Cql),
+            Peer::Jax => false,
+            Peer::D3rlpy => matches!(algo, D::Bc | D::Bcq | D::Cql),
         }
     }
 
@@ -130,12 +153,16 @@ pub struct BenchTrainArgs {
     /// `d3rlpy`; `none` for none). A peer that is not installed is reported, not fatal.
     #[arg(long, default_value = "pytorch,jax,d3rlpy")]
     pub peers: String,
-    /// Also time the Atari continuation update (β, π and K = 4 Nature-DQN CNNs trained, the
-    /// K targets, π and β forward at s′; batch 32, 6 actions) on burn-flex against the same
-    /// update in PyTorch eager (`scripts/peers/bench_train_atari_torch.py`), this many updates.
-    /// 0: not measured.
+    /// Also time the Atari updates of `--atari-algos` (batch 32, 6 actions, Nature-DQN CNNs)
+    /// on burn-flex against the same updates in PyTorch eager
+    /// (`scripts/peers/bench_train_atari_torch.py`) and d3rlpy's discrete learners
+    /// (`bench_train_atari_d3rlpy.py`: bc, bcq, cql), this many updates. 0: not measured.
     #[arg(long, default_value_t = 0)]
     pub atari_updates: u64,
+    /// The Atari algorithms to time (comma-separated): `continuation` (β, π and K = 4 CNNs
+    /// trained, the K targets, π and β forward at s′), `bc`, `bcq`, `rem`, `cql`.
+    #[arg(long, default_value = "continuation")]
+    pub atari_algos: String,
     /// Timed updates of each baseline per configuration (a CQL update costs ~30× a
     /// continuation update).
     #[arg(long, default_value_t = 30)]
@@ -213,13 +240,13 @@ pub(crate) fn measure(
 /// Actions of the Atari rows (Pong's and Breakout's full sets are 6 and 4; 6 costs more).
 const ATARI_ACTIONS: usize = 6;
 
-/// Updates/s of the Atari continuation update on `backend`, past behavior cloning, on one
-/// batch of 32 random frame stacks.
-fn measure_atari(backend: Backend, warmup: u64, n: u64) -> Result<f64> {
-    use anneal_learners::discrete::{DiscreteAlgo, DiscreteConfig, DiscreteLearner};
+/// Updates/s of the Atari update of `algo` on `backend` (the continuation family past behavior
+/// cloning), on one batch of 32 random frame stacks.
+fn measure_atari(algo: DiscreteAlgo, backend: Backend, warmup: u64, n: u64) -> Result<f64> {
+    use anneal_learners::discrete::{DiscreteConfig, DiscreteLearner};
     let device = backend.device()?;
     let cfg = DiscreteConfig::default();
-    let mut l = DiscreteLearner::new(&cfg, DiscreteAlgo::Continuation, ATARI_ACTIONS, 0, &device);
+    let mut l = DiscreteLearner::new(&cfg, algo, ATARI_ACTIONS, 0, &device);
     let mut rng = rand::rngs::StdRng::seed_from_u64(1);
     let mut batch = anneal_datasets::frames::FrameBatch::new(cfg.batch_size);
     for v in batch.obs.iter_mut().chain(batch.next_obs.iter_mut()) {
@@ -240,40 +267,69 @@ fn measure_atari(backend: Backend, warmup: u64, n: u64) -> Result<f64> {
     Ok(n as f64 / t.elapsed().as_secs_f64())
 }
 
-/// The PyTorch peer of [`measure_atari`]: its updates/s, or why there is none.
-fn atari_peer(
+/// One run of a peer's script with `args`: its updates/s, or why there is none (the peer
+/// missing from `python`, or the script's last line of error).
+fn run_peer_script(
+    which: Peer,
     python: &std::path::Path,
-    n: u64,
-    warmup: u64,
-    threads: usize,
+    script: &str,
+    args: &[String],
 ) -> Result<f64, String> {
-    let script = repo_root().join("scripts/peers/bench_train_atari_torch.py");
     let out = std::process::Command::new(python)
-        .arg(&script)
-        .args(["--actions", &ATARI_ACTIONS.to_string()])
-        .args(["--updates", &n.to_string(), "--warmup", &warmup.to_string()])
-        .args(["--threads", &threads.to_string()])
+        .arg(repo_root().join(script))
+        .args(args)
         .output()
         .map_err(|e| format!("cannot run {}: {e}", python.display()))?;
     if !out.status.success() {
         let err = String::from_utf8_lossy(&out.stderr);
-        if err.contains("No module named 'torch'") {
+        if err.contains(&format!("No module named '{}'", which.module())) {
             return Err(format!(
-                "the PyTorch eager peer is missing: {} has no torch (install it with {})",
+                "the {} peer is missing: {} has no {} (install it with {})",
+                which.label(),
                 python.display(),
-                Peer::PyTorch.install()
+                which.module(),
+                which.install()
             ));
         }
         return Err(format!(
-            "the Atari PyTorch peer failed: {}",
+            "the {} peer failed: {}",
+            which.label(),
             err.lines().last().unwrap_or("")
         ));
     }
-    let v: serde_json::Value =
-        serde_json::from_slice(&out.stdout).map_err(|e| format!("Atari peer output: {e}"))?;
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout)
+        .map_err(|e| format!("{} peer output: {e}", which.label()))?;
     v["updates_per_s"]
         .as_f64()
-        .ok_or_else(|| "Atari peer output has no updates_per_s".into())
+        .ok_or_else(|| format!("{} peer output has no updates_per_s", which.label()))
+}
+
+/// The peer `which` of [`measure_atari`] for `algo`: its updates/s, or why there is none.
+fn atari_peer(
+    which: Peer,
+    python: &std::path::Path,
+    algo: DiscreteAlgo,
+    n: u64,
+    warmup: u64,
+    threads: usize,
+) -> Result<f64, String> {
+    let script = which
+        .atari_script()
+        .ok_or_else(|| format!("the {} peer has no Atari updates", which.label()))?;
+    let args = [
+        "--algo",
+        algo.name(),
+        "--actions",
+        &ATARI_ACTIONS.to_string(),
+        "--updates",
+        &n.to_string(),
+        "--warmup",
+        &warmup.to_string(),
+        "--threads",
+        &threads.to_string(),
+    ]
+    .map(String::from);
+    run_peer_script(which, python, script, &args)
 }
 
 /// `--peers`: comma-separated peer names, or `none`.
@@ -320,51 +376,34 @@ pub(crate) fn peer(
     warmup: u64,
     threads: usize,
 ) -> Result<f64, String> {
-    let script = repo_root().join(which.script());
     let hidden = cfg
         .critic_hidden
         .iter()
         .map(|h| h.to_string())
         .collect::<Vec<_>>()
         .join(",");
-    let out = std::process::Command::new(python)
-        .arg(&script)
-        .args(["--obs", &obs.to_string(), "--act", &act.to_string()])
-        .args(["--batch", &cfg.batch_size.to_string()])
-        .args(["--critics", &cfg.num_critics.to_string()])
-        .args(["--hidden", &hidden])
-        .args([
-            "--updates",
-            &updates.to_string(),
-            "--warmup",
-            &warmup.min(updates).to_string(),
-        ])
-        .args(["--threads", &threads.to_string()])
-        .args(["--algo", &algo.to_string()])
-        .output()
-        .map_err(|e| format!("cannot run {}: {e}", python.display()))?;
-    if !out.status.success() {
-        let err = String::from_utf8_lossy(&out.stderr);
-        if err.contains(&format!("No module named '{}'", which.module())) {
-            return Err(format!(
-                "the {} peer is missing: {} has no {} (install it with {})",
-                which.label(),
-                python.display(),
-                which.module(),
-                which.install()
-            ));
-        }
-        return Err(format!(
-            "the {} peer failed: {}",
-            which.label(),
-            err.lines().last().unwrap_or("")
-        ));
-    }
-    let v: serde_json::Value = serde_json::from_slice(&out.stdout)
-        .map_err(|e| format!("{} peer output: {e}", which.label()))?;
-    v["updates_per_s"]
-        .as_f64()
-        .ok_or_else(|| format!("{} peer output has no updates_per_s", which.label()))
+    let args = [
+        "--obs",
+        &obs.to_string(),
+        "--act",
+        &act.to_string(),
+        "--batch",
+        &cfg.batch_size.to_string(),
+        "--critics",
+        &cfg.num_critics.to_string(),
+        "--hidden",
+        &hidden,
+        "--updates",
+        &updates.to_string(),
+        "--warmup",
+        &warmup.min(updates).to_string(),
+        "--threads",
+        &threads.to_string(),
+        "--algo",
+        &algo.to_string(),
+    ]
+    .map(String::from);
+    run_peer_script(which, python, which.script(), &args)
 }
 
 /// The median of `v` (upper median for an even count); NaN when empty.
@@ -415,6 +454,17 @@ pub fn run(args: BenchTrainArgs) -> Result<()> {
         .map(|a| a.trim().parse::<Algo>().map_err(anyhow::Error::msg))
         .collect::<Result<_>>()?;
     let peers = parse_peers(&args.peers)?;
+    let atari_algos: Vec<DiscreteAlgo> = args
+        .atari_algos
+        .split(',')
+        .map(|a| a.trim().parse::<DiscreteAlgo>().map_err(anyhow::Error::msg))
+        .collect::<Result<_>>()?;
+    if atari_algos.contains(&DiscreteAlgo::Constant) {
+        anyhow::bail!(
+            "bench train's Atari rows measure continuation, bc, bcq, rem and cql, not constant \
+             (the continuation update with λ = 1)"
+        );
+    }
     if let Some(a) = algos.iter().find(|a| matches!(a, Algo::Constant)) {
         anyhow::bail!(
             "bench train measures continuation, bc and the baselines cql, bcq, bear, crr, abm, \
@@ -542,47 +592,74 @@ pub fn run(args: BenchTrainArgs) -> Result<()> {
             }
         }
     }
-    let mut atari = serde_json::Value::Null;
+    let mut atari = Vec::new();
     if args.atari_updates > 0 {
         let n = args.atari_updates;
         let warmup = args.warmup.min(n).max(1);
-        let mut ours = Vec::new();
-        let mut theirs = PeerRates::default();
-        let with_peer = peers.contains(&Peer::PyTorch);
-        for _ in 0..args.rounds.max(1) {
-            if with_peer {
-                match atari_peer(&python, n, warmup, threads) {
-                    Ok(r) => theirs.rounds.push(r),
-                    Err(e) => theirs.error = Some(e),
+        for &algo in &atari_algos {
+            let its_peers: Vec<Peer> = peers
+                .iter()
+                .copied()
+                .filter(|p| p.has_atari(algo))
+                .collect();
+            let mut ours = Vec::new();
+            let mut theirs: Vec<PeerRates> =
+                its_peers.iter().map(|_| PeerRates::default()).collect();
+            for _ in 0..args.rounds.max(1) {
+                for (p, pr) in its_peers.iter().zip(theirs.iter_mut()) {
+                    match atari_peer(*p, &python, algo, n, warmup, threads) {
+                        Ok(r) => pr.rounds.push(r),
+                        Err(e) => pr.error = Some(e),
+                    }
                 }
+                ours.push(
+                    measure_atari(algo, Backend::Flex, warmup, n)
+                        .with_context(|| format!("measuring the Atari {} update", algo.name()))?,
+                );
             }
-            ours.push(
-                measure_atari(Backend::Flex, warmup, n).context("measuring the Atari update")?,
+            let rate = median(ours.clone());
+            let peer_docs: Vec<serde_json::Value> = its_peers
+                .iter()
+                .zip(&theirs)
+                .map(|(p, pr)| {
+                    let m = (!pr.rounds.is_empty()).then(|| median(pr.rounds.clone()));
+                    serde_json::json!({
+                        "peer": p.name(), "label": p.label(),
+                        "updates_per_s": m, "rounds": pr.rounds,
+                        "ratio": m.map(|m| rate / m), "error": pr.error,
+                    })
+                })
+                .collect();
+            let versus: Vec<String> = its_peers
+                .iter()
+                .zip(&theirs)
+                .map(|(p, pr)| match (pr.rounds.is_empty(), &pr.error) {
+                    (false, _) => {
+                        let m = median(pr.rounds.clone());
+                        format!("{:.2}× {} ({m:.2} /s)", rate / m, p.name())
+                    }
+                    (true, Some(e)) => e.clone(),
+                    (true, None) => format!("{} missing", p.name()),
+                })
+                .collect();
+            println!(
+                "{:<10} {:<18} {rate:>10.2} {:>10}   {}",
+                "Atari",
+                format!("{}/flex", algo.name()),
+                "-",
+                if versus.is_empty() {
+                    "no peer".to_string()
+                } else {
+                    versus.join(", ")
+                }
             );
+            atari.push(serde_json::json!({
+                "algo": algo.name(), "backend": "flex", "batch": 32, "actions": ATARI_ACTIONS,
+                "num_critics": anneal_learners::discrete::DiscreteConfig::default().num_critics,
+                "updates": n, "updates_per_s": rate, "rounds": ours,
+                "peers": peer_docs,
+            }));
         }
-        let rate = median(ours.clone());
-        let peer_rate = (!theirs.rounds.is_empty()).then(|| median(theirs.rounds.clone()));
-        println!(
-            "{:<10} {:<18} {rate:>10.2} {:>10}   {}",
-            "Atari",
-            "continuation/flex",
-            "-",
-            match (peer_rate, &theirs.error) {
-                (Some(p), _) => format!("{:.2}× pytorch ({p:.2} /s)", rate / p),
-                (None, Some(e)) => e.clone(),
-                (None, None) => "no peer".into(),
-            }
-        );
-        atari = serde_json::json!({
-            "algo": "continuation", "backend": "flex", "batch": 32, "actions": ATARI_ACTIONS,
-            "num_critics": anneal_learners::discrete::DiscreteConfig::default().num_critics,
-            "updates": n, "updates_per_s": rate, "rounds": ours,
-            "peers": [serde_json::json!({
-                "peer": "pytorch", "label": Peer::PyTorch.label(),
-                "updates_per_s": peer_rate, "rounds": theirs.rounds,
-                "ratio": peer_rate.map(|p| rate / p), "error": theirs.error,
-            })],
-        });
     }
     println!("medians of {} interleaved rounds; targets: the continuation update ≥ 2× PyTorch and ≥ 1.5× JAX, a baseline ≥ 1.5× its peers; GFLOP/s counts the critics' matmuls only", args.rounds.max(1));
     // The machine's sgemm rate for the critics' largest product, for the GFLOP/s above.

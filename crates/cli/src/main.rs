@@ -129,7 +129,29 @@ fn quiet_on_closed_stdout() {
     }));
 }
 
+/// glibc's malloc hands every freed block above its mmap threshold (128 KiB at start, raised
+/// only to the largest block freed so far) back to the kernel, and trims the heap's top above
+/// 128 KiB, so a burn update, which allocates and frees tensors of up to ~13 MB (the Atari
+/// im2col) dozens of times, takes fresh zeroed pages from the kernel again and again. Keeping
+/// freed memory in the process (blocks up to 32 MiB, glibc's largest threshold, served from the
+/// heap; the top trimmed only above 1 GiB) cut the page faults of one Nature-CNN training step
+/// 9× (155 k to 17 k over `cnn_speed`'s 40 steps) and its kernel time from 0.44 to 0.14 s.
+#[cfg(all(target_os = "linux", target_env = "gnu"))]
+fn keep_freed_memory() {
+    // SAFETY: mallopt only sets the allocator's parameters; it is called first in main,
+    // before any other thread exists.
+    unsafe {
+        libc::mallopt(libc::M_MMAP_THRESHOLD, 32 << 20);
+        libc::mallopt(libc::M_TRIM_THRESHOLD, 1 << 30);
+        libc::mallopt(libc::M_TOP_PAD, 64 << 20);
+    }
+}
+
+#[cfg(not(all(target_os = "linux", target_env = "gnu")))]
+fn keep_freed_memory() {}
+
 fn main() {
+    keep_freed_memory();
     quiet_on_closed_stdout();
     let cli = Cli::parse();
     let filter = cli

@@ -1,7 +1,8 @@
 //! BCQ (C.2.1) and BEAR (C.2.2): their pieces against hand computations (the perturbation's
 //! bounds, the soft clipped target, the MMD, the VAE's loss), BEAR's Lagrange multiplier's
-//! direction, BCQ's policy read back from a checkpoint, and learning on the small continuous
-//! task with a known optimum a policy clearly better than the data's.
+//! direction, BCQ's policy read back from a checkpoint, the fused engine's critics against
+//! burn's autodiff, and learning on the small continuous task with a known optimum a policy
+//! clearly better than the data's.
 
 use crate::util::learners as common;
 
@@ -238,7 +239,7 @@ fn bear_lagrange_multiplier_rises_above_the_threshold_and_falls_below() {
         let mut cfg = small(Algo::Bear);
         cfg.bear.epsilon = eps;
         cfg.bear.warmup = 5;
-        let mut l = Bear::new(Ctx::new(&cfg, common::OBS, common::ACT, &dev()), 1);
+        let mut l = Bear::new(Ctx::new(&cfg, common::OBS, common::ACT, &dev()), 1, true);
         toy.train(&mut l, 20, 1);
         let la = l.log_alpha.adam.value;
         assert!(
@@ -274,7 +275,7 @@ fn bcq_policy_from_a_checkpoint_acts_as_the_learner_and_per_state() {
     let mut toy = common::Toy::new(2_000, 4);
     let mut cfg = small(Algo::Bcq);
     cfg.bcq.phi = 0.5;
-    let mut l = Bcq::new(Ctx::new(&cfg, common::OBS, common::ACT, &dev()), 2);
+    let mut l = Bcq::new(Ctx::new(&cfg, common::OBS, common::ACT, &dev()), 2, true);
     let root = tempfile::tempdir().unwrap();
     let mut rng = rand::rngs::StdRng::seed_from_u64(3);
     let rows = 50;
@@ -334,7 +335,7 @@ fn bcq_learns_a_policy_clearly_better_than_the_data_on_a_known_task() {
         ..small(Algo::Bcq)
     };
     cfg.bcq.phi = 0.3;
-    let mut l = Bcq::new(Ctx::new(&cfg, common::OBS, common::ACT, &dev()), 3);
+    let mut l = Bcq::new(Ctx::new(&cfg, common::OBS, common::ACT, &dev()), 3, true);
     let t = Instant::now();
     toy.train(&mut l, cfg.total_updates, 3);
     let secs = t.elapsed().as_secs_f64();
@@ -364,7 +365,7 @@ fn bear_learns_a_policy_clearly_better_than_the_data_on_a_known_task() {
         ..small(Algo::Bear)
     };
     cfg.bear.warmup = 200;
-    let mut l = Bear::new(Ctx::new(&cfg, common::OBS, common::ACT, &dev()), 3);
+    let mut l = Bear::new(Ctx::new(&cfg, common::OBS, common::ACT, &dev()), 3, true);
     let t = Instant::now();
     toy.train(&mut l, cfg.total_updates, 3);
     let secs = t.elapsed().as_secs_f64();
@@ -385,4 +386,39 @@ fn bear_learns_a_policy_clearly_better_than_the_data_on_a_known_task() {
     );
     eprintln!("W = {:?}", p.linear().map(|l| l.w));
     common::assert_clearly_better("BEAR", learned, &toy, &starts);
+}
+
+#[test]
+fn the_fused_engine_equals_burn_autodiff_for_bcq() {
+    // BCQ with its critics on burn's autodiff and on the fused engine: the soft clipped
+    // target over N perturbed samples, the TD step, ξ_φ's step through Q_1 and the figures at
+    // the chosen candidates agree update by update, and a saved fused learner resumes bit for
+    // bit.
+    let mut cfg = small(Algo::Bcq);
+    cfg.critic_hidden = vec![24, 12];
+    cfg.batch_size = 16;
+    cfg.var_window = 5;
+    cfg.bcq.samples = 4;
+    common::assert_engines_agree(&cfg, 5, 2, 16, 9, "BCQ");
+}
+
+#[test]
+fn the_fused_engine_equals_burn_autodiff_for_bear() {
+    // BEAR with its critics on burn's autodiff and on the fused engine, across the end of the
+    // warm-up (the actor on the MMD alone, then on min_k mean_j Q_k too): the target, the TD
+    // step, the value term's gradient and log α agree update by update, and a saved fused
+    // learner resumes bit for bit.
+    let mut cfg = small(Algo::Bear);
+    cfg.critic_hidden = vec![24, 12];
+    cfg.batch_size = 16;
+    cfg.var_window = 5;
+    cfg.bear.samples = 4;
+    cfg.bear.mmd_samples = 3;
+    cfg.bear.warmup = 6;
+    let fused = common::assert_engines_agree(&cfg, 5, 2, 16, 9, "BEAR");
+    let s = fused.content().scalars;
+    assert!(
+        s.iter().any(|(n, _)| *n == "bear_log_alpha"),
+        "log α is compared: {s:?}"
+    );
 }

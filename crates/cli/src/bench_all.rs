@@ -425,7 +425,7 @@ fn report(
     let _ = writeln!(s, "\n## Training updates/s (`anneal bench train`)\n");
     let _ = writeln!(
         s,
-        "One full update of the continuation learner (β by MLE, K = 4 critics 400-300 with their targets, the linear actor), batch 100, {} threads on both sides, {} timed updates per configuration, against the same update written in PyTorch eager (`scripts/peers/bench_train_torch.py`) and in JAX under one `jit` (`scripts/peers/bench_train_jax.py`). The CQL(H) rows time the baseline's update (N = 10 proposals of each kind per state, SAC actor; on the fused engine the data's and the proposals' rows go through the critics in one pass) against the same update in PyTorch and against d3rlpy's CQL; the CRR rows (critics on the fused engine, or on burn-flex) and the BC, BCQ and BEAR rows (burn-flex) time theirs against d3rlpy's learners configured to the same critics, batch and sample counts (`scripts/peers/bench_train_d3rlpy.py`, whose docstring and JSON name what d3rlpy cannot match and which way each difference cuts); the ABM and BRAC rows (critics on the fused engine, or on burn-flex) time theirs against the same updates in PyTorch eager; {} timed updates per baseline. GFLOP/s counts the critics' matmuls of the continuation and CQL updates only; 'of the limit' divides it by the machine's sgemm rate on the critics' largest product on all threads (below). The targets are issue 21's: the continuation update ≥ 2× PyTorch eager and ≥ 1.5× JAX-jit, every baseline ≥ 1.5× its peers.\n",
+        "One full update of the continuation learner (β by MLE, K = 4 critics 400-300 with their targets, the linear actor), batch 100, {} threads on both sides, {} timed updates per configuration, against the same update written in PyTorch eager (`scripts/peers/bench_train_torch.py`) and in JAX under one `jit` (`scripts/peers/bench_train_jax.py`). The CQL(H) rows time the baseline's update (N = 10 proposals of each kind per state, SAC actor; on the fused engine the data's and the proposals' rows go through the critics in one pass) against the same update in PyTorch and against d3rlpy's CQL; the CRR, BCQ and BEAR rows (critics on the fused engine, or on burn-flex; their VAEs and other networks on burn-flex) and the BC rows (burn-flex) time theirs against d3rlpy's learners configured to the same critics, batch and sample counts (`scripts/peers/bench_train_d3rlpy.py`, whose docstring and JSON name what d3rlpy cannot match and which way each difference cuts); the ABM and BRAC rows (critics on the fused engine, or on burn-flex) time theirs against the same updates in PyTorch eager; {} timed updates per baseline. GFLOP/s counts the critics' matmuls of the continuation and CQL updates only; 'of the limit' divides it by the machine's sgemm rate on the critics' largest product on all threads (below). The targets are issue 21's: the continuation update ≥ 2× PyTorch eager and ≥ 1.5× JAX-jit, every baseline ≥ 1.5× its peers.\n",
         train["threads"], train["updates"], train["cql_updates"]
     );
     let _ = writeln!(
@@ -466,11 +466,7 @@ fn report(
             a => format!("{}, {b}", a.to_uppercase()),
         };
         // The engine each algorithm runs on by default carries its target.
-        let default_engine = if matches!(algo, "continuation" | "cql" | "crr" | "abm" | "brac") {
-            "fused"
-        } else {
-            "flex"
-        };
+        let default_engine = if algo == "bc" { "flex" } else { "fused" };
         let target = if b != default_engine || by_peer.is_empty() {
             "-".to_string()
         } else {

@@ -143,10 +143,9 @@ pub struct BenchTrainArgs {
     /// Threads for the peer (and RAYON_NUM_THREADS for the Rust side when set).
     #[arg(long)]
     pub threads: Option<usize>,
-    /// Algorithms to measure (comma-separated): `continuation` and `cql` (CQL(H), N = 10) on
-    /// every --backends, `crr`, `abm` and `brac` likewise, and `bc`, `bcq` and `bear` (on
-    /// burn-flex: the fused engine serves the continuation family's, CQL's, CRR's, ABM's and
-    /// BRAC's critics).
+    /// Algorithms to measure (comma-separated): `continuation`, `cql` (CQL(H), N = 10), `crr`,
+    /// `abm`, `brac`, `bcq` and `bear` on every --backends (the fused engine serves the
+    /// critics of all of them), and `bc` (no critics: on burn-flex).
     #[arg(long, default_value = "continuation")]
     pub algos: String,
     /// Peers to run beside each algorithm that has them (comma-separated: `pytorch`, `jax`,

@@ -42,8 +42,9 @@ use crate::models::{
 use crate::monitor::{Phase, TauSchedule};
 pub use crate::parts::soft_clipped_max;
 use crate::parts::{
-    behavior_loss, floats_of, init_behavior, load_module, read_figures, repeat_rows, save_module,
-    update_figures, BurnCritics, Ctx, Draws, Trained,
+    behavior_loss, concat_rows, floats_of, init_behavior, load_module, read_figures, repeat_rows,
+    save_module, soft_clipped_max_numbers, to_vec, update_figures, CriticLoss, Critics, Ctx, Draws,
+    Trained,
 };
 use crate::LearnerError;
 use anneal_datasets::sample::Batch;
@@ -100,11 +101,21 @@ fn choose(
     phi: f64,
     bound: f64,
 ) -> Tensor<2> {
-    let [bn, ad] = cand.dims();
-    let b = bn / n;
     let a = perturb(model, s_rep.clone(), cand, phi, bound);
-    let q = q1.forward(s_rep, a.clone()).reshape([b, n]);
-    let idx = q.argmax(1).unsqueeze_dim::<3>(2).repeat_dim(2, ad); // [B, 1, A]
+    let q = q1.forward(s_rep, a.clone()).reshape([a.dims()[0]]);
+    best_of(q, a, n)
+}
+
+/// Each state's candidate of highest `q`: `q [B·N]` (Q_1 of the perturbed candidates
+/// `a [B·N, A]`, rows as [`repeat_rows`] lays them out) → `[B, A]`.
+fn best_of(q: Tensor<1>, a: Tensor<2>, n: usize) -> Tensor<2> {
+    let [bn, ad] = a.dims();
+    let b = bn / n;
+    let idx = q
+        .reshape([b, n])
+        .argmax(1)
+        .unsqueeze_dim::<3>(2)
+        .repeat_dim(2, ad); // [B, 1, A]
     a.reshape([b, n, ad]).gather(1, idx).reshape([b, ad])
 }
 
@@ -120,7 +131,7 @@ fn perturb_sizes(cfg: &TrainConfig, obs_dim: usize, act_dim: usize) -> Vec<usize
 pub struct Bcq {
     pub ctx: Ctx,
     pub behavior: Trained<GaussianPolicy>,
-    pub critics: BurnCritics,
+    pub critics: Critics,
     pub vae: Trained<Vae>,
     pub perturb: Trained<Mlp>,
     /// ξ̄, plain.
@@ -133,7 +144,8 @@ pub const ACTING_FILES: [&str; 4] = ["behavior.bpk", "vae.bpk", "perturb.bpk", "
 
 impl Bcq {
     /// β from seed + 2, the critics from seed + 3, the VAE from seed + 11, ξ_φ from seed + 13.
-    pub fn new(ctx: Ctx, seed: u64) -> Self {
+    /// With `fused` the critics run on the fused CPU engine.
+    pub fn new(ctx: Ctx, seed: u64, fused: bool) -> Self {
         let cfg = &ctx.cfg;
         let vae = Vae::init(
             &cfg.bcq.vae_hidden,
@@ -150,7 +162,7 @@ impl Bcq {
         );
         Bcq {
             behavior: init_behavior(&ctx, seed),
-            critics: BurnCritics::init(&ctx, seed),
+            critics: Critics::init(&ctx, seed, fused),
             vae: Trained::new(&ctx, vae, cfg.bcq.vae_lr),
             perturb_target: perturb.valid(),
             perturb: Trained::new(&ctx, perturb, cfg.actor_lr),
@@ -192,17 +204,14 @@ impl Bcq {
             phi,
             bound,
         );
-        let q2 = self.critics.target.forward(s2_rep, a2); // [K, B·N]
-        let y = ctx.bootstrap(batch, soft_clipped_max(q2, ctx.cfg.bcq.target_lambda, n));
-        let (critic_loss, _) = self.critics.td_loss(s.clone(), a.clone(), y);
 
-        // ── N decoded candidates per state at s (plain: constants for ξ_φ and the critics). ──
-        let s_p = ctx.tensor2(&batch.obs, b, od, &p);
-        let s_rep = repeat_rows(s_p.clone(), n);
+        // ── N decoded candidates per state at s (plain: constants for ξ_φ and the critics),
+        // perturbed by ξ_φ: the figures' candidates. ──
+        let s_rep = repeat_rows(ctx.tensor2(&batch.obs, b, od, &p), n);
         let z = ctx.tensor2(&clipped_latent(d.take(b * n * lat)), b * n, lat, &p);
         let cand = vae_p.decode(s_rep.clone(), z); // [B·N, A]
 
-        // ── 3. ξ_φ: −mean Q_1(s, ξ_φ(s, D(s, z))), one decoded sample per state (detached). ──
+        // ── 3. ξ_φ's action at one decoded sample per state (detached). ──
         let sampled = cand
             .clone()
             .reshape([b, n, ad])
@@ -215,33 +224,34 @@ impl Bcq {
             phi,
             bound,
         );
-        let q1_view = first_critic(&self.critics.no_grad());
-        let actor_loss = q1_view.forward(s.clone(), a_actor).mean().neg();
-
-        // ── The figures at BCQ's chosen actions (the argmax of Q_1 over the N candidates). ──
-        let critic_p = self.critics.q().valid();
-        let chosen = choose(
-            &first_critic(&critic_p),
-            &perturb_model.valid(),
-            s_rep,
-            cand,
-            n,
-            phi,
-            bound,
+        let perturbed = perturb(&perturb_model.valid(), s_rep.clone(), cand, phi, bound);
+        let lambda = ctx.cfg.bcq.target_lambda;
+        let side = self.critics.bcq_side(
+            ctx,
+            batch,
+            (s2_rep, a2),
+            &a_actor,
+            (s_rep, perturbed),
+            lambda,
         );
-        let q_ch = Tensor::<2>::from_inner(critic_p.forward(s_p, chosen)); // [K, B]
-                                                                           // KL(π ‖ β) means nothing for BCQ, which has no π: reported as 0.
+        // ξ_φ: −mean Q_1(s, ξ_φ(s, D(s, z))).
+        let actor_loss = side.actor_q1.mean().neg();
+        // KL(π ‖ β) means nothing for BCQ, which has no π: reported as 0.
         let figures = update_figures(
             &bc_loss,
-            &critic_loss,
+            &side.critic_loss.figure(&dev),
             &actor_loss,
-            q_ch,
+            side.q_chosen,
             Tensor::zeros([1], &dev),
             vec![],
         );
 
-        // ── 4–5. One backward pass over the sum; each loss reaches only its own parameters. ──
-        let mut grads = (bc_loss + vae_loss + critic_loss + actor_loss).backward();
+        // ── 4–5. One backward pass over the sum; each loss reaches only its own parameters
+        // (the fused engine's critics have stepped already). ──
+        let mut grads = side
+            .critic_loss
+            .add_to(bc_loss + vae_loss + actor_loss)
+            .backward();
         let polyak = ctx.cfg.polyak;
         self.behavior.step(&mut grads);
         self.critics.step(&mut grads, polyak);
@@ -250,7 +260,100 @@ impl Bcq {
         let target = std::mem::replace(&mut self.perturb_target, self.perturb.module.valid());
         self.perturb_target = crate::models::polyak(target, &self.perturb.module, polyak);
 
-        read_figures::<0>(figures).0
+        let mut stats = read_figures::<0>(figures).0;
+        if let Some(q1) = side.mean_q1 {
+            // The fused engine's actor loss in the graph is a surrogate with the gradient of
+            // `Q_1(s, ξ_φ)`; the figure is the value of the real one.
+            stats.actor_loss = -q1;
+        }
+        stats
+    }
+}
+
+/// BCQ's critic side of one update.
+struct BcqSide {
+    /// `Σ_k mean (Q_k(s, a) − y)²`: in the graph (burn), or its value (fused, stepped).
+    critic_loss: CriticLoss,
+    /// `Q_1(s, ξ_φ)` per state through a no-grad view (burn), or the surrogate
+    /// `ξ_φ · ∂Q_1/∂a` with its gradient (fused), `[B]`.
+    actor_q1: Tensor<1>,
+    /// The fused engine's `mean_b Q_1(s, ξ_φ)`, the value its surrogate stands for.
+    mean_q1: Option<f64>,
+    /// Every critic at BCQ's chosen action of each state, before the step, `[K, B]`.
+    q_chosen: Tensor<2>,
+}
+
+impl Critics {
+    /// BCQ's uses of the critics, all on the weights before this update's step: the target
+    /// `y = r + γ (1 − terminal) max_j soft-clipped Q̄(s′, a′_j)` from `next = (s′ rows, a′_j)`
+    /// (plain, `[B·N, ·]`) and the TD step toward it; Q_1 at ξ_φ's action `a_actor`; and the
+    /// figures' critics at the candidate of highest Q_1 among `cands = (s rows, perturbed
+    /// candidates)` (plain, `[B·N, ·]`).
+    fn bcq_side(
+        &mut self,
+        ctx: &Ctx,
+        batch: &Batch,
+        next: (Tensor<2>, Tensor<2>),
+        a_actor: &Tensor<2>,
+        cands: (Tensor<2>, Tensor<2>),
+        lambda: f64,
+    ) -> BcqSide {
+        let (b, od, ad) = (batch.size, ctx.obs_dim, ctx.act_dim);
+        let n = cands.0.dims()[0] / b;
+        let s_p = ctx.tensor2(&batch.obs, b, od, &ctx.plain);
+        match self {
+            Critics::Burn(c) => {
+                let q2 = c.target.forward(next.0, next.1); // [K, B·N]
+                let y = ctx.bootstrap(batch, soft_clipped_max(q2, lambda, n));
+                let (s, a) = ctx.states_actions(batch);
+                let (critic_loss, _) = c.td_loss(s.clone(), a, y);
+                let actor_q1 = first_critic(&c.no_grad())
+                    .forward(s, a_actor.clone())
+                    .reshape([b]);
+                let critic_p = c.q().valid();
+                let q1 = first_critic(&critic_p).forward(cands.0, cands.1.clone());
+                let chosen = best_of(q1.reshape([b * n]), cands.1, n);
+                BcqSide {
+                    critic_loss: CriticLoss::InGraph(critic_loss),
+                    actor_q1,
+                    mean_q1: None,
+                    q_chosen: Tensor::from_inner(critic_p.forward(s_p, chosen)),
+                }
+            }
+            Critics::Fused(f) => {
+                let k = f.num_critics();
+                let x2 = concat_rows(&to_vec(next.0), od, &to_vec(next.1), ad, b * n);
+                let q2 = f.forward_all(&x2, b * n, true);
+                let y = ctx.bootstrap_numbers(batch, &soft_clipped_max_numbers(&q2, k, lambda, n));
+                // The figures: Q_1 at the candidates, every critic at the chosen one.
+                let xc = concat_rows(&to_vec(cands.0), od, &to_vec(cands.1.clone()), ad, b * n);
+                let q1 = f.forward_one(0, &xc, b * n);
+                let q1 = Tensor::<1>::from_data(TensorData::new(q1, [b * n]), &ctx.plain);
+                let chosen = best_of(q1, cands.1, n);
+                let xs = concat_rows(&batch.obs, od, &to_vec(chosen), ad, b);
+                let q_chosen = Tensor::<2>::from_data(
+                    TensorData::new(f.forward_all(&xs, b, false), [k, b]),
+                    &ctx.plain,
+                );
+                // ξ_φ's view of Q_1, then the step.
+                let xa = concat_rows(&batch.obs, od, &to_vec(a_actor.clone().inner()), ad, b);
+                let qa = f.forward_all(&xa, b, false);
+                let mut w = vec![0.0f32; k * b];
+                w[..b].fill(1.0);
+                let actor_q1 = ctx.actor_surrogate(a_actor, &f.input_grad(&xa, b, od, &w));
+                let mean_q1 = qa[..b].iter().map(|&q| q as f64).sum::<f64>() / b as f64;
+                let x = concat_rows(&batch.obs, od, &batch.actions, ad, b);
+                let losses = f.train_step_with(&x, b, &Critics::fused_adam(ctx), |_, q, dq| {
+                    crate::fused::td_loss_grad(q, &y, dq)
+                });
+                BcqSide {
+                    critic_loss: CriticLoss::Stepped(losses.iter().sum()),
+                    actor_q1,
+                    mean_q1: Some(mean_q1),
+                    q_chosen: Tensor::from_inner(q_chosen),
+                }
+            }
+        }
     }
 }
 
@@ -328,7 +431,7 @@ impl BcqPolicy {
         BcqPolicy {
             vae: l.vae.module.valid().to_device(&device),
             perturb: l.perturb.module.valid().to_device(&device),
-            q1: first_critic(&l.critics.q().valid()).to_device(&device),
+            q1: first_critic(&l.critics.modules(&l.ctx).0.valid()).to_device(&device),
             phi: cfg.bcq.phi,
             bound: cfg.action_bound,
             samples: cfg.bcq.samples,
@@ -414,14 +517,14 @@ impl Algorithm for Bcq {
     }
     fn save(&self, dir: &Path) -> Result<(), LearnerError> {
         self.behavior.save(dir, "behavior")?;
-        self.critics.save(dir)?;
+        self.critics.save(&self.ctx, dir)?;
         self.vae.save(dir, "vae")?;
         self.perturb.save(dir, "perturb")?;
         save_module(&self.perturb_target, dir, "perturb-target")
     }
     fn load(&mut self, dir: &Path) -> Result<(), LearnerError> {
         self.behavior.load(dir, "behavior")?;
-        self.critics.load(dir)?;
+        self.critics.load(&self.ctx, dir)?;
         self.vae.load(dir, "vae")?;
         self.perturb.load(dir, "perturb")?;
         self.perturb_target = load_module(self.perturb_target.clone(), dir, "perturb-target")?;
@@ -439,7 +542,7 @@ impl Algorithm for Bcq {
     fn content(&self) -> Content {
         let mut floats = Vec::new();
         floats_of(&self.behavior.module, &mut floats);
-        self.critics.push_floats(&mut floats);
+        self.critics.push_floats(&self.ctx, &mut floats);
         floats_of(&self.vae.module, &mut floats);
         floats_of(&self.perturb.module, &mut floats);
         floats_of(&self.perturb_target, &mut floats);

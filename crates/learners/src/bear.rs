@@ -44,8 +44,9 @@ use crate::config::{Algo, MmdKernel, TrainConfig};
 use crate::models::{clipped_latent, export, PolicyExport, Vae};
 use crate::monitor::{Phase, TauSchedule};
 use crate::parts::{
-    floats_of, policy_terms, read_figures, repeat_rows, soft_clipped_max, update_figures,
-    BurnCritics, Ctx, Draws, NamedScalar, Policies, Trained, POLICY_FILES,
+    concat_rows, floats_of, policy_terms, read_figures, repeat_rows, soft_clipped_max,
+    soft_clipped_max_numbers, to_vec, update_figures, CriticLoss, Critics, Ctx, Draws, NamedScalar,
+    Policies, Trained, POLICY_FILES,
 };
 use crate::LearnerError;
 use anneal_datasets::sample::Batch;
@@ -98,7 +99,7 @@ pub fn mmd(x: Tensor<3>, y: Tensor<3>, kernel: MmdKernel, sigma: f64) -> Tensor<
 pub struct Bear {
     pub ctx: Ctx,
     pub pol: Policies,
-    pub critics: BurnCritics,
+    pub critics: Critics,
     pub vae: Trained<Vae>,
     pub log_alpha: NamedScalar,
     /// The warm-up of `bear_warmup` updates (the actor on the MMD alone).
@@ -106,8 +107,8 @@ pub struct Bear {
 }
 
 impl Bear {
-    /// The VAE from seed + 11.
-    pub fn new(ctx: Ctx, seed: u64) -> Self {
+    /// The VAE from seed + 11. With `fused` the critics run on the fused CPU engine.
+    pub fn new(ctx: Ctx, seed: u64, fused: bool) -> Self {
         let cfg = &ctx.cfg;
         let vae = Vae::init(
             &cfg.bear.vae_hidden,
@@ -119,7 +120,7 @@ impl Bear {
         );
         Bear {
             pol: Policies::init(&ctx, seed),
-            critics: BurnCritics::init(&ctx, seed),
+            critics: Critics::init(&ctx, seed, fused),
             vae: Trained::new(&ctx, vae, cfg.bear.vae_lr),
             log_alpha: NamedScalar::new(LOG_ALPHA, 0.0),
             schedule: warmup_schedule(cfg.bear.warmup, cfg.tau_every),
@@ -133,7 +134,6 @@ impl Bear {
         let cfg = &ctx.cfg;
         let (b, od, ad) = (batch.size, ctx.obs_dim, ctx.act_dim);
         let (n, m) = (cfg.bear.samples, cfg.bear.mmd_samples);
-        let k = cfg.num_critics;
         let p = ctx.plain.clone();
         let dev = ctx.device.clone();
         let terms = policy_terms(
@@ -159,10 +159,6 @@ impl Bear {
         let s2_rep = repeat_rows(ctx.tensor2(&batch.next_obs, b, od, &p), n);
         let e2 = ctx.tensor2(d.take(b * n * ad), b * n, ad, &p);
         let a2 = actor_p.mean(s2_rep.clone()) + actor_p.log_std().exp().unsqueeze::<2>() * e2;
-        let q2 = critics.target.forward(s2_rep, a2); // [K, B·N]
-        let y = ctx.bootstrap(batch, soft_clipped_max(q2, cfg.bear.target_lambda, n));
-        let (critic_loss, _) = critics.td_loss(terms.s.clone(), terms.a.clone(), y);
-
         // ── 3. The actor: M samples of π (the first is terms.a_pi) against M of the VAE. ──
         let mut e = vec![ctx.tensor2(&noise.eps, b, ad, &dev).reshape([b, 1, ad])];
         if m > 1 {
@@ -176,38 +172,40 @@ impl Bear {
         let z = ctx.tensor2(&clipped_latent(d.take(b * m * lat)), b * m, lat, &p);
         let x_vae = Tensor::<3>::from_inner(vae.valid().decode(s_rep_p, z).reshape([b, m, ad]));
         let mmd_s = mmd(x_vae, y_pi.clone(), cfg.bear.kernel, cfg.bear.mmd_sigma); // [B]
-        let q_pi = critics
-            .no_grad()
-            .forward(repeat_rows(terms.s.clone(), m), y_pi.reshape([b * m, ad]))
-            .reshape([k, b, m]);
-        let q_value = q_pi
-            .clone()
-            .mean_dim(2)
-            .reshape([k, b])
-            .min_dim(0)
-            .reshape([b]);
-        let actor_loss = match self.schedule.phase(j) {
-            Phase::BehaviorCloning => mmd_s.clone().mul_scalar(alpha).mean(),
-            Phase::Regularised { .. } => (q_value.neg() + mmd_s.clone().mul_scalar(alpha)).mean(),
+        let warm = matches!(self.schedule.phase(j), Phase::BehaviorCloning);
+        let lambda = cfg.bear.target_lambda;
+        let side = critics.bear_side(ctx, batch, (s2_rep, a2), &terms.s, &y_pi, lambda, !warm);
+        let actor_loss = if warm {
+            mmd_s.clone().mul_scalar(alpha).mean()
+        } else {
+            (side.q_value.neg() + mmd_s.clone().mul_scalar(alpha)).mean()
         };
 
-        let q_first = q_pi.narrow(2, 0, 1).reshape([k, b]); // at terms.a_pi
         let figures = update_figures(
             &terms.bc_loss,
-            &critic_loss,
+            &side.critic_loss.figure(&dev),
             &actor_loss,
-            q_first,
+            side.q_first,
             terms.kl,
             vec![mmd_s.detach().mean()],
         );
 
         // ── 4–5. One backward pass over the sum; each loss reaches only its own parameters. ──
-        let mut grads = (terms.bc_loss + vae_loss + critic_loss + actor_loss).backward();
+        // (The fused engine's critics have stepped already.)
+        let mut grads = side
+            .critic_loss
+            .add_to(terms.bc_loss + vae_loss + actor_loss)
+            .backward();
         pol.step(&mut grads);
         critics.step(&mut grads, cfg.polyak);
         self.vae.step(&mut grads);
 
-        let (stats, [mmd_mean]) = read_figures::<1>(figures);
+        let (mut stats, [mmd_mean]) = read_figures::<1>(figures);
+        if let (Some(q), false) = (side.mean_q_value, warm) {
+            // The fused engine's value term in the graph is a surrogate with the gradient of
+            // `min_k mean_j Q_k(s, y_j)`; the figure is the value of the real loss.
+            stats.actor_loss = -q + alpha * mmd_mean;
+        }
         // ── 6. The dual step: d(−lagrange_loss)/d log α = −α (mean mmd − ε). ──
         let (lr, adam_eps, thr) = (cfg.actor_lr, cfg.adam_eps, cfg.bear.epsilon);
         let la = &mut self.log_alpha.adam;
@@ -239,13 +237,13 @@ impl Algorithm for Bear {
     }
     fn save(&self, dir: &Path) -> Result<(), LearnerError> {
         self.pol.save(dir)?;
-        self.critics.save(dir)?;
+        self.critics.save(&self.ctx, dir)?;
         self.vae.save(dir, "vae")?;
         self.log_alpha.save(dir)
     }
     fn load(&mut self, dir: &Path) -> Result<(), LearnerError> {
         self.pol.load(dir)?;
-        self.critics.load(dir)?;
+        self.critics.load(&self.ctx, dir)?;
         self.vae.load(dir, "vae")?;
         self.log_alpha.load(dir)
     }
@@ -261,11 +259,132 @@ impl Algorithm for Bear {
     fn content(&self) -> Content {
         let mut floats = Vec::new();
         self.pol.push_floats(&mut floats);
-        self.critics.push_floats(&mut floats);
+        self.critics.push_floats(&self.ctx, &mut floats);
         floats_of(&self.vae.module, &mut floats);
         Content {
             floats,
             scalars: vec![(LOG_ALPHA, self.log_alpha.adam.value)],
+        }
+    }
+}
+
+/// BEAR's critic side of one update.
+struct BearSide {
+    /// `Σ_k mean (Q_k(s, a) − y)²`: in the graph (burn), or its value (fused, stepped).
+    critic_loss: CriticLoss,
+    /// The actor's value term `min_k mean_j Q_k(s, y_j)` per state through a no-grad view
+    /// (burn), or the surrogate `Σ_j y_j · ∂/∂y_j` of it with its gradient (fused), `[B]`.
+    q_value: Tensor<1>,
+    /// The fused engine's `mean_b min_k mean_j Q_k(s, y_j)`, the value its surrogate stands for.
+    mean_q_value: Option<f64>,
+    /// Every critic at π's first sample of each state, before the step, `[K, B]`.
+    q_first: Tensor<2>,
+}
+
+impl Critics {
+    /// BEAR's uses of the critics, on the weights before this update's step: the target
+    /// `y = r + γ (1 − terminal) max_j soft-clipped Q̄(s′, a′_j)` from `next = (s′ rows, a′_j)`
+    /// (plain, `[B·N, ·]`) and the TD step toward it; and the critics at π's M samples `y_pi`
+    /// `[B, M, A]` at `s` (the value term's gradient only `with_grad`).
+    #[allow(clippy::too_many_arguments)]
+    fn bear_side(
+        &mut self,
+        ctx: &Ctx,
+        batch: &Batch,
+        next: (Tensor<2>, Tensor<2>),
+        s: &Tensor<2>,
+        y_pi: &Tensor<3>,
+        lambda: f64,
+        with_grad: bool,
+    ) -> BearSide {
+        let (b, od, ad) = (batch.size, ctx.obs_dim, ctx.act_dim);
+        let n = next.0.dims()[0] / b;
+        let m = y_pi.dims()[1];
+        match self {
+            Critics::Burn(c) => {
+                let k = c.q().num_critics();
+                let q2 = c.target.forward(next.0, next.1); // [K, B·N]
+                let y = ctx.bootstrap(batch, soft_clipped_max(q2, lambda, n));
+                let (s_t, a_t) = ctx.states_actions(batch);
+                let (critic_loss, _) = c.td_loss(s_t, a_t, y);
+                let q_pi = c
+                    .no_grad()
+                    .forward(repeat_rows(s.clone(), m), y_pi.clone().reshape([b * m, ad]))
+                    .reshape([k, b, m]);
+                let q_value = q_pi
+                    .clone()
+                    .mean_dim(2)
+                    .reshape([k, b])
+                    .min_dim(0)
+                    .reshape([b]);
+                BearSide {
+                    critic_loss: CriticLoss::InGraph(critic_loss),
+                    q_value,
+                    mean_q_value: None,
+                    q_first: q_pi.narrow(2, 0, 1).reshape([k, b]),
+                }
+            }
+            Critics::Fused(f) => {
+                let k = f.num_critics();
+                let x2 = concat_rows(&to_vec(next.0), od, &to_vec(next.1), ad, b * n);
+                let q2 = f.forward_all(&x2, b * n, true);
+                let y = ctx.bootstrap_numbers(batch, &soft_clipped_max_numbers(&q2, k, lambda, n));
+                // The actor's view at the B·M samples (row b·M + j), then the step.
+                let s_rep: Vec<f32> = batch
+                    .obs
+                    .chunks_exact(od)
+                    .flat_map(|r| std::iter::repeat_n(r, m).flatten().copied())
+                    .collect();
+                let y_rows = y_pi.clone().reshape([b * m, ad]);
+                let x_pi = concat_rows(&s_rep, od, &to_vec(y_rows.clone().inner()), ad, b * m);
+                let q_pi = f.forward_all(&x_pi, b * m, false); // k-major [K × B·M]
+                let mut best = vec![0usize; b];
+                let mut value = vec![0.0f64; b];
+                for (r, (bk, v)) in best.iter_mut().zip(value.iter_mut()).enumerate() {
+                    let mean = |c: usize| {
+                        q_pi[c * b * m + r * m..c * b * m + (r + 1) * m]
+                            .iter()
+                            .sum::<f32>()
+                            / m as f32
+                    };
+                    let (kbest, vbest) = (0..k)
+                        .map(|c| (c, mean(c)))
+                        .min_by(|x, y| x.1.total_cmp(&y.1))
+                        .expect("K ≥ 1");
+                    *bk = kbest;
+                    *v = vbest as f64;
+                }
+                let q_value = if with_grad {
+                    let mut w = vec![0.0f32; k * b * m];
+                    for (r, &bk) in best.iter().enumerate() {
+                        w[bk * b * m + r * m..bk * b * m + (r + 1) * m].fill(1.0 / m as f32);
+                    }
+                    let g = f.input_grad(&x_pi, b * m, od, &w);
+                    ctx.actor_surrogate(&y_rows, &g)
+                        .reshape([b, m])
+                        .sum_dim(1)
+                        .reshape([b])
+                } else {
+                    Tensor::zeros([b], &ctx.device)
+                };
+                let first: Vec<f32> = (0..k)
+                    .flat_map(|c| (0..b).map(move |r| (c, r)))
+                    .map(|(c, r)| q_pi[c * b * m + r * m])
+                    .collect();
+                let x = concat_rows(&batch.obs, od, &batch.actions, ad, b);
+                let losses = f.train_step_with(&x, b, &Critics::fused_adam(ctx), |_, q, dq| {
+                    crate::fused::td_loss_grad(q, &y, dq)
+                });
+                BearSide {
+                    critic_loss: CriticLoss::Stepped(losses.iter().sum()),
+                    q_value,
+                    mean_q_value: Some(value.iter().sum::<f64>() / b as f64),
+                    q_first: Tensor::from_inner(Tensor::<2>::from_data(
+                        TensorData::new(first, [k, b]),
+                        &ctx.plain,
+                    )),
+                }
+            }
         }
     }
 }

@@ -629,6 +629,14 @@ impl FusedCritics {
         self.outputs(rows)
     }
 
+    /// `Q_k(x)` of the online critic `k` alone at `x [rows, in]`, `[rows]` (BCQ's Q_1).
+    pub fn forward_one(&mut self, k: usize, x: &[f32], rows: usize) -> Vec<f32> {
+        let sizes = self.sizes.clone();
+        let c = &mut self.critics[k];
+        c.forward(x, rows, &sizes, false);
+        c.h[sizes.len() - 2][..rows].to_vec()
+    }
+
     /// `∂ (Σ_k Σ_r w_kr Q_k(x_r)) / ∂x` at columns `from..` of x, `[rows × (in − from)]`, for
     /// the `x` of the last online [`Self::forward_all`] and weights `w` k-major `[K × rows]`
     /// (e.g. one-hot at each row's smallest critic: the gradient of `min_k Q_k`).

@@ -308,7 +308,7 @@ impl BurnCritics {
 }
 
 /// A critic ensemble on one of two engines, for the algorithms whose critics the fused engine
-/// serves (the continuation family, CQL, CRR, ABM and BRAC). Both give the same math (`tests/learners/
+/// serves (the continuation family, CQL, CRR, ABM, BRAC, BCQ and BEAR). Both give the same math (`tests/learners/
 /// continuation.rs` and `tests/learners/cql.rs` check them against each other update by
 /// update); each keeps its own arithmetic, so each engine's numbers are its own. Each algorithm
 /// writes its own calls on it (`impl Critics` in its module); the checkpoint files, the modules
@@ -415,8 +415,8 @@ impl Critics {
                         dir,
                         format!(
                             "{FUSED_STATE} is missing (was the run trained with another \
-                             --backend? A CQL, CRR, ABM or BRAC run from before its critics ran \
-                             on the fused engine resumes with --backend flex)"
+                             --backend? A CQL, CRR, ABM, BRAC, BCQ or BEAR run from before its \
+                             critics ran on the fused engine resumes with --backend flex)"
                         ),
                     )
                 })?)
@@ -785,6 +785,28 @@ pub fn soft_clipped_max(q: Tensor<2>, lambda: f64, n: usize) -> Tensor<1> {
     assert!(n > 0 && bn % n == 0, "{bn} columns are not B groups of {n}");
     let mixed = q.clone().min_dim(0).mul_scalar(lambda) + q.max_dim(0).mul_scalar(1.0 - lambda);
     mixed.reshape([bn / n, n]).max_dim(1).squeeze_dim::<1>(1)
+}
+
+/// [`soft_clipped_max`] on the fused engine's numbers: `q` k-major `[K × B·N]`; `[B]`.
+pub fn soft_clipped_max_numbers(q: &[f32], k: usize, lambda: f64, n: usize) -> Vec<f32> {
+    let bn = q.len() / k;
+    assert!(
+        n > 0 && bn.is_multiple_of(n),
+        "{bn} columns are not B groups of {n}"
+    );
+    let (l, r) = (lambda as f32, (1.0 - lambda) as f32);
+    let mixed: Vec<f32> = (0..bn)
+        .map(|c| {
+            let col = (0..k).map(|i| q[i * bn + c]);
+            let lo = col.clone().fold(f32::INFINITY, f32::min);
+            let hi = col.fold(f32::NEG_INFINITY, f32::max);
+            lo * l + hi * r
+        })
+        .collect();
+    mixed
+        .chunks_exact(n)
+        .map(|g| g.iter().copied().fold(f32::NEG_INFINITY, f32::max))
+        .collect()
 }
 
 /// Visits every float of a module in its order (the same-numbers hashes of the tests).

@@ -38,8 +38,8 @@ pub fn build(
             Box::new(Continuation::new(ctx, algo, seed, fused))
         }
         Algo::Cql => Box::new(Cql::new(ctx, seed, fused)),
-        Algo::Bcq => Box::new(Bcq::new(ctx, seed)),
-        Algo::Bear => Box::new(Bear::new(ctx, seed)),
+        Algo::Bcq => Box::new(Bcq::new(ctx, seed, fused)),
+        Algo::Bear => Box::new(Bear::new(ctx, seed, fused)),
         Algo::Crr => Box::new(Crr::new(ctx, seed, fused)),
         Algo::Abm => Box::new(Abm::new(ctx, seed, fused)),
         Algo::Brac => Box::new(Brac::new(ctx, seed, fused)),
@@ -47,12 +47,9 @@ pub fn build(
 }
 
 /// Whether `algo`'s critics run on the fused CPU engine with the `fused` backend: the
-/// continuation family's (not BC, which has none), CQL's, CRR's, ABM's and BRAC's.
+/// continuation family's (not BC, which has none) and every baseline's.
 pub fn has_fused_critics(algo: Algo) -> bool {
-    matches!(
-        algo,
-        Algo::Continuation | Algo::Constant | Algo::Cql | Algo::Crr | Algo::Abm | Algo::Brac
-    )
+    !matches!(algo, Algo::Bc)
 }
 
 /// What a checkpoint acts with in evaluation: π's Gaussian (every algorithm but BCQ), or

@@ -238,9 +238,7 @@ def baseline_update(algo: str, a: argparse.Namespace, lr: float, adam_eps: float
                 y = r + gamma * (1 - done) * qt.gather(1, a2.view(B, 1)).view(B)
             q, logits = net(s)
             td = F.huber_loss(q.gather(1, col).view(B), y, delta=1.0)
-            imitation = (
-                F.nll_loss(F.log_softmax(logits, 1), act) + 0.01 * logits.pow(2).mean()
-            )
+            imitation = F.nll_loss(F.log_softmax(logits, 1), act) + 0.01 * logits.pow(2).mean()
             loss = td + imitation
             with torch.no_grad():
                 chosen = bcq_action(q, F.log_softmax(logits, 1), threshold)
@@ -259,9 +257,7 @@ def baseline_update(algo: str, a: argparse.Namespace, lr: float, adam_eps: float
             with torch.no_grad():
                 mean = q.mean(2)
                 greedy = mean.argmax(1)
-                at = q.gather(1, greedy.view(B, 1, 1).expand(B, 1, rem_heads)).view(
-                    B, rem_heads
-                )
+                at = q.gather(1, greedy.view(B, 1, 1).expand(B, 1, rem_heads)).view(B, rem_heads)
                 figures = torch.stack(
                     [
                         loss.detach(),
@@ -278,9 +274,7 @@ def baseline_update(algo: str, a: argparse.Namespace, lr: float, adam_eps: float
             td = F.huber_loss(q_sa, y, delta=1.0)
             gap = (torch.logsumexp(q, 1) - q_sa).mean()
             loss = td + cql_alpha * gap
-            figures = torch.stack(
-                [td.detach(), gap.detach(), q.detach().max(1).values.mean()]
-            )
+            figures = torch.stack([td.detach(), gap.detach(), q.detach().max(1).values.mean()])
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()

@@ -16,6 +16,7 @@ thread per core on both sides).
 """
 
 import argparse
+import itertools
 import json
 import math
 import os
@@ -66,7 +67,7 @@ def main() -> None:
         return w, b
 
     keys = jax.random.split(key, len(sizes) + 3)
-    critic = [lin_init(keys[j], i, o, K) for j, (i, o) in enumerate(zip(sizes[:-1], sizes[1:]))]
+    critic = [lin_init(keys[j], i, o, K) for j, (i, o) in enumerate(itertools.pairwise(sizes))]
     actor = (*lin_init(keys[-3], S, A), jnp.zeros(A))
     beh = (*lin_init(keys[-2], S, A), jnp.zeros(A))
     params = {"critic": critic, "actor": actor, "beh": beh}

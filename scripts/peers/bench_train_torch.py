@@ -1,6 +1,7 @@
 #!/usr/bin/env python3
 """PyTorch CPU peer of `anneal bench train`: the same full update as anneal-learners'
-`Continuation::update` in crates/learners/src/continuation.rs (Algorithm 1 after behavior cloning), same shapes, optimiser and threads.
+`Continuation::update` in crates/learners/src/continuation.rs (Algorithm 1 after behavior
+cloning), same shapes, optimiser and threads.
 
 One update: behavior MLE step (linear Gaussian β), TD target on no-grad snapshots
 (V(s') = mean_k Q̄_k(s', a') − τ KL(π‖β)), K critics stacked [K, in, out] (one bmm per
@@ -30,7 +31,9 @@ view of the critics (B rows) plus α D̂(s), the n samples at s reparameterised.
 pass, two Adams (π, critics), the Polyak step; α fixed at 1 (the default variant), or with
 --brac-variant adaptive Adam on log α by hand on α (ε − mean D̂), ε = 0.05.
 """
+
 import argparse
+import itertools
 import json
 import math
 import time
@@ -72,7 +75,7 @@ def main():
         b = torch.empty(shape_b).uniform_(-bound, bound).requires_grad_()
         return w, b
 
-    critic = [lin_init(i, o, K) for i, o in zip(sizes[:-1], sizes[1:])]
+    critic = [lin_init(i, o, K) for i, o in itertools.pairwise(sizes)]
     target = [(w.detach().clone(), b.detach().clone()) for w, b in critic]
     actor_w, actor_b = lin_init(S, A)
     actor_ls = torch.zeros(A, requires_grad=True)
@@ -94,7 +97,12 @@ def main():
         return h.squeeze(-1)  # [K, B]
 
     def kl(m1, ls1, m2, ls2):
-        return (ls2 - ls1 + (torch.exp(2 * (ls1 - ls2)) + ((m1 - m2) * torch.exp(-ls2)) ** 2) * 0.5 - 0.5).sum(1)
+        return (
+            ls2
+            - ls1
+            + (torch.exp(2 * (ls1 - ls2)) + ((m1 - m2) * torch.exp(-ls2)) ** 2) * 0.5
+            - 0.5
+        ).sum(1)
 
     s = torch.randn(B, S)
     act = torch.randn(B, A)
@@ -138,7 +146,7 @@ def main():
         opt_c.step()
         opt_a.step()
         with torch.no_grad():
-            for (tw, tb), (w, b) in zip(target, critic):
+            for (tw, tb), (w, b) in zip(target, critic, strict=True):
                 tw.mul_(1 - rho).add_(w, alpha=rho)
                 tb.mul_(1 - rho).add_(b, alpha=rho)
         return critic_loss.detach().item()  # one read-back per update, like the Rust side
@@ -195,7 +203,7 @@ def main():
         opt_c.step()
         opt_a.step()
         with torch.no_grad():
-            for (tw, tb), (w, b) in zip(target, critic):
+            for (tw, tb), (w, b) in zip(target, critic, strict=True):
                 tw.mul_(1 - rho).add_(w, alpha=rho)
                 tb.mul_(1 - rho).add_(b, alpha=rho)
         g = -(lp_pi.detach().mean().item() - A)  # d/d log α of −log α (log π + H̄), H̄ = −A
@@ -212,7 +220,7 @@ def main():
 
     def polyak():
         with torch.no_grad():
-            for (tw, tb), (w, b) in zip(target, critic):
+            for (tw, tb), (w, b) in zip(target, critic, strict=True):
                 tw.mul_(1 - rho).add_(w, alpha=rho)
                 tb.mul_(1 - rho).add_(b, alpha=rho)
 
@@ -365,15 +373,19 @@ def main():
     for _ in range(a.updates):
         update()
     dt = time.perf_counter() - t0
-    print(json.dumps({
-        "peer": "pytorch-eager",
-        "algo": a.algo,
-        "torch": torch.__version__,
-        "threads": torch.get_num_threads(),
-        "updates": a.updates,
-        "seconds": dt,
-        "updates_per_s": a.updates / dt,
-    }))
+    print(
+        json.dumps(
+            {
+                "peer": "pytorch-eager",
+                "algo": a.algo,
+                "torch": torch.__version__,
+                "threads": torch.get_num_threads(),
+                "updates": a.updates,
+                "seconds": dt,
+                "updates_per_s": a.updates / dt,
+            }
+        )
+    )
 
 
 if __name__ == "__main__":

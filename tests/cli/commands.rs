@@ -151,6 +151,8 @@ fn bench_train_reports_each_engine_and_a_missing_peer_without_failing() {
             assert_eq!(peers.len(), 1, "{r}");
             assert_eq!(peers[0]["peer"], "d3rlpy", "{r}");
             assert!(peers[0]["updates_per_s"].is_null(), "{r}");
+            // Every update but BC's has its matmul work counted.
+            assert!(r["gflops"].as_f64().unwrap() > 0.0, "{r}");
         }
     }
     assert!(text.contains("pytorch missing"), "{text}");

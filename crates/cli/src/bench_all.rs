@@ -425,7 +425,7 @@ fn report(
     let _ = writeln!(s, "\n## Training updates/s (`anneal bench train`)\n");
     let _ = writeln!(
         s,
-        "One full update of the continuation learner (β by MLE, K = 4 critics 400-300 with their targets, the linear actor), batch 100, {} threads on both sides, {} timed updates per configuration, against the same update written in PyTorch eager (`scripts/peers/bench_train_torch.py`) and in JAX under one `jit` (`scripts/peers/bench_train_jax.py`). The CQL(H) rows time the baseline's update (N = 10 proposals of each kind per state, SAC actor; on the fused engine the data's and the proposals' rows go through the critics in one pass) against the same update in PyTorch and against d3rlpy's CQL; the CRR, BCQ and BEAR rows (critics on the fused engine, or on burn-flex; their VAEs and other networks on burn-flex) and the BC rows (burn-flex) time theirs against d3rlpy's learners configured to the same critics, batch and sample counts (`scripts/peers/bench_train_d3rlpy.py`, whose docstring and JSON name what d3rlpy cannot match and which way each difference cuts); the ABM and BRAC rows (critics on the fused engine, or on burn-flex) time theirs against the same updates in PyTorch eager; {} timed updates per baseline. GFLOP/s counts the critics' matmuls of the continuation and CQL updates only; 'of the limit' divides it by the machine's sgemm rate on the critics' largest product on all threads (below). The targets are issue 21's: the continuation update ≥ 2× PyTorch eager and ≥ 1.5× JAX-jit, every baseline ≥ 1.5× its peers.\n",
+        "One full update of the continuation learner (β by MLE, K = 4 critics 400-300 with their targets, the linear actor), batch 100, {} threads on both sides, {} timed updates per configuration, against the same update written in PyTorch eager (`scripts/peers/bench_train_torch.py`) and in JAX under one `jit` (`scripts/peers/bench_train_jax.py`). The CQL(H) rows time the baseline's update (N = 10 proposals of each kind per state, SAC actor; on the fused engine the data's and the proposals' rows go through the critics in one pass) against the same update in PyTorch and against d3rlpy's CQL; the CRR, BCQ and BEAR rows (critics on the fused engine, or on burn-flex; their VAEs and other networks on burn-flex) and the BC rows (burn-flex) time theirs against d3rlpy's learners configured to the same critics, batch and sample counts (`scripts/peers/bench_train_d3rlpy.py`, whose docstring and JSON name what d3rlpy cannot match and which way each difference cuts); the ABM and BRAC rows (critics on the fused engine, or on burn-flex) time theirs against the same updates in PyTorch eager; {} timed updates per baseline. GFLOP/s counts the least matmul work each update needs (`bench_train::flops_per_update`: the critics' passes, and BCQ's and BEAR's VAEs and BCQ's perturbation model; a backward pass as 2× its forward; not the linear policies, so BC has none); 'of the limit' divides it by the machine's sgemm rate on the critics' largest product on all threads (below). The targets are issue 21's: the continuation update ≥ 2× PyTorch eager and ≥ 1.5× JAX-jit, every baseline ≥ 1.5× its peers.\n",
         train["threads"], train["updates"], train["cql_updates"]
     );
     let _ = writeln!(
@@ -522,7 +522,7 @@ fn report(
     if let Some(first) = atari.first() {
         let _ = writeln!(
             s,
-            "\nThe Atari updates (batch {}, {} actions, random frames; {} timed updates; every network the Nature-DQN CNN), anneal on burn-flex against the same updates in PyTorch eager (`scripts/peers/bench_train_atari_torch.py`) and d3rlpy's DiscreteBC, DiscreteBCQ and DiscreteCQL set to the same networks and optimiser (`bench_train_atari_d3rlpy.py`, whose `differences` say what it cannot match). The continuation update trains β, π and K = {} CNNs and runs the K targets, π and β forward at s′; each baseline trains one network (BCQ's with two heads, REM's with 200 heads) and runs its target at s′. The target is issue 21's ≥ 1.5×:\n",
+            "\nThe Atari updates (batch {}, {} actions, random frames; {} timed updates; every network the Nature-DQN CNN), anneal on burn-flex against the same updates in PyTorch eager (`scripts/peers/bench_train_atari_torch.py`) and d3rlpy's DiscreteBC, DiscreteBCQ and DiscreteCQL set to the same networks and optimiser (`bench_train_atari_d3rlpy.py`, whose `differences` say what it cannot match). The continuation update trains β, π and K = {} CNNs and runs the K targets, π and β forward at s′; each baseline trains one network (BCQ's with two heads, REM's with 200 heads) and runs its target at s′. GFLOP/s counts the networks' matmuls (`bench_train::atari_flops`: a trained network 3× its forward less the first convolution's input gradient), against the same sgemm limit as above, which these shapes need not reach. The target is issue 21's ≥ 1.5×:\n",
             first["batch"], first["actions"], first["updates"], first["num_critics"]
         );
         let _ = writeln!(
@@ -569,13 +569,18 @@ fn report(
             let algo = row["algo"].as_str().unwrap_or("?");
             let _ = writeln!(
                 s,
-                "| Atari {}, flex | {} | {} | {} | {} |",
+                "| Atari {}, flex | {} | {} | {} | {} | {} |",
                 if algo == "continuation" {
                     algo.to_string()
                 } else {
                     algo.to_uppercase()
                 },
                 each(row["updates_per_s"].as_f64()),
+                match (row["gflops"].as_f64(), limit) {
+                    (Some(g), Some(l)) if l > 0.0 => format!("{g:.1} ({:.0} %)", 100.0 * g / l),
+                    (Some(g), _) => format!("{g:.1}"),
+                    _ => "-".into(),
+                },
                 none(rates, "no peer"),
                 none(ratios, "-"),
                 none(targets, "-")

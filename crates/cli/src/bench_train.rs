@@ -168,30 +168,111 @@ pub struct BenchTrainArgs {
     pub cql_updates: u64,
 }
 
-/// Matmul FLOPs of one full update: the critics' forward on (s, a) with its backward (≈ 3×
-/// forward), the target critics' forward on (s', a') (1×), the actor's pass through the
-/// critics with the input gradient only (≈ 2×).
-/// For CQL the trained pass covers the batch and its 3N proposals per state.
-pub(crate) fn flops_per_update(obs: usize, act: usize, cfg: &TrainConfig, algo: Algo) -> f64 {
-    let mut sizes = vec![obs + act];
-    sizes.extend(&cfg.critic_hidden);
-    sizes.push(1);
-    let fwd: usize = sizes
-        .windows(2)
-        .map(|w| 2 * cfg.batch_size * w[0] * w[1])
-        .sum::<usize>()
-        * cfg.num_critics;
-    let trained_rows = match algo {
-        Algo::Cql => 1 + 3 * cfg.cql.samples,
-        _ => 1,
-    };
-    (3 * trained_rows + 3) as f64 * fwd as f64
+/// Multiply-adds of one row through a dense network of `sizes`.
+fn mlp_macs(sizes: &[usize]) -> f64 {
+    sizes.windows(2).map(|w| (w[0] * w[1]) as f64).sum()
 }
 
-/// Whether the critics' matmul FLOPs of `algo`'s update are counted (the continuation update
-/// and CQL; the other baselines' networks differ in shape from update to update).
+/// `[first, hidden…, last]`.
+fn layers(first: usize, hidden: &[usize], last: usize) -> Vec<usize> {
+    let mut v = vec![first];
+    v.extend(hidden);
+    v.push(last);
+    v
+}
+
+/// Matmul FLOPs of one full update of `algo` past its warm-up, counted as the least work the
+/// algorithm needs (a backward pass ≈ 2× its forward; an input gradient alone ≈ 1×, through
+/// the one critic a minimum picks): the critics (the K trained on the batch, their targets at
+/// s′, every view an actor or an advantage takes), and BCQ's and BEAR's VAEs and BCQ's
+/// perturbation model. The linear Gaussian policies are left out (under 1 % here); BC, which
+/// has nothing else, counts none (NaN).
+pub(crate) fn flops_per_update(obs: usize, act: usize, cfg: &TrainConfig, algo: Algo) -> f64 {
+    let (b, k) = (cfg.batch_size as f64, cfg.num_critics as f64);
+    let c = mlp_macs(&layers(obs + act, &cfg.critic_hidden, 1)); // one critic, one row
+    let lat = 2 * act;
+    let macs = match algo {
+        Algo::Bc => return f64::NAN,
+        // Trained on the batch (3×), the targets at s′ (1×), the actor's view at ã through
+        // every critic (their mean: 2×).
+        Algo::Continuation | Algo::Constant => 6.0 * k * b * c,
+        // As the continuation update, the trained pass over the batch and 3N proposals.
+        Algo::Cql => (3.0 * (1 + 3 * cfg.cql.samples) as f64 + 3.0) * k * b * c,
+        // Targets at s′, the advantage's m samples (forward), the step.
+        Algo::Crr => (4.0 + cfg.crr.samples as f64) * k * b * c,
+        // As CRR, plus SVG(0) through every critic at ã.
+        Algo::Abm => (6.0 + cfg.abm.samples as f64) * k * b * c,
+        // Targets at s′, the actor's view at ã (forward; the input gradient of the minimum),
+        // the step.
+        Algo::Brac => (5.0 * k + 1.0) * b * c,
+        Algo::Bcq => {
+            let n = cfg.bcq.samples as f64;
+            let enc = mlp_macs(&layers(obs + act, &cfg.bcq.vae_hidden, 2 * lat));
+            let dec = mlp_macs(&layers(obs + lat, &cfg.bcq.vae_hidden, act));
+            let pert = mlp_macs(&layers(obs + act, &cfg.bcq.perturb_hidden, act));
+            3.0 * b * (enc + dec) // the VAE's step
+                + b * n * (dec + pert + k * c) // the target's N perturbed samples at s′
+                + 3.0 * k * b * c // the critics' step
+                + b * n * (dec + pert + c) // the figures: N candidates at s, Q_1 of each
+                + k * b * c // every critic at the chosen candidate
+                + 3.0 * b * pert + 2.0 * b * c // ξ_φ's step through Q_1
+        }
+        Algo::Bear => {
+            let (n, m) = (cfg.bear.samples as f64, cfg.bear.mmd_samples as f64);
+            let enc = mlp_macs(&layers(obs + act, &cfg.bear.vae_hidden, 2 * lat));
+            let dec = mlp_macs(&layers(obs + lat, &cfg.bear.vae_hidden, act));
+            3.0 * b * (enc + dec) // the VAE's step
+                + b * m * dec // its M samples at s for the MMD
+                + k * b * n * c // the target's N samples of π at s′
+                + 3.0 * k * b * c // the critics' step
+                + (k + 1.0) * b * m * c // the actor's view at its M samples
+        }
+    };
+    2.0 * macs
+}
+
+/// Whether `algo`'s update has matmul FLOPs counted (all but BC's linear policies).
 fn counts_flops(algo: Algo) -> bool {
-    matches!(algo, Algo::Continuation | Algo::Cql)
+    algo != Algo::Bc
+}
+
+/// Multiply-adds of one frame stack through a Nature-DQN CNN's torso (the three
+/// convolutions) and one head (dense 3136 → 512, then 512 → `outputs`), forward.
+fn cnn_macs(outputs: usize) -> (f64, f64) {
+    let torso = (400 * 256 * 32 + 81 * 512 * 64 + 49 * 576 * 64) as f64;
+    let head = (3136 * 512 + 512 * outputs) as f64;
+    (torso, head)
+}
+
+/// Matmul FLOPs of one Atari update of `algo` at `batch`: a trained network costs 3× its
+/// forward less the first convolution's input gradient (the frames need none).
+pub(crate) fn atari_flops(algo: DiscreteAlgo, actions: usize, batch: usize, critics: usize) -> f64 {
+    const CONV1: f64 = (400 * 256 * 32) as f64;
+    let one = |outputs: usize| {
+        let (t, h) = cnn_macs(outputs);
+        t + h
+    };
+    let trained = |fwd: f64| 3.0 * fwd - CONV1;
+    let per_row = match algo {
+        // β, π and the K critics trained at s; π, β and the K targets forward at s′.
+        DiscreteAlgo::Continuation | DiscreteAlgo::Constant => {
+            (critics + 2) as f64 * (trained(one(actions)) + one(actions))
+        }
+        DiscreteAlgo::Bc => trained(one(actions)),
+        DiscreteAlgo::Bcq => {
+            // One torso, two heads: trained at s; the online net (both heads) and the
+            // target's Q head at s′.
+            let (t, h) = cnn_macs(actions);
+            trained(t + 2.0 * h) + (t + 2.0 * h) + (t + h)
+        }
+        DiscreteAlgo::Rem => {
+            let heads = anneal_learners::discrete::DiscreteConfig::default().rem_heads;
+            let o = one(actions * heads);
+            trained(o) + o
+        }
+        DiscreteAlgo::Cql => trained(one(actions)) + one(actions),
+    };
+    2.0 * per_row * batch as f64
 }
 
 #[allow(clippy::too_many_arguments)]
@@ -617,6 +698,8 @@ pub fn run(args: BenchTrainArgs) -> Result<()> {
                 );
             }
             let rate = median(ours.clone());
+            let critics = anneal_learners::discrete::DiscreteConfig::default().num_critics;
+            let flops = atari_flops(algo, ATARI_ACTIONS, 32, critics);
             let peer_docs: Vec<serde_json::Value> = its_peers
                 .iter()
                 .zip(&theirs)
@@ -642,10 +725,10 @@ pub fn run(args: BenchTrainArgs) -> Result<()> {
                 })
                 .collect();
             println!(
-                "{:<10} {:<18} {rate:>10.2} {:>10}   {}",
+                "{:<10} {:<18} {rate:>10.2} {:>10.1}   {}",
                 "Atari",
                 format!("{}/flex", algo.name()),
-                "-",
+                rate * flops / 1e9,
                 if versus.is_empty() {
                     "no peer".to_string()
                 } else {
@@ -654,13 +737,14 @@ pub fn run(args: BenchTrainArgs) -> Result<()> {
             );
             atari.push(serde_json::json!({
                 "algo": algo.name(), "backend": "flex", "batch": 32, "actions": ATARI_ACTIONS,
-                "num_critics": anneal_learners::discrete::DiscreteConfig::default().num_critics,
+                "num_critics": critics,
                 "updates": n, "updates_per_s": rate, "rounds": ours,
+                "flops_per_update": flops, "gflops": rate * flops / 1e9,
                 "peers": peer_docs,
             }));
         }
     }
-    println!("medians of {} interleaved rounds; targets: the continuation update ≥ 2× PyTorch and ≥ 1.5× JAX, a baseline ≥ 1.5× its peers; GFLOP/s counts the critics' matmuls only", args.rounds.max(1));
+    println!("medians of {} interleaved rounds; targets: the continuation update ≥ 2× PyTorch and ≥ 1.5× JAX, a baseline ≥ 1.5× its peers; GFLOP/s counts the least matmul work of each update (flops_per_update, atari_flops)", args.rounds.max(1));
     // The machine's sgemm rate for the critics' largest product, for the GFLOP/s above.
     let peak_1 = anneal_learners::fused::sgemm_gflops(cfg.batch_size, 300, 400, 200, 5);
     println!(

@@ -527,9 +527,9 @@ fn report(
         );
         let _ = writeln!(
             s,
-            "| update | anneal updates/s (s each) | peers updates/s (s each) | ratio | target |"
+            "| update | anneal updates/s (s each) | GFLOP/s (of the limit) | peers updates/s (s each) | ratio | target |"
         );
-        let _ = writeln!(s, "|---|---|---|---|---|");
+        let _ = writeln!(s, "|---|---|---|---|---|---|");
         let each = |x: Option<f64>| {
             x.map(|x| format!("{x:.2} ({:.3} s)", 1.0 / x))
                 .unwrap_or_else(|| "-".into())

@@ -516,6 +516,23 @@ struct PeerRates {
     error: Option<String>,
 }
 
+/// The JSON of each peer of a row whose anneal rate is `rate`: its median, rounds, anneal's
+/// ratio to it, or why there is none.
+fn peer_docs(peers: &[Peer], rates: &[PeerRates], rate: f64) -> Vec<serde_json::Value> {
+    peers
+        .iter()
+        .zip(rates)
+        .map(|(p, pr)| {
+            let m = (!pr.rounds.is_empty()).then(|| median(pr.rounds.clone()));
+            serde_json::json!({
+                "peer": p.name(), "label": p.label(),
+                "updates_per_s": m, "rounds": pr.rounds,
+                "ratio": m.map(|m| rate / m), "error": pr.error,
+            })
+        })
+        .collect()
+}
+
 pub fn run(args: BenchTrainArgs) -> Result<()> {
     let cfg = TrainConfig {
         bc_updates: 1000,
@@ -649,18 +666,7 @@ pub fn run(args: BenchTrainArgs) -> Result<()> {
                         versus.join(", ")
                     }
                 );
-                let peer_docs: Vec<serde_json::Value> = its_peers
-                    .iter()
-                    .zip(&peer_rates)
-                    .map(|(p, pr)| {
-                        let m = (!pr.rounds.is_empty()).then(|| median(pr.rounds.clone()));
-                        serde_json::json!({
-                            "peer": p.name(), "label": p.label(),
-                            "updates_per_s": m, "rounds": pr.rounds,
-                            "ratio": m.map(|m| rate / m), "error": pr.error,
-                        })
-                    })
-                    .collect();
+                let peer_docs = peer_docs(&its_peers, &peer_rates, rate);
                 rows.push(serde_json::json!({
                     "algo": algo.to_string(),
                     "env": env, "obs_dim": obs, "act_dim": act, "backend": name,
@@ -700,18 +706,7 @@ pub fn run(args: BenchTrainArgs) -> Result<()> {
             let rate = median(ours.clone());
             let critics = anneal_learners::discrete::DiscreteConfig::default().num_critics;
             let flops = atari_flops(algo, ATARI_ACTIONS, 32, critics);
-            let peer_docs: Vec<serde_json::Value> = its_peers
-                .iter()
-                .zip(&theirs)
-                .map(|(p, pr)| {
-                    let m = (!pr.rounds.is_empty()).then(|| median(pr.rounds.clone()));
-                    serde_json::json!({
-                        "peer": p.name(), "label": p.label(),
-                        "updates_per_s": m, "rounds": pr.rounds,
-                        "ratio": m.map(|m| rate / m), "error": pr.error,
-                    })
-                })
-                .collect();
+            let peer_docs = peer_docs(&its_peers, &theirs, rate);
             let versus: Vec<String> = its_peers
                 .iter()
                 .zip(&theirs)

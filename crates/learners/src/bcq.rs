@@ -42,9 +42,9 @@ use crate::models::{
 use crate::monitor::{Phase, TauSchedule};
 pub use crate::parts::soft_clipped_max;
 use crate::parts::{
-    behavior_loss, concat_rows, floats_of, init_behavior, load_module, read_figures, repeat_rows,
-    save_module, soft_clipped_max_numbers, to_vec, update_figures, CriticLoss, Critics, Ctx, Draws,
-    Trained,
+    behavior_loss, concat_rows, floats_of, fused_td_step, init_behavior, load_module, read_figures,
+    repeat_rows, save_module, soft_clipped_max_numbers, to_vec, update_figures, CriticLoss,
+    Critics, Ctx, Draws, Trained,
 };
 use crate::LearnerError;
 use anneal_datasets::sample::Batch;
@@ -342,12 +342,9 @@ impl Critics {
                 w[..b].fill(1.0);
                 let actor_q1 = ctx.actor_surrogate(a_actor, &f.input_grad(&xa, b, od, &w));
                 let mean_q1 = qa[..b].iter().map(|&q| q as f64).sum::<f64>() / b as f64;
-                let x = concat_rows(&batch.obs, od, &batch.actions, ad, b);
-                let losses = f.train_step_with(&x, b, &Critics::fused_adam(ctx), |_, q, dq| {
-                    crate::fused::td_loss_grad(q, &y, dq)
-                });
+                let critic_loss = fused_td_step(f, ctx, batch, &y);
                 BcqSide {
-                    critic_loss: CriticLoss::Stepped(losses.iter().sum()),
+                    critic_loss: CriticLoss::Stepped(critic_loss),
                     actor_q1,
                     mean_q1: Some(mean_q1),
                     q_chosen: Tensor::from_inner(q_chosen),

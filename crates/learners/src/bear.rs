@@ -44,9 +44,9 @@ use crate::config::{Algo, MmdKernel, TrainConfig};
 use crate::models::{clipped_latent, export, PolicyExport, Vae};
 use crate::monitor::{Phase, TauSchedule};
 use crate::parts::{
-    concat_rows, floats_of, policy_terms, read_figures, repeat_rows, soft_clipped_max,
-    soft_clipped_max_numbers, to_vec, update_figures, CriticLoss, Critics, Ctx, Draws, NamedScalar,
-    Policies, Trained, POLICY_FILES,
+    concat_rows, floats_of, fused_td_step, policy_terms, read_figures, repeat_rows,
+    soft_clipped_max, soft_clipped_max_numbers, to_vec, update_figures, CriticLoss, Critics, Ctx,
+    Draws, NamedScalar, Policies, Trained, POLICY_FILES,
 };
 use crate::LearnerError;
 use anneal_datasets::sample::Batch;
@@ -371,12 +371,9 @@ impl Critics {
                     .flat_map(|c| (0..b).map(move |r| (c, r)))
                     .map(|(c, r)| q_pi[c * b * m + r * m])
                     .collect();
-                let x = concat_rows(&batch.obs, od, &batch.actions, ad, b);
-                let losses = f.train_step_with(&x, b, &Critics::fused_adam(ctx), |_, q, dq| {
-                    crate::fused::td_loss_grad(q, &y, dq)
-                });
+                let critic_loss = fused_td_step(f, ctx, batch, &y);
                 BearSide {
-                    critic_loss: CriticLoss::Stepped(losses.iter().sum()),
+                    critic_loss: CriticLoss::Stepped(critic_loss),
                     q_value,
                     mean_q_value: Some(value.iter().sum::<f64>() / b as f64),
                     q_first: Tensor::from_inner(Tensor::<2>::from_data(

@@ -32,9 +32,9 @@ use crate::gaussian;
 use crate::models::{export, PolicyExport};
 use crate::monitor::{Phase, TauSchedule};
 use crate::parts::{
-    behavior_loss, concat_rows, fused_min_view, mean_groups, min_over_critics, next_side,
-    policy_terms, read_figures, repeat_rows, to_vec, update_figures, CriticLoss, Critics, Ctx,
-    Draws, NamedScalar, Policies, PolicyTerms, POLICY_FILES,
+    behavior_loss, concat_rows, fused_min_view, fused_td_step, mean_groups, min_over_critics,
+    next_side, policy_terms, read_figures, repeat_rows, to_vec, update_figures, CriticLoss,
+    Critics, Ctx, Draws, NamedScalar, Policies, PolicyTerms, POLICY_FILES,
 };
 use crate::LearnerError;
 use anneal_datasets::sample::Batch;
@@ -317,10 +317,7 @@ impl Critics {
                 let y = ctx.bootstrap_numbers(batch, &v);
                 // The actor's view before the step, then the step.
                 let (q_pi, actor_q) = fused_min_view(f, ctx, batch, &terms.a_pi, true);
-                let x = concat_rows(&batch.obs, od, &batch.actions, ad, b);
-                let losses = f.train_step_with(&x, b, &Critics::fused_adam(ctx), |_, q, dq| {
-                    crate::fused::td_loss_grad(q, &y, dq)
-                });
+                let critic_loss = fused_td_step(f, ctx, batch, &y);
                 let min_q = min_over_critics(&q_pi, k);
                 let mean_min_q = min_q.iter().map(|&x| x as f64).sum::<f64>() / b as f64;
                 let q_pi = Tensor::from_inner(Tensor::<2>::from_data(
@@ -328,7 +325,7 @@ impl Critics {
                     &ctx.plain,
                 ));
                 BracSide {
-                    critic_loss: CriticLoss::Stepped(losses.iter().sum()),
+                    critic_loss: CriticLoss::Stepped(critic_loss),
                     q_pi,
                     actor_q,
                     mean_min_q: Some(mean_min_q),

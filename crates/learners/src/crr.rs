@@ -26,14 +26,14 @@
 
 use crate::algorithm::{baseline_phase, warmup_schedule, Algorithm, Content, Noise, UpdateStats};
 use crate::config::{Algo, TrainConfig};
-use crate::fused::{td_loss_grad, FusedCritics};
+use crate::fused::FusedCritics;
 use crate::gaussian;
 use crate::models::{export, PolicyExport};
 use crate::monitor::{Phase, TauSchedule};
 use crate::parts::{
-    concat_rows, ensemble_figures, next_side, policy_terms, read_figures, repeat_rows, to_vec,
-    update_figures, BurnCritics, CriticLoss, Critics, Ctx, Draws, Policies, PolicyTerms,
-    POLICY_FILES,
+    concat_rows, ensemble_figures, fused_td_step, next_side, policy_terms, read_figures,
+    repeat_rows, to_vec, update_figures, BurnCritics, CriticLoss, Critics, Ctx, Draws, Policies,
+    PolicyTerms, POLICY_FILES,
 };
 use crate::LearnerError;
 use anneal_datasets::sample::Batch;
@@ -233,13 +233,10 @@ impl Critics {
             q_pi[c * b..(c + 1) * b].copy_from_slice(&q_all[c * rows + b * m..(c + 1) * rows]);
         }
         // ── The step on Σ_k mean (Q_k(s, a) − y)², with Q_k(s, a) before it. ──
-        let x = concat_rows(&batch.obs, od, &batch.actions, ad, b);
-        let per_critic = f.train_step_with(&x, b, &Critics::fused_adam(ctx), |_, q, dq| {
-            td_loss_grad(q, &y, dq)
-        });
+        let critic_loss = fused_td_step(f, ctx, batch, &y);
         let q_data = f.last_mean(b);
         CriticSide {
-            critic_loss: CriticLoss::Stepped(per_critic.iter().sum()),
+            critic_loss: CriticLoss::Stepped(critic_loss),
             q_data: Tensor::from_data(TensorData::new(q_data, [b]), &p),
             q_samples: Tensor::from_data(TensorData::new(q_samples, [b, m]), &p),
             q_pi: Some(Tensor::from_data(TensorData::new(q_pi, [k, b]), &p)),

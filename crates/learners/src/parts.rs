@@ -434,6 +434,18 @@ impl Critics {
     }
 }
 
+/// The fused engine's TD step: one Adam step of the online critics on
+/// `Σ_k mean_b (Q_k(s_b, a_b) − y_b)²` at the batch's (s, a); the loss before the step.
+pub fn fused_td_step(f: &mut FusedCritics, ctx: &Ctx, batch: &Batch, y: &[f32]) -> f64 {
+    let (b, od, ad) = (batch.size, ctx.obs_dim, ctx.act_dim);
+    let x = concat_rows(&batch.obs, od, &batch.actions, ad, b);
+    f.train_step_with(&x, b, &Critics::fused_adam(ctx), |_, q, dq| {
+        crate::fused::td_loss_grad(q, y, dq)
+    })
+    .iter()
+    .sum()
+}
+
 /// The fused engine's view of the critics at π's sample ã, before their step, for an actor
 /// that maximises `min_k Q_k(s, ã)` (CQL, BRAC): every critic's value, k-major `[K × B]`, and
 /// the surrogate `ã · ∂ min_k Q_k / ∂a` per row `[B]` (autodiff), whose gradient by θ is that

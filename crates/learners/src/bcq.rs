@@ -300,7 +300,6 @@ impl Critics {
     ) -> BcqSide {
         let (b, od, ad) = (batch.size, ctx.obs_dim, ctx.act_dim);
         let n = cands.0.dims()[0] / b;
-        let s_p = ctx.tensor2(&batch.obs, b, od, &ctx.plain);
         match self {
             Critics::Burn(c) => {
                 let q2 = c.target.forward(next.0, next.1); // [K, B·N]
@@ -317,7 +316,9 @@ impl Critics {
                     critic_loss: CriticLoss::InGraph(critic_loss),
                     actor_q1,
                     mean_q1: None,
-                    q_chosen: Tensor::from_inner(critic_p.forward(s_p, chosen)),
+                    q_chosen: Tensor::from_inner(
+                        critic_p.forward(ctx.tensor2(&batch.obs, b, od, &ctx.plain), chosen),
+                    ),
                 }
             }
             Critics::Fused(f) => {
@@ -337,11 +338,9 @@ impl Critics {
                 );
                 // ξ_φ's view of Q_1, then the step.
                 let xa = concat_rows(&batch.obs, od, &to_vec(a_actor.clone().inner()), ad, b);
-                let qa = f.forward_all(&xa, b, false);
-                let mut w = vec![0.0f32; k * b];
-                w[..b].fill(1.0);
-                let actor_q1 = ctx.actor_surrogate(a_actor, &f.input_grad(&xa, b, od, &w));
-                let mean_q1 = qa[..b].iter().map(|&q| q as f64).sum::<f64>() / b as f64;
+                let qa = f.forward_one(0, &xa, b);
+                let actor_q1 = ctx.actor_surrogate(a_actor, &f.input_grad_one(0, &xa, b, od));
+                let mean_q1 = qa.iter().map(|&q| q as f64).sum::<f64>() / b as f64;
                 let critic_loss = fused_td_step(f, ctx, batch, &y);
                 BcqSide {
                     critic_loss: CriticLoss::Stepped(critic_loss),

@@ -366,6 +366,17 @@ pub fn td_loss_grad(q: &[f32], y: &[f32], dq: &mut [f32]) -> f64 {
     loss / b as f64
 }
 
+/// `g += ∂/∂x` of critic `c`'s last backward pass at columns `from..` of its `inp`-wide input,
+/// `g` being `[rows × (inp − from)]`.
+fn add_input_grad(g: &mut [f32], c: &Critic, inp: usize, rows: usize, from: usize) {
+    let ad = inp - from;
+    for r in 0..rows {
+        for j in 0..ad {
+            g[r * ad + j] += c.dx[r * inp + from + j];
+        }
+    }
+}
+
 /// The K critics, their targets and Adam state, for batches of `batch` rows.
 #[derive(Clone)]
 pub struct FusedCritics {
@@ -578,15 +589,9 @@ impl FusedCritics {
 
     /// `Σ_k ∂/∂x` of the last backward pass at columns `from..` of x, `[rows × (in − from)]`.
     fn summed_input_grad(&self, rows: usize, from: usize) -> Vec<f32> {
-        let inp = self.sizes[0];
-        let ad = inp - from;
-        let mut g = vec![0.0f32; rows * ad];
+        let mut g = vec![0.0f32; rows * (self.sizes[0] - from)];
         for c in &self.critics {
-            for r in 0..rows {
-                for j in 0..ad {
-                    g[r * ad + j] += c.dx[r * inp + from + j];
-                }
-            }
+            add_input_grad(&mut g, c, self.sizes[0], rows, from);
         }
         g
     }
@@ -635,6 +640,19 @@ impl FusedCritics {
         let c = &mut self.critics[k];
         c.forward(x, rows, &sizes, false);
         c.h[sizes.len() - 2][..rows].to_vec()
+    }
+
+    /// `∂Q_k/∂x` of the online critic `k` alone at columns `from..` of x,
+    /// `[rows × (in − from)]`, for the `x` of its last [`Self::forward_one`] (BCQ's ξ_φ,
+    /// which follows Q_1).
+    pub fn input_grad_one(&mut self, k: usize, x: &[f32], rows: usize, from: usize) -> Vec<f32> {
+        let sizes = self.sizes.clone();
+        let c = &mut self.critics[k];
+        c.dz[sizes.len() - 2][..rows].fill(1.0);
+        c.backward(x, rows, &sizes, 0, Some(0));
+        let mut g = vec![0.0f32; rows * (sizes[0] - from)];
+        add_input_grad(&mut g, c, sizes[0], rows, from);
+        g
     }
 
     /// `∂ (Σ_k Σ_r w_kr Q_k(x_r)) / ∂x` at columns `from..` of x, `[rows × (in − from)]`, for

@@ -292,6 +292,50 @@ pub(crate) fn utc_now() -> String {
         .unwrap_or_default()
 }
 
+/// One benchmark row's peer cells.
+struct PeerCells {
+    /// Each peer's rate (`label rate`, or `label: missing`).
+    rates: Vec<String>,
+    /// anneal's ratio to each peer that ran.
+    ratios: Vec<String>,
+    /// (peer name, anneal's ratio) for the verdicts.
+    by_peer: Vec<(String, Option<f64>)>,
+}
+
+/// The peer cells of `row` (bench train's JSON), each rate written by `fmt_rate`; the first
+/// error line of a missing peer goes into `missing`.
+fn peer_cells(
+    row: &serde_json::Value,
+    fmt_rate: impl Fn(f64) -> String,
+    missing: &mut std::collections::BTreeSet<String>,
+) -> PeerCells {
+    let mut cells = PeerCells {
+        rates: Vec::new(),
+        ratios: Vec::new(),
+        by_peer: Vec::new(),
+    };
+    for p in row["peers"].as_array().into_iter().flatten() {
+        let label = p["label"].as_str().unwrap_or("?");
+        let r = p["ratio"].as_f64();
+        match p["updates_per_s"].as_f64() {
+            Some(u) => {
+                cells.rates.push(format!("{label} {}", fmt_rate(u)));
+                cells.ratios.push(format!("{} vs {label}", ratio(r)));
+            }
+            None => {
+                cells.rates.push(format!("{label}: missing"));
+                if let Some(e) = p["error"].as_str() {
+                    missing.insert(e.lines().next().unwrap_or("").to_string());
+                }
+            }
+        }
+        cells
+            .by_peer
+            .push((p["peer"].as_str().unwrap_or("?").to_string(), r));
+    }
+    cells
+}
+
 fn report(
     a: &BenchAllArgs,
     rounds: usize,
@@ -436,28 +480,11 @@ fn report(
     let limit = train["sgemm_gflops_peak"].as_f64();
     let mut missing = std::collections::BTreeSet::new();
     for row in train["rows"].as_array().into_iter().flatten() {
-        let peers = row["peers"].as_array().cloned().unwrap_or_default();
-        let mut rates = Vec::new();
-        let mut ratios = Vec::new();
-        // (peer, ratio) for the verdict
-        let mut by_peer: Vec<(String, Option<f64>)> = Vec::new();
-        for p in &peers {
-            let label = p["label"].as_str().unwrap_or("?");
-            let r = p["ratio"].as_f64();
-            match p["updates_per_s"].as_f64() {
-                Some(u) => {
-                    rates.push(format!("{label} {u:.1}"));
-                    ratios.push(format!("{} vs {label}", ratio(r)));
-                }
-                None => {
-                    rates.push(format!("{label}: missing"));
-                    if let Some(e) = p["error"].as_str() {
-                        missing.insert(e.lines().next().unwrap_or("").to_string());
-                    }
-                }
-            }
-            by_peer.push((p["peer"].as_str().unwrap_or("?").to_string(), r));
-        }
+        let PeerCells {
+            rates,
+            ratios,
+            by_peer,
+        } = peer_cells(row, |u| format!("{u:.1}"), &mut missing);
         let algo = row["algo"].as_str().unwrap_or("?");
         let b = row["backend"].as_str().unwrap_or("?");
         let backend = match algo {
@@ -535,30 +562,15 @@ fn report(
                 .unwrap_or_else(|| "-".into())
         };
         for row in &atari {
-            let mut rates = Vec::new();
-            let mut ratios = Vec::new();
-            let mut targets = Vec::new();
-            for p in row["peers"].as_array().cloned().unwrap_or_default() {
-                let label = p["label"].as_str().unwrap_or("?");
-                let r = p["ratio"].as_f64();
-                match p["updates_per_s"].as_f64() {
-                    Some(u) => {
-                        rates.push(format!("{label} {}", each(Some(u))));
-                        ratios.push(format!("{} vs {label}", ratio(r)));
-                    }
-                    None => {
-                        rates.push(format!("{label}: missing"));
-                        if let Some(e) = p["error"].as_str() {
-                            missing.insert(e.lines().next().unwrap_or("").to_string());
-                        }
-                    }
-                }
-                targets.push(format!(
-                    "≥ 1.5× {}: {}",
-                    p["peer"].as_str().unwrap_or("?"),
-                    verdict(r, 1.5)
-                ));
-            }
+            let PeerCells {
+                rates,
+                ratios,
+                by_peer,
+            } = peer_cells(row, |u| each(Some(u)), &mut missing);
+            let targets: Vec<String> = by_peer
+                .iter()
+                .map(|(p, r)| format!("≥ 1.5× {p}: {}", verdict(*r, 1.5)))
+                .collect();
             let none = |v: Vec<String>, empty: &str| {
                 if v.is_empty() {
                     empty.to_string()

@@ -340,7 +340,7 @@ fn check_episode_flags(ds: &FrameDataset) {
 #[test]
 fn dqn_on_pong_writes_its_run_reloads_and_collects_independently_of_the_split() {
     let t0 = std::time::Instant::now();
-    let dir = tempfile::tempdir().unwrap();
+    let dir = crate::util::tempdir().unwrap();
     let run = dir.path().join("dqn");
     let extra = serde_json::json!({ "max_episode_steps": 400 });
     let cfg = tiny_config();
@@ -528,7 +528,7 @@ fn dqn_on_pong_writes_its_run_reloads_and_collects_independently_of_the_split() 
 #[test]
 #[ignore = "a measurement: run with --ignored --nocapture"]
 fn measure_throughput() {
-    let dir = tempfile::tempdir().unwrap();
+    let dir = crate::util::tempdir().unwrap();
     let run = dir.path().join("dqn");
     let steps: u64 = std::env::var("ANNEAL_DQN_MEASURE_STEPS")
         .ok()

@@ -144,7 +144,7 @@ fn pong_frames_stacked_on_the_rust_side_equal_gymnasium_frame_stack() {
     }
     pool.close().unwrap();
 
-    let dir = tempfile::tempdir().unwrap();
+    let dir = crate::util::tempdir().unwrap();
     let children: Vec<Child> = (0..total)
         .map(|g| {
             let acts: Vec<i64> = actions.iter().map(|a| a[g]).collect();

@@ -50,7 +50,7 @@ fn stages(out: &Path) -> Vec<String> {
 
 #[test]
 fn reproduce_atari_smoke_runs_every_stage_and_reuses_them() {
-    let dir = tempfile::tempdir().unwrap();
+    let dir = crate::util::tempdir().unwrap();
     let out = dir.path().join("atari");
     let (_, err) = reproduce(&out);
     // Not a terminal: the DQN's, the collection's and the learners' progress as plain lines.

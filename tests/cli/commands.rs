@@ -7,7 +7,7 @@ use std::process::Command;
 fn an_installed_anneal_outside_the_repository_finds_its_sidecar_and_experts() {
     // What `cargo install --path .` makes: the binary copied elsewhere, run from a
     // directory outside the clone, without ANNEAL_PYTHON.
-    let dir = tempfile::tempdir().unwrap();
+    let dir = crate::util::tempdir().unwrap();
     let bin = dir.path().join("bin");
     let work = dir.path().join("work");
     std::fs::create_dir_all(&bin).unwrap();
@@ -98,7 +98,7 @@ fn sim_check_reports_an_unknown_env_clearly() {
 
 #[test]
 fn bench_train_reports_each_engine_and_a_missing_peer_without_failing() {
-    let dir = tempfile::tempdir().unwrap();
+    let dir = crate::util::tempdir().unwrap();
     let json = dir.path().join("train.json");
     let out = anneal()
         .args([
@@ -201,7 +201,7 @@ fn bench_train_reports_each_engine_and_a_missing_peer_without_failing() {
 
 #[test]
 fn bench_scaling_writes_a_table_a_figure_and_the_json() {
-    let dir = tempfile::tempdir().unwrap();
+    let dir = crate::util::tempdir().unwrap();
     let md = dir.path().join("scaling.md");
     let out = anneal()
         .args([
@@ -327,7 +327,7 @@ fn counting_expert(dir: &std::path::Path) -> std::path::PathBuf {
 
 #[test]
 fn collect_then_dataset_info() {
-    let dir = tempfile::tempdir().unwrap();
+    let dir = crate::util::tempdir().unwrap();
     let expert = counting_expert(dir.path());
     let out = dir.path().join("c.anneal");
     let st = anneal()
@@ -389,7 +389,7 @@ fn collect_then_dataset_info() {
 
 #[test]
 fn collect_checks_its_output_and_sizes_before_any_work_and_removes_dead_writers_leftovers() {
-    let dir = tempfile::tempdir().unwrap();
+    let dir = crate::util::tempdir().unwrap();
     let expert = counting_expert(dir.path());
     let collect = |out: &std::path::Path, extra: &[&str]| {
         anneal()
@@ -443,7 +443,7 @@ fn collect_checks_its_output_and_sizes_before_any_work_and_removes_dead_writers_
 
 #[test]
 fn a_collection_killed_midway_leaves_no_file() {
-    let dir = tempfile::tempdir().unwrap();
+    let dir = crate::util::tempdir().unwrap();
     let expert = counting_expert(dir.path());
     let out = dir.path().join("big.anneal");
     let mut child = anneal()
@@ -500,7 +500,7 @@ fn collect_refuses_a_missing_expert_and_a_bad_alpha() {
         !out.status.success() && err.contains("nonexistent.json"),
         "{err}"
     );
-    let dir = tempfile::tempdir().unwrap();
+    let dir = crate::util::tempdir().unwrap();
     let expert = counting_expert(dir.path());
     let out = anneal()
         .args([
@@ -553,7 +553,7 @@ fn collect_refuses_a_missing_expert_and_a_bad_alpha() {
 #[test]
 fn expert_train_then_continue_with_init() {
     use anneal_datasets::policy::ExpertFile;
-    let dir = tempfile::tempdir().unwrap();
+    let dir = crate::util::tempdir().unwrap();
     let first = dir.path().join("first.json");
     let small = [
         "--directions",
@@ -729,7 +729,7 @@ fn expert_train_then_continue_with_init() {
 /// episodes as `anneal eval --policy --alpha --stochastic`, and its files; bad α refused.
 #[test]
 fn behavior_table_matches_eval_and_writes_its_files() {
-    let dir = tempfile::tempdir().unwrap();
+    let dir = crate::util::tempdir().unwrap();
     let expert = repo().join("assets/experts/Hopper-v5.json");
     let out = dir.path().join("behavior");
     let st = anneal()

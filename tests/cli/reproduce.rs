@@ -44,7 +44,7 @@ fn stages(out: &Path) -> Vec<String> {
 
 #[test]
 fn reproduce_mujoco_runs_every_method_writes_the_report_and_resumes() {
-    let dir = tempfile::tempdir().unwrap();
+    let dir = crate::util::tempdir().unwrap();
     let out = dir.path().join("repro");
     reproduce(&out);
 
@@ -119,7 +119,7 @@ fn reproduce_mujoco_runs_every_method_writes_the_report_and_resumes() {
 
 #[test]
 fn every_baseline_trains_evaluates_and_appears_in_the_table_and_best_keeps_a_familys_best() {
-    let dir = tempfile::tempdir().unwrap();
+    let dir = crate::util::tempdir().unwrap();
     let out = dir.path().join("repro");
     // The quick profile with small VAE / perturbation networks and short warm-ups.
     let cfg = dir.path().join("baselines.toml");
@@ -219,7 +219,7 @@ fn every_baseline_trains_evaluates_and_appears_in_the_table_and_best_keeps_a_fam
 #[test]
 fn the_claim_preset_forks_constant_tau_from_ours_gated_end_of_cloning_and_a_fresh_machine_reuses_its_results(
 ) {
-    let dir = tempfile::tempdir().unwrap();
+    let dir = crate::util::tempdir().unwrap();
     let out = dir.path().join("claim");
     let results = dir.path().join("results");
     // The quick profile with the claim preset's shape: a gate that cannot pass (tolerance

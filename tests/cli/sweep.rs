@@ -177,7 +177,7 @@ fn the_shipped_sweeps_plan_the_papers_grid_the_claim_and_the_reduced_preset() {
         assert!(text.contains(want), "{file}: {text}");
     }
     // A bad file is refused by name, with the reason.
-    let dir = tempfile::tempdir().unwrap();
+    let dir = crate::util::tempdir().unwrap();
     let f = dir.path().join("bad.toml");
     std::fs::write(
         &f,
@@ -218,7 +218,7 @@ fn the_shipped_sweeps_plan_the_papers_grid_the_claim_and_the_reduced_preset() {
 
 #[test]
 fn a_sweep_runs_locally_and_on_a_ray_cluster_that_loses_a_node_to_the_same_table() {
-    let dir = tempfile::tempdir().unwrap();
+    let dir = crate::util::tempdir().unwrap();
     let local_out = dir.path().join("local");
     let ray_out = dir.path().join("ray");
     let local = tiny_sweep(dir.path(), "local", &local_out, &quick());
@@ -383,7 +383,7 @@ fn checkpoint_updates(run: &Path) -> Vec<u64> {
 fn a_sweep_in_stages_parks_its_unfinished_run_and_a_fresh_machine_goes_on_from_there() {
     // One cloning-only run (J = 300 updates: it ends on its end of cloning) and a long fork
     // of it, method-major, with a results folder, as sweeps/paper-hopper-0.6.toml is.
-    let dir = tempfile::tempdir().unwrap();
+    let dir = crate::util::tempdir().unwrap();
     let (out, results) = (dir.path().join("out"), dir.path().join("results"));
     let text = format!(
         "name = \"staged\"\nout = {out:?}\nresults = {results:?}\n\

@@ -220,7 +220,7 @@ fn actor_of(run: &Path) -> serde_json::Value {
 
 #[test]
 fn train_writes_a_run_and_resume_after_a_kill_equals_the_uninterrupted_run() {
-    let dir = tempfile::tempdir().unwrap();
+    let dir = crate::util::tempdir().unwrap();
     let ds = dir.path().join("lin.anneal");
     synthetic(&ds, 3000, false);
     let a = dir.path().join("a");
@@ -345,7 +345,7 @@ fn train_writes_a_run_and_resume_after_a_kill_equals_the_uninterrupted_run() {
 
 #[test]
 fn bad_input_is_refused_with_a_clear_error() {
-    let dir = tempfile::tempdir().unwrap();
+    let dir = crate::util::tempdir().unwrap();
     let ds = dir.path().join("lin.anneal");
     synthetic(&ds, 600, false);
     let err = |o: &std::process::Output| {
@@ -461,7 +461,7 @@ fn bad_input_is_refused_with_a_clear_error() {
 
 #[test]
 fn runs_cannot_be_mixed_resumed_on_other_inputs_or_sized_beyond_the_machine() {
-    let dir = tempfile::tempdir().unwrap();
+    let dir = crate::util::tempdir().unwrap();
     let ds = dir.path().join("lin.anneal");
     synthetic(&ds, 3000, false);
     let refused = |o: &std::process::Output, what: &str| {
@@ -561,7 +561,7 @@ fn runs_cannot_be_mixed_resumed_on_other_inputs_or_sized_beyond_the_machine() {
 
 #[test]
 fn on_a_collected_hopper_dataset_bc_recovers_beta_and_kl_grows_as_tau_decays() {
-    let dir = tempfile::tempdir().unwrap();
+    let dir = crate::util::tempdir().unwrap();
     let ds_path = dir.path().join("h.anneal");
     let o = anneal()
         .args([
@@ -1011,7 +1011,7 @@ fn on_a_collected_hopper_dataset_bc_recovers_beta_and_kl_grows_as_tau_decays() {
 
 #[test]
 fn kill_9_at_checkpoint_time_loses_nothing_and_damaged_checkpoints_are_refused() {
-    let dir = tempfile::tempdir().unwrap();
+    let dir = crate::util::tempdir().unwrap();
     let ds = dir.path().join("lin.anneal");
     synthetic(&ds, 3000, false);
     // A checkpoint every 25 updates, so that kills land while one is being written.
@@ -1145,7 +1145,7 @@ fn kill_9_at_checkpoint_time_loses_nothing_and_damaged_checkpoints_are_refused()
 
 #[test]
 fn a_fork_at_the_end_of_cloning_equals_the_run_that_continued_and_the_gate_records_its_j() {
-    let dir = tempfile::tempdir().unwrap();
+    let dir = crate::util::tempdir().unwrap();
     let ds = dir.path().join("lin.anneal");
     synthetic(&ds, 3000, false);
     let base = "total_updates = 900\nbc_updates = 300\ntau_every = 100\ntau0 = 10.0\n\
@@ -1318,7 +1318,7 @@ fn copy_run_files(from: &Path, to: &Path) {
 
 #[test]
 fn every_read_of_a_finished_run_checks_its_files_against_its_sums() {
-    let dir = tempfile::tempdir().unwrap();
+    let dir = crate::util::tempdir().unwrap();
     let ds = dir.path().join("lin.anneal");
     synthetic(&ds, 3000, false);
     let a = dir.path().join("a");
@@ -1437,7 +1437,7 @@ impl Drop for SmallDisk {
 
 #[test]
 fn a_full_disk_is_refused_up_front_or_fails_leaving_no_partial_file() {
-    let dir = tempfile::tempdir().unwrap();
+    let dir = crate::util::tempdir().unwrap();
     let Some(disk) = SmallDisk::mount(&dir.path().join("small"), 200) else {
         eprintln!("no tmpfs can be mounted here: the full-disk probes are skipped");
         return;
@@ -1532,7 +1532,7 @@ fn a_full_disk_is_refused_up_front_or_fails_leaving_no_partial_file() {
 
 #[test]
 fn reproduce_says_a_run_reproduces_here_and_names_the_first_difference_when_not() {
-    let dir = tempfile::tempdir().unwrap();
+    let dir = crate::util::tempdir().unwrap();
     let ds = dir.path().join("lin.anneal");
     synthetic(&ds, 3000, false);
     let a = dir.path().join("a");
@@ -1584,7 +1584,7 @@ fn reproduce_says_a_run_reproduces_here_and_names_the_first_difference_when_not(
 
 #[test]
 fn a_run_in_progress_is_named_once_and_told_apart_from_a_stopped_one() {
-    let dir = tempfile::tempdir().unwrap();
+    let dir = crate::util::tempdir().unwrap();
     let ds = dir.path().join("lin.anneal");
     synthetic(&ds, 3000, false);
     let long = dir.path().join("long.toml");

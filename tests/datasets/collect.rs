@@ -47,7 +47,7 @@ fn a_collected_hopper_dataset_replays_exactly() {
     let ds = collect(&cfg(0.6, 3000, 5), &expert, &mut pool, |_| {}).unwrap();
     drop(pool);
     assert_eq!(ds.len(), 3000);
-    let dir = tempfile::tempdir().unwrap();
+    let dir = crate::util::tempdir().unwrap();
     let path = dir.path().join("hopper.anneal");
     ds.save(&path).unwrap();
     let ds = Dataset::load(&path).unwrap();

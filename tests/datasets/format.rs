@@ -10,7 +10,7 @@ use common::synthetic;
 
 #[test]
 fn round_trip_is_lossless() {
-    let dir = tempfile::tempdir().unwrap();
+    let dir = crate::util::tempdir().unwrap();
     let path = dir.path().join("d.anneal");
     let ds = synthetic(6);
     ds.save(&path).unwrap();
@@ -26,7 +26,7 @@ fn round_trip_is_lossless() {
 
 #[test]
 fn truncated_corrupted_wrong_version_and_foreign_files_are_refused() {
-    let dir = tempfile::tempdir().unwrap();
+    let dir = crate::util::tempdir().unwrap();
     let path = dir.path().join("d.anneal");
     synthetic(4).save(&path).unwrap();
     let good = std::fs::read(&path).unwrap();
@@ -79,7 +79,7 @@ fn truncated_corrupted_wrong_version_and_foreign_files_are_refused() {
 
 #[test]
 fn a_failed_write_leaves_no_file() {
-    let dir = tempfile::tempdir().unwrap();
+    let dir = crate::util::tempdir().unwrap();
     let path = dir.path().join("d.anneal");
     let r = anneal_datasets::atomic_write_with(&path, |w| {
         use std::io::Write;

@@ -277,7 +277,7 @@ fn stacker_matches_the_dataset() {
 
 #[test]
 fn round_trip_is_lossless() {
-    let dir = tempfile::tempdir().unwrap();
+    let dir = crate::util::tempdir().unwrap();
     let path = dir.path().join("d.annealfr");
     let ds = build();
     ds.save(&path).unwrap();
@@ -317,7 +317,7 @@ fn find(hay: &[u8], needle: &[u8]) -> Option<usize> {
 
 #[test]
 fn truncated_corrupted_wrong_version_and_foreign_files_are_refused() {
-    let dir = tempfile::tempdir().unwrap();
+    let dir = crate::util::tempdir().unwrap();
     let path = dir.path().join("d.annealfr");
     let ds = build();
     ds.save(&path).unwrap();
@@ -544,7 +544,7 @@ print(len(stacks))
 
 #[test]
 fn stacks_equal_gymnasium_frame_stack_observation() {
-    let dir = tempfile::tempdir().unwrap();
+    let dir = crate::util::tempdir().unwrap();
     let lengths = [1usize, 2, 3, 7, 5];
     let (frames_path, stacks_path) = (dir.path().join("frames.raw"), dir.path().join("stacks.raw"));
     let out = Command::new(sim_bridge::default_python())

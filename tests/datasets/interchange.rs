@@ -23,7 +23,7 @@ fn python(script: &str, env: &[(&str, &std::path::Path)]) -> String {
 
 #[test]
 fn ours_to_minari_to_ours_is_lossless() {
-    let root = tempfile::tempdir().unwrap();
+    let root = crate::util::tempdir().unwrap();
     let mut ds = common::synthetic(5);
     // An episode cut off by the end of collection: it ends truncated but is not complete.
     ds.episodes[3].complete = false;
@@ -49,7 +49,7 @@ fn ours_to_minari_to_ours_is_lossless() {
 
 #[test]
 fn d4rl_layout_imports_with_counts_terminals_and_timeouts() {
-    let dir = tempfile::tempdir().unwrap();
+    let dir = crate::util::tempdir().unwrap();
     // Episodes of 4 (terminal), 5 (timeout) and 3 rows (cut off by the end of the file).
     let make = |name: &str, with_next: bool| {
         let path = dir.path().join(name);
@@ -190,7 +190,7 @@ fn python_reader_reads_what_rust_writes_and_refuses_what_rust_refuses() {
     use anneal_datasets::format::Dataset;
     use anneal_datasets::frames::{FrameBuilder, FrameDataset, FRAME_LEN, OBS_LEN};
     use serde_json::json;
-    let dir = tempfile::tempdir().unwrap();
+    let dir = crate::util::tempdir().unwrap();
 
     // A vector dataset whose last episode was cut off by the end of collection.
     let mut ds = common::synthetic(4);

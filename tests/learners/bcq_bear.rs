@@ -276,7 +276,7 @@ fn bcq_policy_from_a_checkpoint_acts_as_the_learner_and_per_state() {
     let mut cfg = small(Algo::Bcq);
     cfg.bcq.phi = 0.5;
     let mut l = Bcq::new(Ctx::new(&cfg, common::OBS, common::ACT, &dev()), 2, true);
-    let root = tempfile::tempdir().unwrap();
+    let root = crate::util::tempdir().unwrap();
     let mut rng = rand::rngs::StdRng::seed_from_u64(3);
     let rows = 50;
     let obs: Vec<f32> = (0..rows * common::OBS)
@@ -319,7 +319,7 @@ fn bcq_policy_from_a_checkpoint_acts_as_the_learner_and_per_state() {
     }
     assert_eq!(act(&p, &obs), live10);
     // A directory without BCQ's files is refused.
-    let empty = tempfile::tempdir().unwrap();
+    let empty = crate::util::tempdir().unwrap();
     assert!(BcqPolicy::load(empty.path(), &cfg, common::OBS, common::ACT).is_err());
 }
 

@@ -428,7 +428,7 @@ fn config_defaults_names_and_refusals() {
         .to_string();
     assert!(err.contains("gamma"), "{err}");
     // Loading from a file names the file.
-    let dir = tempfile::tempdir().unwrap();
+    let dir = crate::util::tempdir().unwrap();
     let p = dir.path().join("atari.toml");
     std::fs::write(&p, "rem_head = 3\n").unwrap();
     let err = DiscreteConfig::load(&p).unwrap_err().to_string();
@@ -744,7 +744,7 @@ fn save_load_round_trip_gives_identical_greedy_actions() {
         batch_size: 4,
         ..small_cfg()
     };
-    let root = tempfile::tempdir().unwrap();
+    let root = crate::util::tempdir().unwrap();
     for algo in DiscreteAlgo::ALL {
         // Updates 19..21 cross the end of behavior cloning (J = 20) for the policy ones.
         let mut learner = DiscreteLearner::new(&cfg, algo, N_ACTIONS, 3, &dev());

@@ -168,7 +168,7 @@ fn tiny_config() -> TableConfig {
 
 #[test]
 fn the_table_pipeline_runs_end_to_end_and_is_deterministic() {
-    let d = tempfile::tempdir().unwrap();
+    let d = crate::util::tempdir().unwrap();
     write_synthetic_100k(d.path(), 30, 25);
     let ml = MovieLens::load(d.path()).unwrap();
     let cfg = tiny_config();
@@ -253,7 +253,7 @@ fn the_table_pipeline_runs_end_to_end_and_is_deterministic() {
 
 #[test]
 fn held_out_users_are_in_no_logged_dataset_and_in_no_behavior_ratings() {
-    let d = tempfile::tempdir().unwrap();
+    let d = crate::util::tempdir().unwrap();
     write_synthetic_100k(d.path(), 40, 25);
     let ml = MovieLens::load(d.path()).unwrap();
     let cat = Catalog::from_movielens(&ml);
@@ -318,7 +318,7 @@ fn held_out_users_are_in_no_logged_dataset_and_in_no_behavior_ratings() {
 
 #[test]
 fn bernoulli_feedback_is_drawn_from_p_on_the_same_actions_as_threshold_feedback() {
-    let d = tempfile::tempdir().unwrap();
+    let d = crate::util::tempdir().unwrap();
     write_synthetic_100k(d.path(), 30, 25);
     let ml = MovieLens::load(d.path()).unwrap();
     let cat = Catalog::from_movielens(&ml);
@@ -375,7 +375,7 @@ fn tau_per_ml1m_epoch_is_the_papers_schedule_on_ml1m_sized_data() {
 
 #[test]
 fn the_ablation_runs_every_protocol_and_reuses_only_runs_that_would_be_identical() {
-    let d = tempfile::tempdir().unwrap();
+    let d = crate::util::tempdir().unwrap();
     write_synthetic_100k(d.path(), 30, 25);
     let ml = MovieLens::load(d.path()).unwrap();
     let mut cfg = tiny_config();

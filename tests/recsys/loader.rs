@@ -89,7 +89,7 @@ fn same(_: &str, t: String) -> String {
 
 #[test]
 fn loads_the_ml100k_layout() {
-    let d = tempfile::tempdir().unwrap();
+    let d = crate::util::tempdir().unwrap();
     write_100k(d.path(), &same);
     let ml = MovieLens::load(d.path()).unwrap();
     assert_eq!(ml.layout, Layout::Ml100k);
@@ -125,7 +125,7 @@ fn loads_the_ml100k_layout() {
 
 #[test]
 fn loads_the_ml1m_layout() {
-    let d = tempfile::tempdir().unwrap();
+    let d = crate::util::tempdir().unwrap();
     write_1m(d.path(), &same);
     let ml = MovieLens::load(d.path()).unwrap();
     assert_eq!(ml.layout, Layout::Ml1m);
@@ -155,7 +155,7 @@ fn loads_the_ml1m_layout() {
 }
 
 fn err_100k(file: &'static str, from: &'static str, to: &'static str) -> String {
-    let d = tempfile::tempdir().unwrap();
+    let d = crate::util::tempdir().unwrap();
     write_100k(d.path(), &|name, t| {
         if name == file {
             assert!(t.contains(from), "the fixture has {from:?}");
@@ -168,7 +168,7 @@ fn err_100k(file: &'static str, from: &'static str, to: &'static str) -> String 
 }
 
 fn err_1m(file: &'static str, from: &'static str, to: &'static str) -> String {
-    let d = tempfile::tempdir().unwrap();
+    let d = crate::util::tempdir().unwrap();
     write_1m(d.path(), &|name, t| {
         if name == file {
             assert!(t.contains(from), "the fixture has {from:?}");
@@ -266,7 +266,7 @@ fn malformed_ml1m_files_name_the_file_and_line() {
 
 #[test]
 fn unknown_layouts_and_missing_files_are_refused() {
-    let d = tempfile::tempdir().unwrap();
+    let d = crate::util::tempdir().unwrap();
     let e = MovieLens::load(d.path()).unwrap_err().to_string();
     assert!(e.contains("neither an ml-100k directory"), "{e}");
     let e = MovieLens::load(&d.path().join("nope"))
@@ -277,7 +277,7 @@ fn unknown_layouts_and_missing_files_are_refused() {
     std::fs::remove_file(d.path().join("movies.dat")).unwrap();
     let e = MovieLens::load(d.path()).unwrap_err().to_string();
     assert!(e.contains("movies.dat: missing"), "{e}");
-    let d = tempfile::tempdir().unwrap();
+    let d = crate::util::tempdir().unwrap();
     write_100k(d.path(), &|n, t| {
         if n == "u.data" {
             "\n".into()

@@ -182,7 +182,7 @@ pub fn assert_engines_agree(
     let mut rng = rand::rngs::StdRng::seed_from_u64(5);
     let mut batch = Batch::new(cfg.batch_size, od, ad);
     let mut noise = burn_l.noise();
-    let ckpt = tempfile::tempdir().unwrap();
+    let ckpt = crate::util::tempdir().unwrap();
     let mut resumed: Option<Box<dyn Algorithm>> = None;
     for j in 0..updates {
         if j == save_at {

@@ -167,9 +167,29 @@ pub fn remove_stale_temps(dir: &Path) -> usize {
 mod tests {
     use super::*;
 
+    /// A fresh directory for one test, removed when dropped (the crate avoids the `tempfile`
+    /// dev-dependency: its features would make `cargo test --release` rebuild shared crates).
+    struct Scratch(std::path::PathBuf);
+    impl Scratch {
+        fn new(name: &str) -> Self {
+            let d = std::env::temp_dir().join(format!("anneal-unit-{name}-{}", std::process::id()));
+            let _ = std::fs::remove_dir_all(&d);
+            std::fs::create_dir_all(&d).unwrap();
+            Scratch(d)
+        }
+        fn path(&self) -> &std::path::Path {
+            &self.0
+        }
+    }
+    impl Drop for Scratch {
+        fn drop(&mut self) {
+            let _ = std::fs::remove_dir_all(&self.0);
+        }
+    }
+
     #[test]
     fn a_second_lock_is_refused_with_the_holder_and_freed_on_drop() {
-        let dir = tempfile::tempdir().unwrap();
+        let dir = Scratch::new("datasets-1");
         let a = lock_run_dir(dir.path()).unwrap();
         let err = lock_run_dir(dir.path()).unwrap_err().to_string();
         assert!(err.contains("in use by another anneal command"), "{err}");
@@ -188,7 +208,7 @@ mod tests {
 
     #[test]
     fn stale_temps_of_dead_writers_are_removed_live_ones_kept() {
-        let dir = tempfile::tempdir().unwrap();
+        let dir = Scratch::new("datasets-2");
         // pid 4194305 is above Linux's pid_max (2^22): never alive.
         std::fs::write(dir.path().join(".d.anneal.tmp-4194305"), b"x").unwrap();
         std::fs::create_dir(dir.path().join(".u0000000400.tmp-4194305")).unwrap();

@@ -580,9 +580,29 @@ pub fn log_path(out: &Path, id: &str) -> PathBuf {
 mod tests {
     use super::*;
 
+    /// A fresh directory for one test, removed when dropped (the crate avoids the `tempfile`
+    /// dev-dependency: its features would make `cargo test --release` rebuild shared crates).
+    struct Scratch(std::path::PathBuf);
+    impl Scratch {
+        fn new(name: &str) -> Self {
+            let d = std::env::temp_dir().join(format!("anneal-unit-{name}-{}", std::process::id()));
+            let _ = std::fs::remove_dir_all(&d);
+            std::fs::create_dir_all(&d).unwrap();
+            Scratch(d)
+        }
+        fn path(&self) -> &std::path::Path {
+            &self.0
+        }
+    }
+    impl Drop for Scratch {
+        fn drop(&mut self) {
+            let _ = std::fs::remove_dir_all(&self.0);
+        }
+    }
+
     #[test]
     fn the_claim_shape_expands_to_seed_major_stages_with_fork_dependencies() {
-        let dir = tempfile::tempdir().unwrap();
+        let dir = Scratch::new("sweep-1");
         let base = dir.path().join("base.toml");
         std::fs::write(
             &base,
@@ -657,7 +677,7 @@ mod tests {
 
     #[test]
     fn a_method_whose_config_is_invalid_is_refused_by_name() {
-        let dir = tempfile::tempdir().unwrap();
+        let dir = Scratch::new("sweep-2");
         let base = dir.path().join("base.toml");
         std::fs::write(
             &base,

@@ -524,4 +524,44 @@ fn envpool_engine_serves_hopper_and_refuses_seeded_resets_unless_told() {
         .expect("ignore_reset_seeds needs Engine::Envpool")
         .to_string();
     assert!(err.contains("is for Engine::Envpool"), "{err}");
+
+    // Each sidecar's EnvPool threads: the cores divided among the workers unless set, and
+    // what the sidecar reports it started.
+    let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+    let two = config("Hopper-v5")
+        .workers(2)
+        .envs_per_worker(4)
+        .engine(Engine::Envpool);
+    assert_eq!(two.sidecar_engine_threads(), Some((cores / 2).clamp(1, 4)));
+    assert_eq!(config("Hopper-v5").sidecar_engine_threads(), None);
+    // The client blocks rather than spins while EnvPool's threads step a batch.
+    assert_eq!(two.wait_policy(), sim_bridge::SpinPolicy::Block);
+    let fixed = sim_bridge::SpinPolicy::Fixed(std::time::Duration::from_micros(30));
+    let mut pinned = two.clone();
+    pinned.spin = fixed;
+    assert_eq!(pinned.wait_policy(), fixed);
+    assert_eq!(
+        config("Hopper-v5").wait_policy(),
+        sim_bridge::SpinPolicy::default()
+    );
+    let mut pool = start(
+        config("Hopper-v5")
+            .envs_per_worker(3)
+            .engine(Engine::Envpool)
+            .engine_threads(1),
+    );
+    assert!(
+        pool.spec().info.contains(r#""envpool_num_threads": 1"#),
+        "{}",
+        pool.spec().info
+    );
+    pool.close().unwrap();
+    let err = VecEnv::start(config("Hopper-v5").engine_threads(2))
+        .err()
+        .expect("engine_threads needs Engine::Envpool")
+        .to_string();
+    assert!(
+        err.contains("engine_threads is for Engine::Envpool"),
+        "{err}"
+    );
 }

@@ -47,6 +47,12 @@ def _parser() -> argparse.ArgumentParser:
         "(Hopper-v5, Walker2d-v5, HalfCheetah-v5 only; its resets take no seed)",
     )
     s.add_argument(
+        "--engine-threads",
+        type=int,
+        default=0,
+        help="with --engine envpool: its C++ threads (default 0: min(N, the cores this process may use))",
+    )
+    s.add_argument(
         "--ignore-reset-seeds",
         action="store_true",
         help="with --engine envpool: serve seeded RESETs unseeded instead of refusing them (episodes do not replay)",

@@ -96,6 +96,34 @@ def async_vec(env_id: str, num_envs: int, steps: int, seed: int, kwargs: dict, s
     return {"steps_per_s": vec_steps * num_envs / dt, "steps": vec_steps * num_envs}
 
 
+def envpool_loop(env_id: str, num_envs: int, threads: int, steps: int, seed: int) -> dict:
+    """EnvPool's own Python loop: one ``envpool.make_gymnasium`` instance of ``num_envs`` envs
+    on ``threads`` C++ threads, synchronous steps of the whole batch with uniform random
+    actions (drawn by numpy per batch, as AsyncVectorEnv's ``action_space.sample()``), its own
+    auto-reset. The peer of the bridge's ``--engine envpool``."""
+    import envpool
+    import numpy as np
+
+    pool = envpool.make_gymnasium(env_id, num_envs=num_envs, batch_size=num_envs, num_threads=threads, seed=seed)
+    space = pool.action_space
+    lo = np.broadcast_to(space.low, (num_envs, *space.shape)).astype(np.float32)
+    hi = np.broadcast_to(space.high, (num_envs, *space.shape)).astype(np.float32)
+    rng = np.random.default_rng(seed)
+    pool.reset()
+    batches = max(steps // num_envs, 1)
+
+    def run(n: int) -> None:
+        for _ in range(n):
+            pool.step(rng.uniform(lo, hi).astype(np.float32))
+
+    run(min(200, max(batches // 10, 1)))  # warm-up
+    t0 = time.perf_counter()
+    run(batches)
+    dt = time.perf_counter() - t0
+    pool.close()
+    return {"steps_per_s": batches * num_envs / dt, "steps": batches * num_envs, "threads": threads}
+
+
 def _echo(conn) -> None:
     while True:
         try:
@@ -134,9 +162,23 @@ def pipe(nbytes: int, iters: int) -> dict:
     }
 
 
+_M64 = (1 << 64) - 1
+
+
+def episode_seed(seed: int, k: int) -> int:
+    """Episode ``k``'s reset seed under run seed ``seed``: ``anneal_datasets::collect::episode_seed``
+    to the bit (SplitMix64's finish over one combined word), so the peer runs anneal's episodes."""
+    z = (seed * 0x9E3779B97F4A7C15 + (k + 1) * 0xBF58476D1CE4E5B9) & _M64
+    z = ((z ^ (z >> 30)) * 0xBF58476D1CE4E5B9) & _M64
+    z = ((z ^ (z >> 27)) * 0x94D049BB133111EB) & _M64
+    return (z ^ (z >> 31)) & 0x7FFF_FFFF_FFFF_FFFF
+
+
 def evalloop(policy_file: str, episodes: int, seed: int) -> dict:
     """A plain gymnasium evaluation of an anneal expert (``a = W s + b`` in numpy, mean
-    action), one env, ``episodes`` episodes: the peer of ``anneal bench eval``."""
+    action), one env, ``episodes`` episodes: the peer of ``anneal bench eval``. Episode ``i``
+    resets with :func:`episode_seed` ``(seed, i)``, as ``anneal eval`` does, so both sides run
+    the same episodes."""
     import numpy as np
 
     doc = json.load(open(policy_file))
@@ -147,7 +189,7 @@ def evalloop(policy_file: str, episodes: int, seed: int) -> dict:
     steps, returns = 0, []
     t0 = time.perf_counter()
     for i in range(episodes):
-        obs, _ = env.reset(seed=seed + i)
+        obs, _ = env.reset(seed=episode_seed(seed, i))
         done, ret = False, 0.0
         while not done:
             a = (W @ obs + b).astype(np.float32)
@@ -247,6 +289,12 @@ def main(argv=None) -> int:
     b.add_argument("--seed", type=int, default=0)
     b.add_argument("--env-kwargs", default=None)
     b.add_argument("--stack", type=int, default=0, help="FrameStackObservation of this many frames (0: none)")
+    g = sub.add_parser("envpool", help="EnvPool's own Python loop (one instance, synchronous batches)")
+    g.add_argument("--env", required=True)
+    g.add_argument("--num-envs", type=int, required=True)
+    g.add_argument("--threads", type=int, required=True)
+    g.add_argument("--steps", type=int, default=20000, help="total env steps")
+    g.add_argument("--seed", type=int, default=0)
     c = sub.add_parser("pipe", help="multiprocessing.Pipe round trip")
     c.add_argument("--bytes", type=int, default=64)
     c.add_argument("--iters", type=int, default=20000)
@@ -266,6 +314,8 @@ def main(argv=None) -> int:
         out = inproc(args.env, args.steps, args.seed, kwargs, args.stack)
     elif args.mode == "async":
         out = async_vec(args.env, args.num_envs, args.steps, args.seed, kwargs, args.stack)
+    elif args.mode == "envpool":
+        out = envpool_loop(args.env, args.num_envs, args.threads, args.steps, args.seed)
     elif args.mode == "evalloop":
         out = evalloop(args.policy, args.episodes, args.seed)
     elif args.mode == "collectloop":

@@ -67,8 +67,18 @@ def check_env_id(env_id: str) -> None:
     )
 
 
-def make_pool(env_id: str, num_envs: int, seed: int, env_kwargs: dict) -> Any:
-    """One EnvPool instance of ``num_envs`` envs; env ``i`` is seeded with ``seed + i``."""
+def default_threads(num_envs: int) -> int:
+    """min(N, the cores this process may use): EnvPool's threads when none are asked for."""
+    try:
+        cores = len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):
+        cores = os.cpu_count() or 1
+    return max(1, min(num_envs, cores))
+
+
+def make_pool(env_id: str, num_envs: int, seed: int, env_kwargs: dict, threads: int = 0) -> Any:
+    """One EnvPool instance of ``num_envs`` envs stepped by ``threads`` C++ threads (0:
+    :func:`default_threads`); env ``i`` is seeded with ``seed + i``."""
     check_env_id(env_id)
     if env_kwargs:
         raise StartupError(
@@ -84,14 +94,9 @@ def make_pool(env_id: str, num_envs: int, seed: int, env_kwargs: dict) -> Any:
         ) from None
     if envpool.__version__ != PIN:
         raise StartupError(f"--engine envpool is tested with envpool=={PIN}, found {envpool.__version__}")
+    threads = threads or default_threads(num_envs)
     try:
-        threads = len(os.sched_getaffinity(0))
-    except (AttributeError, OSError):
-        threads = os.cpu_count() or 1
-    try:
-        return envpool.make_gymnasium(
-            env_id, num_envs=num_envs, batch_size=num_envs, num_threads=max(1, min(num_envs, threads)), seed=seed
-        )
+        return envpool.make_gymnasium(env_id, num_envs=num_envs, batch_size=num_envs, num_threads=threads, seed=seed)
     except Exception as e:
         raise StartupError(f"envpool cannot create '{env_id}': {type(e).__name__}: {_one_line(e)}") from None
 

@@ -721,6 +721,11 @@ def serve(args) -> int:
         raise StartupError(f"--seed must be >= 0, got {args.seed}")
     if args.spin_us < 0:
         raise StartupError(f"--spin-us must be >= 0, got {args.spin_us}")
+    threads = getattr(args, "engine_threads", 0)
+    if threads < 0:
+        raise StartupError(f"--engine-threads must be >= 0 (0: the default), got {threads}")
+    if threads and args.engine != "envpool":
+        raise StartupError("--engine-threads is for --engine envpool; gymnasium steps its envs in turn")
 
     import importlib
 
@@ -736,7 +741,7 @@ def serve(args) -> int:
     if args.engine == "envpool":
         from . import envpool_engine
 
-        pool = envpool_engine.make_pool(args.env, args.num_envs, args.seed, env_kwargs)
+        pool = envpool_engine.make_pool(args.env, args.num_envs, args.seed, env_kwargs, threads)
         envs: list = [pool]  # closed below like gymnasium's envs
         info = envpool_engine.env_info(args.env, pool, args.num_envs)
         server = envpool_engine.EnvPoolServer(

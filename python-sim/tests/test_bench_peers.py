@@ -38,3 +38,42 @@ def test_collectloop_actions_follow_the_mixture(tmp_path):
     # α = 1 is θ_0 alone; the noise has variance 0.5 in every dimension.
     assert np.all(np.abs(noise.var(axis=0) - 0.5) < 0.06)
     assert np.all(np.abs(noise.mean(axis=0)) < 0.06)
+
+
+def test_envpool_loop_steps_the_whole_batch():
+    r = bench_peers.envpool_loop("Hopper-v5", 4, 1, 400, 0)
+    assert r["steps"] == 400 and r["threads"] == 1 and r["steps_per_s"] > 0
+
+
+def test_evalloop_runs_anneals_episodes():
+    """Episode i resets with anneal's episode seed (``episode_seed(seed, i)``, tested against the
+    Rust one in tests/datasets/collect.rs): the returns are those of exactly those episodes."""
+    import gymnasium
+
+    r = bench_peers.evalloop(str(EXPERT), 2, 5)
+    doc = json.loads(EXPERT.read_text())
+    th = doc["theta_opt"]
+    W = np.asarray(th["w"], dtype=np.float64).reshape(th["act_dim"], th["obs_dim"])
+    b = np.asarray(th["b"], dtype=np.float64)
+    env = gymnasium.make("Hopper-v5")
+    rets = []
+    for i in range(2):
+        obs, _ = env.reset(seed=bench_peers.episode_seed(5, i))
+        ret, done = 0.0, False
+        while not done:
+            obs, rew, te, tr, _ = env.step((W @ obs + b).astype(np.float32))
+            ret += rew
+            done = te or tr
+        rets.append(ret)
+    assert r["mean_return"] == float(np.mean(rets))
+
+
+def test_profile_hotpath_prints_every_figure(tmp_path):
+    from anneal_sim import profile_hotpath
+
+    out = tmp_path / "p.json"
+    assert profile_hotpath.main(["--env", "anneal/Noop-v0", "--reps", "1000", "--json", str(out)]) == 0
+    doc = json.loads(out.read_text())
+    groups = doc["median_ns"]
+    assert set(groups) == {"iceoryx2 (Python binding)", "STEP handler pieces", "env step"}
+    assert all(ns > 0 for rows in groups.values() for ns in rows.values())

@@ -285,3 +285,17 @@ def test_sidecar_refuses_what_envpool_cannot_serve(env_id, extra, words):
 def test_ignore_reset_seeds_needs_envpool():
     err = refused_start("Hopper-v5", "--ignore-reset-seeds")
     assert "is for --engine envpool" in err, err
+
+
+def test_engine_threads_reach_envpool_and_need_it():
+    svc = unique_service()
+    car = spawn(svc, "Hopper-v5", num_envs=3, seed=0, extra_args=["--engine", "envpool", "--engine-threads", "1"])
+    try:
+        with Client(svc, proc=car) as c:
+            assert c.spec().info["envpool_num_threads"] == 1
+    finally:
+        car.kill()
+    err = refused_start("Hopper-v5", "--engine-threads", "2")
+    assert "is for --engine envpool" in err, err
+    err = refused_start("Hopper-v5", "--engine", "envpool", "--engine-threads", "-1")
+    assert "--engine-threads must be >= 0" in err, err

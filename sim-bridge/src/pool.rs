@@ -53,6 +53,10 @@ pub struct PoolConfig {
     /// With [`Engine::Envpool`]: serve seeded resets unseeded instead of refusing them
     /// (`--ignore-reset-seeds`). Episodes then do not replay from their seeds.
     pub ignore_reset_seeds: bool,
+    /// With [`Engine::Envpool`]: each sidecar's EnvPool threads (`--engine-threads`). None:
+    /// the cores this process may use divided among the workers (at least 1, at most N), so
+    /// that W sidecars do not start W × cores threads on one machine.
+    pub engine_threads: Option<usize>,
 }
 
 /// The sidecar's simulator (docs/sim-bridge.md, "Engines").
@@ -133,6 +137,7 @@ impl PoolConfig {
             allow_nonfinite: false,
             engine: Engine::Gymnasium,
             ignore_reset_seeds: false,
+            engine_threads: None,
         }
     }
     pub fn workers(mut self, w: usize) -> Self {
@@ -158,6 +163,32 @@ impl PoolConfig {
     pub fn ignore_reset_seeds(mut self, yes: bool) -> Self {
         self.ignore_reset_seeds = yes;
         self
+    }
+    pub fn engine_threads(mut self, threads: usize) -> Self {
+        self.engine_threads = Some(threads);
+        self
+    }
+    /// The wait the pool uses: `spin`, except that [`SpinPolicy::Adaptive`] blocks at once
+    /// under [`Engine::Envpool`]. Its batches run in EnvPool's C++ threads, which need the
+    /// cores a spinning client takes: on 2 cores (Zen 5), 2 × 4 Hopper envs ran at 15.6K
+    /// steps/s spinning and 21.4K blocking, 1 × 8 at 17.7K and 24.7K (docs/sim-bridge.md).
+    /// A `Fixed` spin is kept as set.
+    pub fn wait_policy(&self) -> SpinPolicy {
+        match (self.spin, self.engine) {
+            (SpinPolicy::Adaptive { .. }, Engine::Envpool) => SpinPolicy::Block,
+            (s, _) => s,
+        }
+    }
+    /// The EnvPool threads each sidecar starts (see [`PoolConfig::engine_threads`]); None for
+    /// gymnasium.
+    pub fn sidecar_engine_threads(&self) -> Option<usize> {
+        if self.engine != Engine::Envpool {
+            return None;
+        }
+        Some(self.engine_threads.unwrap_or_else(|| {
+            let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+            (cores / self.workers.max(1)).clamp(1, self.envs_per_worker.max(1))
+        }))
     }
 }
 
@@ -289,6 +320,17 @@ impl VecEnv {
                 cfg.workers, cfg.envs_per_worker
             )));
         }
+        if cfg.engine_threads.is_some() && cfg.engine != Engine::Envpool {
+            return Err(BridgeError::Config(
+                "engine_threads is for Engine::Envpool; gymnasium steps a sidecar's envs in turn"
+                    .into(),
+            ));
+        }
+        if cfg.engine_threads == Some(0) {
+            return Err(BridgeError::Config(
+                "engine_threads must be at least 1 (None: the default)".into(),
+            ));
+        }
         if cfg.ignore_reset_seeds && cfg.engine != Engine::Envpool {
             return Err(BridgeError::Config(
                 "ignore_reset_seeds is for Engine::Envpool; gymnasium's resets take their seeds"
@@ -327,6 +369,7 @@ impl VecEnv {
                         allow_nonfinite: cfg.allow_nonfinite,
                         engine: cfg.engine,
                         ignore_reset_seeds: cfg.ignore_reset_seeds,
+                        engine_threads: cfg.sidecar_engine_threads(),
                     },
                     &cfg.extra_env,
                 )?,
@@ -694,7 +737,7 @@ impl VecEnv {
 
     fn wait(&mut self, w: usize, sent: Instant, op: &'static str) -> Result<Reply> {
         let (spin, poll, timeout) = (
-            self.cfg.spin,
+            self.cfg.wait_policy(),
             self.cfg.liveness_poll,
             self.cfg.reply_timeout,
         );

@@ -119,6 +119,8 @@ pub(crate) struct Launch<'a> {
     pub allow_nonfinite: bool,
     pub engine: crate::pool::Engine,
     pub ignore_reset_seeds: bool,
+    /// EnvPool's threads (`--engine-threads`), only with the envpool engine.
+    pub engine_threads: Option<usize>,
 }
 
 /// One running sidecar process.
@@ -155,6 +157,9 @@ impl Sidecar {
         }
         if l.ignore_reset_seeds {
             cmd.arg("--ignore-reset-seeds");
+        }
+        if let Some(t) = l.engine_threads {
+            cmd.args(["--engine-threads", &t.to_string()]);
         }
         cmd.envs(extra_env.iter().map(|(k, v)| (k, v)));
         // stdin stays open for the sidecar's whole life: EOF tells it that we are gone.

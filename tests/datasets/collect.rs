@@ -195,3 +195,39 @@ fn terminations_and_truncations_are_stored_at_episode_ends() {
         }
     }
 }
+
+#[test]
+fn the_eval_peers_episode_seeds_are_anneals_to_the_bit() {
+    // `anneal bench eval`'s plain-loop peer runs anneal's episodes only if its Python copy of
+    // `episode_seed` agrees with the Rust one.
+    let pairs: [(u64, u64); 5] = [
+        (0, 0),
+        (0, 99),
+        (7, 3),
+        (0x0005_EED0_FAC7, 12),
+        (u64::MAX >> 1, 5),
+    ];
+    let args: Vec<String> = pairs.iter().map(|(s, k)| format!("({s},{k})")).collect();
+    let code = format!(
+        "from anneal_sim.bench_peers import episode_seed\nfor s, k in [{}]: print(episode_seed(s, k))",
+        args.join(",")
+    );
+    let out = Command::new(sim_bridge::default_python())
+        .args(["-c", &code])
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let got: Vec<u64> = String::from_utf8_lossy(&out.stdout)
+        .lines()
+        .map(|l| l.trim().parse().unwrap())
+        .collect();
+    let want: Vec<u64> = pairs
+        .iter()
+        .map(|&(s, k)| anneal_datasets::collect::episode_seed(s, k))
+        .collect();
+    assert_eq!(got, want);
+}

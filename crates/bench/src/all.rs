@@ -398,6 +398,36 @@ fn report(
         ratio(rr),
         verdict(rr, 1.5)
     );
+    if let Some(why) = env["envpool_skipped"].as_str() {
+        let _ = writeln!(
+            s,
+            "| EnvPool engine and EnvPool's own loop | - | - | - | not measured: {why} |"
+        );
+    } else {
+        let threads = &fig["envpool_threads"];
+        let rr = r["bridge_envpool_vec_vs_inprocess"].as_f64();
+        let _ = writeln!(
+            s,
+            "| {}×{} envs, EnvPool engine, steps/s | {} | {} (in-process gymnasium loop) | {} | ≥ 2.0×: {} |",
+            env["workers"],
+            env["envs_per_worker"],
+            fmt(fig["bridge_envpool_vec_steps_per_s"].as_f64(), 0),
+            fmt(fig["inprocess_1env_steps_per_s"].as_f64(), 0),
+            ratio(rr),
+            verdict(rr, 2.0)
+        );
+        let rr = r["bridge_envpool_vec_vs_envpool_own_loop"].as_f64();
+        let _ = writeln!(
+            s,
+            "| {}×{} envs, EnvPool engine, steps/s | {} | {} (EnvPool's own loop, same envs, {threads} threads) | {} | ≥ 0.9×: {} |",
+            env["workers"],
+            env["envs_per_worker"],
+            fmt(fig["bridge_envpool_vec_steps_per_s"].as_f64(), 0),
+            fmt(fig["envpool_own_loop_steps_per_s"].as_f64(), 0),
+            ratio(rr),
+            verdict(rr, 0.9)
+        );
+    }
     let rr = r["pipe_p50_over_bridge_p50_small"].as_f64();
     let _ = writeln!(
         s,

@@ -13,6 +13,11 @@
 //! `AtariPreprocessing` plus gymnasium's `FrameStackObservation(4, padding_type="reset")` in
 //! every env (for AsyncVectorEnv: in its workers, the stacks travel through its shared memory).
 //!
+//! With an env the EnvPool engine serves (Hopper, Walker2d, HalfCheetah v5) and `envpool`
+//! installed, two more figures: W × N envs through the bridge with `--engine envpool` (one
+//! EnvPool instance per sidecar, cores / W threads each), and EnvPool's own Python loop with
+//! the same env count and the same threads in all.
+//!
 //! The peers are `python -m anneal_sim.bench_peers` processes, run one at a time between
 //! our own measurements so that no two measurements share the machine.
 
@@ -21,7 +26,7 @@ use anneal_datasets::frames::{FrameStacker, FRAME_LEN, SIDE, STACK};
 use anneal_evaluators::table::Table;
 use anyhow::{bail, ensure, Context, Result};
 use serde_json::{json, Value};
-use sim_bridge::{PoolConfig, SpinPolicy, VecEnv};
+use sim_bridge::{Engine, PoolConfig, SpinPolicy, VecEnv};
 use std::path::PathBuf;
 use std::process::Command;
 use std::time::Instant;
@@ -165,18 +170,47 @@ fn num(v: &Value, key: &str) -> Result<f64> {
         .with_context(|| format!("peer result has no number `{key}`: {v}"))
 }
 
+/// The env ids `--engine envpool` serves (python-sim's `envpool_engine.ENV_IDS`).
+const ENVPOOL_IDS: [&str; 3] = ["Hopper-v5", "Walker2d-v5", "HalfCheetah-v5"];
+
+/// Why the EnvPool rows are left out for this env and setup, or None if they can be measured.
+fn envpool_skip(env: &str, setup: &EnvSetup) -> Option<String> {
+    if !ENVPOOL_IDS.contains(&env) {
+        return Some(format!("the EnvPool engine does not serve {env}"));
+    }
+    if setup.kwargs.is_some() {
+        return Some("the EnvPool engine takes no env kwargs".into());
+    }
+    let python = sim_bridge::default_python();
+    let ok = Command::new(&python)
+        .args(["-c", "import envpool"])
+        .output()
+        .is_ok_and(|o| o.status.success());
+    (!ok).then(|| {
+        format!(
+            "envpool is not installed in {} (pip install -e 'python-sim[envpool]')",
+            python.display()
+        )
+    })
+}
+
 /// Env steps/s through the bridge with W × N envs and random actions (and the Rust side's
-/// frame stacks when `setup` asks for them).
+/// frame stacks when `setup` asks for them), simulated by `engine`.
+#[allow(clippy::too_many_arguments)]
 fn bridge_steps_per_s(
     env: &str,
     setup: &EnvSetup,
+    engine: Engine,
     w: usize,
     n: usize,
     steps: usize,
     spin_us: Option<u64>,
     sidecar_spin_us: Option<u32>,
 ) -> Result<f64> {
-    let mut cfg = PoolConfig::new(env).workers(w).envs_per_worker(n);
+    let mut cfg = PoolConfig::new(env)
+        .workers(w)
+        .envs_per_worker(n)
+        .engine(engine);
     cfg.env_kwargs = setup.kwargs.clone();
     if let Some(us) = spin_us {
         cfg.spin = match us {
@@ -271,12 +305,22 @@ pub fn run(a: &Options, out: &mut dyn Output) -> Result<Value> {
 
     let rounds = if a.quick { 1 } else { a.rounds.max(1) };
     let (mut b1, mut ip, mut bwn, mut av) = (vec![], vec![], vec![], vec![]);
+    // The EnvPool figures: through the bridge, and its own loop with the same threads in all.
+    let envpool_skipped = envpool_skip(env, &setup);
+    let ep_cfg = PoolConfig::new(env)
+        .workers(w)
+        .envs_per_worker(n)
+        .engine(Engine::Envpool);
+    let ep_threads = w * ep_cfg.sidecar_engine_threads().unwrap_or(1);
+    let ep_threads_s = ep_threads.to_string();
+    let (mut bep, mut ep) = (vec![], vec![]);
     for r in 1..=rounds {
         let round = format!("round {r}/{rounds}");
         say(&format!("{round}: {env}, 1 env through the bridge"));
         b1.push(bridge_steps_per_s(
             env,
             &setup,
+            Engine::Gymnasium,
             1,
             1,
             steps / 2,
@@ -293,6 +337,7 @@ pub fn run(a: &Options, out: &mut dyn Output) -> Result<Value> {
         bwn.push(bridge_steps_per_s(
             env,
             &setup,
+            Engine::Gymnasium,
             w,
             n,
             steps,
@@ -310,9 +355,43 @@ pub fn run(a: &Options, out: &mut dyn Output) -> Result<Value> {
             &steps_s,
         ];
         av.push(num(&peer_with(&args)?, "steps_per_s")?);
+        if envpool_skipped.is_none() {
+            say(&format!(
+                "{round}: {env}, {w}×{n} envs through the bridge, EnvPool engine"
+            ));
+            bep.push(bridge_steps_per_s(
+                env,
+                &setup,
+                Engine::Envpool,
+                w,
+                n,
+                steps,
+                a.spin_us,
+                a.sidecar_spin_us,
+            )?);
+            say(&format!(
+                "{round}: {env}, EnvPool's own loop ({} envs, {ep_threads} threads)",
+                w * n
+            ));
+            let args = [
+                "envpool",
+                "--env",
+                env,
+                "--num-envs",
+                &total_s,
+                "--threads",
+                &ep_threads_s,
+                "--steps",
+                &steps_s,
+            ];
+            ep.push(num(&peer(&args)?, "steps_per_s")?);
+        }
     }
     let (bridge1, inproc, bridge_wn, asyncv) =
         (median(&b1), median(&ip), median(&bwn), median(&av));
+    let envpool = envpool_skipped
+        .is_none()
+        .then(|| (median(&bep), median(&ep)));
 
     // A no-op STEP reply with a [4] f32 observation is 96 bytes on the wire.
     let small_bytes = 96usize;
@@ -383,6 +462,37 @@ pub fn run(a: &Options, out: &mut dyn Output) -> Result<Value> {
         format!("{r_inproc:.2}×"),
         mark(r_inproc, 1.5),
     ]);
+    if let Some((bridge_ep, own)) = envpool {
+        let (r_in, r_own, r_own_in) = (bridge_ep / inproc, bridge_ep / own, own / inproc);
+        let what = format!("{label} steps/s, {w}×{n} envs, EnvPool engine");
+        t.row(vec![
+            what.clone(),
+            f0(bridge_ep),
+            "in-process gymnasium loop".into(),
+            f0(inproc),
+            format!("{r_in:.2}×"),
+            mark(r_in, 2.0),
+        ]);
+        t.row(vec![
+            what,
+            f0(bridge_ep),
+            format!("EnvPool's own loop ({} envs, {ep_threads} threads)", w * n),
+            f0(own),
+            format!("{r_own:.2}×"),
+            mark(r_own, 0.9),
+        ]);
+        t.row(vec![
+            format!(
+                "EnvPool's own loop steps/s ({} envs, {ep_threads} threads)",
+                w * n
+            ),
+            f0(own),
+            "in-process gymnasium loop".into(),
+            f0(inproc),
+            format!("{r_own_in:.2}×"),
+            "-".into(),
+        ]);
+    }
     let us = |v: &Value| {
         format!(
             "{:.1} / {:.1}",
@@ -425,6 +535,9 @@ pub fn run(a: &Options, out: &mut dyn Output) -> Result<Value> {
         );
     }
     outln!(out, "{}", t.render());
+    if let Some(why) = &envpool_skipped {
+        outln!(out, "(no EnvPool rows: {why})");
+    }
     outln!(
         out,
         "(throughput: median of {rounds} interleaved round(s); latency: {iters} round trips)"
@@ -448,6 +561,8 @@ pub fn run(a: &Options, out: &mut dyn Output) -> Result<Value> {
             "inprocess_1env_steps_per_s": ip,
             "bridge_vec_steps_per_s": bwn,
             "async_vector_env_steps_per_s": av,
+            "bridge_envpool_vec_steps_per_s": bep,
+            "envpool_own_loop_steps_per_s": ep,
         },
         "figures": {
             "bridge_1env_steps_per_s": bridge1,
@@ -458,13 +573,19 @@ pub fn run(a: &Options, out: &mut dyn Output) -> Result<Value> {
             "pipe_small": pipe_small,
             "bridge_noop_100kb_u8": lat_big,
             "pipe_100kb": pipe_big,
+            "bridge_envpool_vec_steps_per_s": envpool.map(|e| e.0),
+            "envpool_own_loop_steps_per_s": envpool.map(|e| e.1),
+            "envpool_threads": ep_threads,
         },
+        "envpool_skipped": envpool_skipped,
         "ratios": {
             "bridge_1env_vs_inprocess": r1,
             "bridge_vec_vs_async_vector_env": r_async,
             "bridge_vec_vs_inprocess": r_inproc,
             "pipe_p50_over_bridge_p50_small": lat_ratio_small,
             "pipe_p50_over_bridge_p50_100kb": lat_ratio_big,
+            "bridge_envpool_vec_vs_inprocess": envpool.map(|e| e.0 / inproc),
+            "bridge_envpool_vec_vs_envpool_own_loop": envpool.map(|e| e.0 / e.1),
         },
     });
     let doc = crate::with_fingerprint(doc);

@@ -170,8 +170,9 @@ impl PoolConfig {
     }
     /// The wait the pool uses: `spin`, except that [`SpinPolicy::Adaptive`] blocks at once
     /// under [`Engine::Envpool`]. Its batches run in EnvPool's C++ threads, which need the
-    /// cores a spinning client takes: on 2 cores (Zen 5), 2 × 4 Hopper envs ran at 15.6K
-    /// steps/s spinning and 21.4K blocking, 1 × 8 at 17.7K and 24.7K (docs/sim-bridge.md).
+    /// cores a spinning client takes: on 2 cores (Zen 5), quiet, 2 × 4 Hopper envs ran at
+    /// 15.6K steps/s spinning and 21.4K blocking, 1 × 8 at 17.7K and 24.7K, in one-round runs of
+    /// `anneal bench env` (docs/sim-bridge.md).
     /// A `Fixed` spin is kept as set.
     pub fn wait_policy(&self) -> SpinPolicy {
         match (self.spin, self.engine) {

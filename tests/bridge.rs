@@ -544,7 +544,7 @@ fn envpool_engine_serves_hopper_and_refuses_seeded_resets_unless_told() {
         config("Hopper-v5").wait_policy(),
         sim_bridge::SpinPolicy::default()
     );
-    let mut pool = start(
+    let pool = start(
         config("Hopper-v5")
             .envs_per_worker(3)
             .engine(Engine::Envpool)

@@ -2,7 +2,8 @@
 //! sidecar processes, real MuJoCo and Atari environments, real files and the real `anneal`
 //! binary. Crates' unit tests stay beside their code.
 //!
-//! Run one area with a filter: `cargo test --test integration learners::` (or `cli::train`).
+//! Run one area with a filter: `cargo test --release --test integration learners::` (or
+//! `cli::train`).
 
 mod util;
 
@@ -47,6 +48,7 @@ mod cli {
     mod atari;
     mod commands;
     mod docs;
+    mod expert_ppo;
     mod gridworld;
     mod reproduce;
     mod sweep;

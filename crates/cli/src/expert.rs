@@ -1,4 +1,5 @@
-//! `anneal expert train`: a linear expert θ_opt by Augmented Random Search through the bridge.
+//! `anneal expert train`: a linear expert θ_opt through the bridge, by Augmented Random Search
+//! (the default) or by PPO (`--algo ppo`, section 4.1's way), into the same expert file format.
 
 use anneal_datasets::ars::{self, ArsConfig};
 use anneal_datasets::policy::{Evaluation, ExpertFile, LinearPolicy};
@@ -11,14 +12,27 @@ use std::path::PathBuf;
 
 #[derive(Subcommand)]
 pub enum ExpertCmd {
-    /// Train a policy with linear mean online (ARS) and write the expert file.
+    /// Train a policy with linear mean online (ARS, or PPO with --algo ppo) and write the
+    /// expert file.
     Train(TrainArgs),
+}
+
+/// The online learner of `expert train`.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum Algo {
+    /// Augmented Random Search (Mania et al. 2018, V2-t).
+    Ars,
+    /// PPO with the clipped surrogate, GAE and an MLP value function (section 4.1).
+    Ppo,
 }
 
 #[derive(Args)]
 pub struct TrainArgs {
     #[arg(long)]
     pub env: String,
+    /// The learner: ars (default) or ppo.
+    #[arg(long, value_enum, default_value_t = Algo::Ars)]
+    pub algo: Algo,
     /// Expert file to write (JSON), e.g. assets/experts/Hopper-v5.json.
     #[arg(long)]
     pub out: PathBuf,
@@ -81,15 +95,55 @@ pub struct TrainArgs {
     /// (ARS over a residual on top of it), and the new file keeps its θ_0 and records it.
     #[arg(long)]
     pub init: Option<PathBuf>,
+    #[command(flatten)]
+    pub ppo: PpoArgs,
+}
+
+/// `--algo ppo`'s own options (defaults: anneal_datasets::ppo::PpoConfig, CleanRL's).
+#[derive(Args)]
+pub struct PpoArgs {
+    /// PPO: steps per env per iteration.
+    #[arg(long, default_value_t = 1024)]
+    pub rollout_steps: usize,
+    /// PPO: passes over each batch.
+    #[arg(long, default_value_t = 10)]
+    pub epochs: usize,
+    /// PPO: minibatches per pass.
+    #[arg(long, default_value_t = 32)]
+    pub minibatches: usize,
+    /// PPO: Adam's learning rate (annealed linearly to 0 over --max-env-steps).
+    #[arg(long, default_value_t = 3e-4)]
+    pub lr: f64,
+    /// PPO: the policy's log-std at the start (0: the paper's identity variance).
+    #[arg(long, default_value_t = 0.0, allow_negative_numbers = true)]
+    pub log_std_init: f64,
+    /// PPO: learn the log-std (by default it stays fixed, as the paper's).
+    #[arg(long)]
+    pub learn_log_std: bool,
+    /// PPO: the entropy bonus's coefficient (acts only with --learn-log-std).
+    #[arg(long, default_value_t = 0.0)]
+    pub entropy_coef: f64,
+    /// PPO: evaluate and checkpoint θ every this many iterations.
+    #[arg(long, default_value_t = 5)]
+    pub eval_every: usize,
+    /// PPO: go on from the run's saved state (`OUT.ppo-state.json`, written after every
+    /// iteration) with the same options; the run ends as an uninterrupted one would.
+    #[arg(long)]
+    pub resume: bool,
 }
 
 pub fn run(cmd: ExpertCmd) -> Result<()> {
     match cmd {
+        ExpertCmd::Train(a) if a.algo == Algo::Ppo => train_ppo(a),
         ExpertCmd::Train(a) => train(a),
     }
 }
 
 fn train(a: TrainArgs) -> Result<()> {
+    anyhow::ensure!(
+        !a.ppo.resume,
+        "--resume is for --algo ppo (an ARS run is not resumable; --init continues from an expert file)"
+    );
     let command = std::env::args().collect::<Vec<_>>().join(" ");
     let mut cfg = ArsConfig::for_env(&a.env);
     cfg.seed = a.seed;
@@ -350,5 +404,251 @@ fn train(a: TrainArgs) -> Result<()> {
         );
     }
     println!("wrote {} and {}", a.out.display(), curve.display());
+    Ok(())
+}
+
+/// `--algo ppo`: PPO through the bridge, its state saved after every iteration so that
+/// `--resume` goes on from the last one; θ_opt is the best periodic checkpoint under β's
+/// noise and θ_0 the first (the untrained policy), as the paper takes them from its PPO run.
+fn train_ppo(a: TrainArgs) -> Result<()> {
+    use anneal_datasets::ppo::{self, PpoConfig, PpoState};
+    let command = std::env::args().collect::<Vec<_>>().join(" ");
+    let ars_only = [
+        ("--directions", a.directions.is_some()),
+        ("--top", a.top.is_some()),
+        ("--step-size", a.step_size.is_some()),
+        ("--noise", a.noise.is_some()),
+        ("--init", a.init.is_some()),
+        ("--theta0-seed", a.theta0_seed.is_some()),
+        ("--theta0-gain", a.theta0_gain != ars::RandomInit::PPO_GAIN),
+    ];
+    if let Some((name, _)) = ars_only.iter().find(|(_, given)| *given) {
+        anyhow::bail!(
+            "{name} is an ARS option; --algo ppo starts from its own initialisation (the mean layer orthogonal × 0.01) and takes --rollout-steps, --epochs, --minibatches, --lr, --log-std-init, --learn-log-std, --entropy-coef, --eval-every, --resume"
+        );
+    }
+    anyhow::ensure!(a.eval_episodes >= 1, "--eval-episodes must be at least 1");
+    let p = &a.ppo;
+    let cfg = PpoConfig {
+        rollout_steps: p.rollout_steps,
+        epochs: p.epochs,
+        minibatches: p.minibatches,
+        lr: p.lr,
+        log_std_init: p.log_std_init,
+        learn_log_std: p.learn_log_std,
+        entropy_coef: p.entropy_coef,
+        eval_every: p.eval_every,
+        eval_episodes: a.periodic_episodes,
+        behavior_variance: a.behavior_variance,
+        max_env_steps: a.max_env_steps,
+        max_seconds: a.max_minutes * 60.0,
+        seed: a.seed,
+        ..PpoConfig::default()
+    };
+    cfg.check(a.workers * a.envs_per_worker)?;
+    let state_path = a.out.with_extension("ppo-state.json");
+    let curve = a
+        .curve
+        .clone()
+        .unwrap_or_else(|| a.out.with_extension("csv"));
+    const CURVE_HEADER: &str = "iteration,env_steps,seconds,train_return,policy_loss,value_loss,approx_kl,clip_fraction,eval_return,eval_std,best_eval";
+
+    let mut tcfg = PoolConfig::new(&a.env)
+        .workers(a.workers)
+        .envs_per_worker(a.envs_per_worker)
+        .seed(a.seed);
+    tcfg.env_kwargs = a.train_env_kwargs.clone();
+    let mut pool = VecEnv::start(tcfg).context("starting the training sidecars")?;
+    let mut eval_pool = VecEnv::start(
+        PoolConfig::new(&a.env)
+            .workers(1)
+            .envs_per_worker(cfg.eval_episodes.clamp(1, 5)),
+    )
+    .context("starting the evaluation sidecar")?;
+    let (obs_dim, act_dim) = (pool.spec().obs.len(), pool.spec().action.len());
+
+    let mut state = if p.resume {
+        let text = std::fs::read_to_string(&state_path).with_context(|| {
+            format!(
+                "--resume: reading {} (written after every iteration of a PPO run with this --out)",
+                state_path.display()
+            )
+        })?;
+        let st: PpoState = serde_json::from_str(&text)
+            .with_context(|| format!("--resume: {} is not a PPO state", state_path.display()))?;
+        let mut want = cfg.clone();
+        want.max_seconds = st.config.max_seconds;
+        anyhow::ensure!(
+            st.config == want && st.obs_dim == obs_dim && st.act_dim == act_dim,
+            "--resume: {} was saved with other options ({}); give the same ones (only --max-minutes may change)",
+            state_path.display(),
+            serde_json::to_string(&st.config).unwrap_or_default()
+        );
+        // Rows the curve got after the state was saved belong to an iteration that reruns.
+        let kept: Vec<String> = std::fs::read_to_string(&curve)
+            .unwrap_or_default()
+            .lines()
+            .skip(1)
+            .filter(|l| {
+                l.split(',')
+                    .next()
+                    .and_then(|i| i.parse::<usize>().ok())
+                    .is_some_and(|i| i <= st.iteration)
+            })
+            .map(String::from)
+            .collect();
+        let mut text = format!("{CURVE_HEADER}\n");
+        for l in &kept {
+            text.push_str(l);
+            text.push('\n');
+        }
+        anneal_datasets::atomic_write(&curve, text.as_bytes())?;
+        println!(
+            "resuming {} at iteration {} ({} env steps)",
+            state_path.display(),
+            st.iteration,
+            st.env_steps
+        );
+        let mut st = st;
+        st.config.max_seconds = cfg.max_seconds;
+        st
+    } else {
+        if let Some(d) = curve.parent() {
+            std::fs::create_dir_all(d).ok();
+        }
+        anneal_datasets::atomic_write(&curve, format!("{CURVE_HEADER}\n").as_bytes())?;
+        PpoState::new(&cfg, obs_dim, act_dim)
+    };
+    let mut csv = std::io::BufWriter::new(
+        std::fs::OpenOptions::new()
+            .append(true)
+            .open(&curve)
+            .with_context(|| format!("opening {}", curve.display()))?,
+    );
+    let tb_dir = curve.with_extension("tb");
+    std::fs::create_dir_all(&tb_dir).with_context(|| format!("creating {}", tb_dir.display()))?;
+    let mut tb =
+        anneal_tblog::CsvMirror::open(&tb_dir, "curve", &curve, CURVE_HEADER, "env_steps", "ppo")
+            .with_context(|| format!("creating the TensorBoard events in {}", tb_dir.display()))?;
+    let bar = crate::progress::bar(
+        cfg.max_env_steps,
+        "env steps",
+        "{spinner} PPO {msg} [{elapsed_precise}] {bar:30} {pos}/{len} env steps",
+        false,
+    );
+    bar.set_position(state.env_steps);
+    ppo::train(&mut state, &mut pool, &mut eval_pool, |st, l| {
+        bar.set_position(l.env_steps);
+        bar.set_message(format!(
+            "it {} train {:.0} best eval {:.0}",
+            l.iteration, l.train_return, l.best_eval
+        ));
+        let opt = |x: Option<f64>| x.map(|v| format!("{v:.3}")).unwrap_or_default();
+        let line = format!(
+            "{},{},{:.2},{:.3},{:.5},{:.5},{:.5},{:.4},{},{},{:.3}",
+            l.iteration,
+            l.env_steps,
+            l.seconds,
+            l.train_return,
+            l.policy_loss,
+            l.value_loss,
+            l.approx_kl,
+            l.clip_fraction,
+            opt(l.eval_return),
+            opt(l.eval_std),
+            l.best_eval
+        );
+        let io = |e: std::io::Error| {
+            anneal_datasets::DatasetError::Config(format!("writing {}: {e}", curve.display()))
+        };
+        writeln!(csv, "{line}")
+            .and_then(|_| csv.flush())
+            .map_err(io)?;
+        tb.line(&line).map_err(io)?;
+        let text = serde_json::to_string(st).expect("a PPO state serialises");
+        anneal_datasets::atomic_write(&state_path, text.as_bytes())
+    })?;
+    bar.finish();
+    drop(pool);
+
+    let best = state.best().expect("train evaluates θ_0 first").clone();
+    let theta_0 = state.checkpoints[0].policy.clone();
+    println!(
+        "evaluating θ_opt (iteration {}, {:.1} under N(mean, {} I) on {} periodic episodes) over {} episodes (mean action, then N(mean, {} I)) ...",
+        best.iteration, best.eval_return, a.behavior_variance, cfg.eval_episodes, a.eval_episodes, a.behavior_variance
+    );
+    let summary = |ev: &[EpisodeStats], actions: String| {
+        let rets: Vec<f64> = ev.iter().map(|r| r.ret).collect();
+        let (mean, std, min, max) = summarize(&rets);
+        Evaluation {
+            episodes: ev.len(),
+            mean,
+            std,
+            min,
+            max,
+            mean_length: ev.iter().map(|r| r.len as f64).sum::<f64>() / ev.len().max(1) as f64,
+            actions,
+            seed: 0,
+        }
+    };
+    let seeds: Vec<u64> = (0..a.eval_episodes as u64).collect();
+    let ev = summary(
+        &ars::evaluate(&mut eval_pool, &best.policy, &seeds)?,
+        "mean action".into(),
+    );
+    let noisy = (a.behavior_variance > 0.0)
+        .then(|| {
+            ars::evaluate_noisy(&mut eval_pool, &best.policy, &seeds, a.behavior_variance)
+                .map(|v| summary(&v, format!("N(mean, {} I)", a.behavior_variance)))
+        })
+        .transpose()?;
+    let checkpoints: Vec<serde_json::Value> = state
+        .checkpoints
+        .iter()
+        .map(|c| {
+            serde_json::json!({"iteration": c.iteration, "env_steps": c.env_steps,
+                "eval_return": c.eval_return, "eval_std": c.eval_std, "theta_sha256": c.policy.hash()})
+        })
+        .collect();
+    let expert = ExpertFile {
+        env_id: a.env.clone(),
+        theta_opt: best.policy.clone(),
+        theta_0,
+        command,
+        seed: a.seed,
+        training: serde_json::json!({
+            "method": "PPO (clipped surrogate, GAE, an MLP value function), a Gaussian policy with linear mean; observation normalisation folded into W s + b",
+            "config": cfg,
+            "learned_log_std": state.log_std(),
+            "train_env_kwargs": a.train_env_kwargs,
+            "workers": a.workers,
+            "envs_per_worker": a.envs_per_worker,
+            "iterations": state.iteration,
+            "env_steps": state.env_steps,
+            "seconds": state.seconds,
+            "theta_opt": {"iteration": best.iteration, "env_steps": best.env_steps,
+                "periodic_eval": best.eval_return, "periodic_eval_std": best.eval_std},
+            "theta_0": "the first checkpoint: the untrained policy (mean layer orthogonal × 0.01 on normalised observations, zero bias)",
+            "checkpoints": checkpoints,
+            "learning_curve": curve.display().to_string(),
+            "state": state_path.display().to_string(),
+            "final_noisy_evaluation": noisy,
+        }),
+        evaluation: ev,
+        anneal_version: env!("CARGO_PKG_VERSION").into(),
+    };
+    expert.save(&a.out)?;
+    for e in std::iter::once(&expert.evaluation).chain(noisy.as_ref()) {
+        println!(
+            "{}: θ_opt ({}) returns {:.1} ± {:.1} (min {:.1}, max {:.1}, mean length {:.0}) over {} episodes",
+            a.env, e.actions, e.mean, e.std, e.min, e.max, e.mean_length, e.episodes,
+        );
+    }
+    println!(
+        "wrote {}, {} and {}",
+        a.out.display(),
+        curve.display(),
+        state_path.display()
+    );
     Ok(())
 }

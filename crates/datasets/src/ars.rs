@@ -245,7 +245,7 @@ fn add_noise(out: &mut [f32], std: f64, rng: &mut rand::rngs::StdRng) {
 }
 
 /// SplitMix64 of three words: the seed of one rollout's noise generator.
-fn mix_seed(a: u64, b: u64, c: u64) -> u64 {
+pub(crate) fn mix_seed(a: u64, b: u64, c: u64) -> u64 {
     crate::collect::splitmix64_finish(
         a.wrapping_mul(0x9E37_79B9_7F4A_7C15)
             .wrapping_add(b.wrapping_mul(0xBF58_476D_1CE4_E5B9))

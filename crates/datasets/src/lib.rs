@@ -16,6 +16,7 @@ pub mod interchange;
 pub mod lock;
 pub mod machine;
 pub mod policy;
+pub mod ppo;
 pub mod rollout;
 pub mod sample;
 pub mod sums;

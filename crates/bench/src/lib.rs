@@ -6,7 +6,8 @@
 //! [`env`] (the bridge against gymnasium loops, AsyncVectorEnv and a multiprocessing Pipe),
 //! [`eval`] (batch evaluation against a gymnasium loop), [`train`] (the learners' updates/s
 //! against PyTorch, JAX and d3rlpy), [`scaling`] (the continuation update over batch × width)
-//! and [`all`] (the others one after another, plus collection, into one report). [`peers`]
+//! [`ppo`] (`expert train --algo ppo`'s learner against a PyTorch PPO) and [`all`] (the others
+//! one after another, plus collection, into one report). [`peers`]
 //! runs the peers of `scripts/peers/`, [`flops`] counts the matmul work of each update.
 //!
 //! The `anneal` binary (`crates/cli/src/bench.rs`) turns its arguments into the `Options` and
@@ -37,6 +38,7 @@ pub mod eval;
 pub mod flops;
 mod machine;
 pub mod peers;
+pub mod ppo;
 pub mod scaling;
 pub mod train;
 

@@ -2,7 +2,7 @@
 //! benchmarks themselves (the measurements, the peers, the FLOP counts, the JSON and the
 //! reports) are `anneal_bench`'s; here each command's arguments become its `Options`.
 
-use anneal_bench::{all, env, eval, scaling, train, Output, Peer};
+use anneal_bench::{all, env, eval, ppo, scaling, train, Output, Peer};
 use anyhow::{Context, Result};
 use clap::{Args, Subcommand};
 use std::path::PathBuf;
@@ -17,6 +17,9 @@ pub enum BenchCmd {
     Env(BenchEnvArgs),
     /// Batch evaluation through the bridge against a plain gymnasium loop with a numpy policy.
     Eval(BenchEvalArgs),
+    /// `expert train --algo ppo`'s learner through the bridge against the same PPO in PyTorch
+    /// (CleanRL's, with AsyncVectorEnv): env steps/s and the wall time to a training return.
+    Ppo(BenchPpoArgs),
     /// Full learner updates/s (fused and burn-flex engines) against PyTorch, JAX and d3rlpy
     /// peers.
     Train(BenchTrainArgs),
@@ -105,6 +108,49 @@ pub struct BenchEvalArgs {
     pub envs_per_worker: usize,
     #[arg(long)]
     pub json: Option<PathBuf>,
+}
+
+#[derive(Args)]
+pub struct BenchPpoArgs {
+    #[arg(long, default_value = "Hopper-v5")]
+    pub env: String,
+    #[arg(long, default_value_t = 2)]
+    pub workers: usize,
+    #[arg(long, default_value_t = 2)]
+    pub envs_per_worker: usize,
+    /// Steps per env per iteration (both sides).
+    #[arg(long, default_value_t = 1024)]
+    pub rollout_steps: usize,
+    /// Env steps per run (both sides).
+    #[arg(long, default_value_t = 200_000)]
+    pub env_steps: u64,
+    /// Interleaved rounds (seeds 0, 1, …); the medians are reported.
+    #[arg(long, default_value_t = 3)]
+    pub rounds: usize,
+    /// The training return whose first crossing is timed.
+    #[arg(long, default_value_t = 1000.0)]
+    pub target_return: f64,
+    /// The peer's Python (default: $ANNEAL_PEER_PYTHON, then .venv-peers).
+    #[arg(long)]
+    pub python: Option<PathBuf>,
+    #[arg(long)]
+    pub json: Option<PathBuf>,
+}
+
+impl BenchPpoArgs {
+    fn options(self) -> ppo::Options {
+        ppo::Options {
+            env: self.env,
+            workers: self.workers,
+            envs_per_worker: self.envs_per_worker,
+            rollout_steps: self.rollout_steps,
+            env_steps: self.env_steps,
+            rounds: self.rounds,
+            target_return: self.target_return,
+            python: self.python,
+            json: self.json,
+        }
+    }
 }
 
 #[derive(Args, Debug)]
@@ -203,6 +249,7 @@ pub fn run(cmd: BenchCmd) -> Result<()> {
         BenchCmd::All(a) => all::run(&a.options(), out).map(drop),
         BenchCmd::Env(a) => env::run(&a.options(), out).map(drop),
         BenchCmd::Eval(a) => eval::run(&a.options(), out).map(drop),
+        BenchCmd::Ppo(a) => ppo::run(&a.options(), out).map(drop),
         BenchCmd::Train(a) => train::run(&a.options()?, out).map(drop),
         BenchCmd::Scaling(a) => scaling::run(&a.options()?, out).map(drop),
     }

@@ -256,6 +256,22 @@ fn bench_scaling_writes_a_table_a_figure_and_the_json() {
 }
 
 #[test]
+fn bench_ppo_runs_ours_and_names_a_missing_peer() {
+    let out = anneal()
+        .args(["bench", "ppo", "--rounds", "1", "--env-steps", "2048"])
+        .args(["--rollout-steps", "256", "--envs-per-worker", "2"])
+        .args(["--python", "/nonexistent/python"])
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success());
+    assert!(
+        err.contains("round 1/1: anneal") && err.contains("/nonexistent/python"),
+        "{err}"
+    );
+}
+
+#[test]
 fn bench_env_writes_figures_and_ratios() {
     let dir = std::env::temp_dir().join(format!("anneal-bench-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
@@ -289,6 +305,9 @@ fn bench_env_writes_figures_and_ratios() {
         "bridge_vec_vs_inprocess",
         "pipe_p50_over_bridge_p50_small",
         "pipe_p50_over_bridge_p50_100kb",
+        // The test venv has envpool (python-sim's test extra): its rows are measured.
+        "bridge_envpool_vec_vs_inprocess",
+        "bridge_envpool_vec_vs_envpool_own_loop",
     ] {
         let r = doc["ratios"][key].as_f64().unwrap_or(f64::NAN);
         assert!(r.is_finite() && r > 0.0, "ratio {key} = {r}");

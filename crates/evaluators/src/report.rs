@@ -44,9 +44,19 @@ struct Evaluated {
     eval: RunEval,
 }
 
-/// The method's column name (`anneal_learners::registry::column_name`).
+/// The method's column name (`anneal_learners::registry::column_name`). A continuation run
+/// with τ stages whose label does not say so is still Ours (its pick is the stopping rule's):
+/// a sweep's `label = "τ0 = 100"` becomes "Ours τ0 = 100", so the table's P(Ours > m), the
+/// rule's gap to hindsight and the curves' pick lines find it. A cloning-only run (no τ
+/// stage) keeps its label.
 fn method(info: &RunInfo, cfg: &TrainConfig) -> String {
-    anneal_learners::registry::column_name(cfg, info.algo)
+    let m = anneal_learners::registry::column_name(cfg, info.algo);
+    let has_stages = cfg.total_updates > cfg.bc_updates;
+    if info.algo == anneal_learners::Algo::Continuation && has_stages && !m.starts_with("Ours") {
+        format!("Ours {m}")
+    } else {
+        m
+    }
 }
 
 /// The dataset's name: its file's stem (the env id when the run names no file).

@@ -502,7 +502,7 @@ pub fn train(
             best_eval: f64::NAN,
         };
         let last = state.env_steps >= cfg.max_env_steps;
-        if state.iteration % cfg.eval_every == 0 || last {
+        if state.iteration.is_multiple_of(cfg.eval_every) || last {
             let c = evaluate(state, eval_pool, &eval_seeds)?;
             log.eval_return = Some(c.eval_return);
             log.eval_std = Some(c.eval_std);

@@ -97,7 +97,8 @@ impl Default for PpoConfig {
             normalize_obs: true,
             normalize_reward: true,
             max_env_steps: 1_000_000,
-            max_seconds: f64::INFINITY,
+            // f64::MAX, not infinity: JSON has no infinity, and the state must read back.
+            max_seconds: f64::MAX,
             eval_every: 5,
             eval_episodes: 20,
             behavior_variance: 0.5,
@@ -797,5 +798,45 @@ fn adam_step(state: &mut PpoState, grad: &mut [f64], lr: f64, max_norm: f64) {
         *m = b1 * *m + (1.0 - b1) * g;
         *v = b2 * *v + (1.0 - b2) * g * g;
         *p -= lr * (*m / c1) / ((*v / c2).sqrt() + eps);
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_fresh_state_reads_back_equal_from_its_json() {
+        let st = PpoState::new(&PpoConfig::default(), 11, 3);
+        let text = serde_json::to_string(&st).unwrap();
+        let back: PpoState = serde_json::from_str(&text).unwrap();
+        assert_eq!(back, st);
+        // The folded policy of the untrained state is its mean layer (the statistics start at
+        // mean 0 and variance 1; the fold divides by √(1 + 1e-8)).
+        let p = st.policy();
+        for (w, m) in p.w.iter().zip(&st.params[..33]) {
+            assert!((w - m).abs() <= 1e-8 * m.abs(), "{w} vs {m}");
+        }
+        assert!(p.b.iter().all(|b| *b == 0.0));
+    }
+
+    #[test]
+    fn bad_settings_are_refused_by_name() {
+        let mut c = PpoConfig {
+            minibatches: 5000,
+            ..PpoConfig::default()
+        };
+        let e = c.check(4).unwrap_err().to_string();
+        assert!(e.contains("5000 minibatches of a batch of 4096"), "{e}");
+        c.minibatches = 32;
+        c.gamma = 1.5;
+        assert!(c.check(4).unwrap_err().to_string().contains("gamma"));
+        c.gamma = 0.99;
+        c.behavior_variance = -1.0;
+        assert!(c
+            .check(4)
+            .unwrap_err()
+            .to_string()
+            .contains("behavior_variance"));
     }
 }

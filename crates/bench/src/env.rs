@@ -155,13 +155,7 @@ fn peer(args: &[&str]) -> Result<Value> {
             String::from_utf8_lossy(&out.stderr)
         );
     }
-    let text = String::from_utf8_lossy(&out.stdout);
-    let line = text
-        .lines()
-        .rev()
-        .find(|l| l.trim_start().starts_with('{'))
-        .with_context(|| format!("peer benchmark {args:?} printed no JSON: {text}"))?;
-    serde_json::from_str(line).with_context(|| format!("peer benchmark output: {line}"))
+    crate::last_json_line(&out.stdout, &format!("peer benchmark {args:?}"))
 }
 
 fn num(v: &Value, key: &str) -> Result<f64> {

@@ -59,6 +59,19 @@ pub(crate) fn with_fingerprint(mut doc: serde_json::Value) -> serde_json::Value 
     doc
 }
 
+/// The last line of a peer's stdout that is a JSON object, parsed (peers may print other lines
+/// before it); `what` names the peer in the errors.
+pub(crate) fn last_json_line(stdout: &[u8], what: &str) -> anyhow::Result<serde_json::Value> {
+    use anyhow::Context;
+    let text = String::from_utf8_lossy(stdout);
+    let line = text
+        .lines()
+        .rev()
+        .find(|l| l.trim_start().starts_with('{'))
+        .with_context(|| format!("{what} printed no JSON: {text}"))?;
+    serde_json::from_str(line).with_context(|| format!("{what} output: {line}"))
+}
+
 /// Writes a report's JSON whole or not at all.
 pub(crate) fn write_json(path: &std::path::Path, doc: &serde_json::Value) -> anyhow::Result<()> {
     let text = serde_json::to_string_pretty(doc)? + "\n";

@@ -100,13 +100,7 @@ fn peer(a: &Options, seed: u64) -> Result<(Side, Value)> {
             String::from_utf8_lossy(&out.stderr)
         );
     }
-    let text = String::from_utf8_lossy(&out.stdout);
-    let line = text
-        .lines()
-        .rev()
-        .find(|l| l.trim_start().starts_with('{'))
-        .with_context(|| format!("the PPO peer printed no JSON: {text}"))?;
-    let v: Value = serde_json::from_str(line)?;
+    let v = crate::last_json_line(&out.stdout, "the PPO peer")?;
     let curve = v["curve"]
         .as_array()
         .context("the peer's JSON has no curve")?

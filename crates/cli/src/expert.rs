@@ -8,7 +8,7 @@ use anyhow::{Context, Result};
 use clap::{Args, Subcommand};
 use sim_bridge::{PoolConfig, VecEnv};
 use std::io::Write;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 #[derive(Subcommand)]
 pub enum ExpertCmd {
@@ -132,6 +132,31 @@ pub struct PpoArgs {
     pub resume: bool,
 }
 
+/// An expert file's evaluation record of episodes run from `seed`'s episode seeds.
+fn evaluation(ev: &[EpisodeStats], seed: u64, actions: String) -> Evaluation {
+    let rets: Vec<f64> = ev.iter().map(|r| r.ret).collect();
+    let (mean, std, min, max) = summarize(&rets);
+    Evaluation {
+        episodes: ev.len(),
+        mean,
+        std,
+        min,
+        max,
+        mean_length: ev.iter().map(|r| r.len as f64).sum::<f64>() / ev.len().max(1) as f64,
+        actions,
+        seed,
+    }
+}
+
+/// The TensorBoard view of an expert's learning curve (FORMAT.md): `CURVE.tb/`, one event per
+/// CSV row at its env step, tagged `tag/<column>`; the rows the CSV already holds are replayed.
+fn curve_mirror(curve: &Path, header: &str, tag: &str) -> Result<anneal_tblog::CsvMirror> {
+    let tb_dir = curve.with_extension("tb");
+    std::fs::create_dir_all(&tb_dir).with_context(|| format!("creating {}", tb_dir.display()))?;
+    anneal_tblog::CsvMirror::open(&tb_dir, "curve", curve, header, "env_steps", tag)
+        .with_context(|| format!("creating the TensorBoard events in {}", tb_dir.display()))
+}
+
 pub fn run(cmd: ExpertCmd) -> Result<()> {
     match cmd {
         ExpertCmd::Train(a) if a.algo == Algo::Ppo => train_ppo(a),
@@ -220,13 +245,7 @@ fn train(a: TrainArgs) -> Result<()> {
     const CURVE_HEADER: &str =
         "iteration,env_steps,seconds,train_return,eval_return,eval_std,best_eval";
     writeln!(csv, "{CURVE_HEADER}")?;
-    // TensorBoard's view of the curve (FORMAT.md): `CURVE.tb/`, one event per iteration at
-    // its env step, tagged ars/<column>.
-    let tb_dir = curve.with_extension("tb");
-    std::fs::create_dir_all(&tb_dir).with_context(|| format!("creating {}", tb_dir.display()))?;
-    let mut tb =
-        anneal_tblog::CsvMirror::open(&tb_dir, "curve", &curve, CURVE_HEADER, "env_steps", "ars")
-            .with_context(|| format!("creating the TensorBoard events in {}", tb_dir.display()))?;
+    let mut tb = curve_mirror(&curve, CURVE_HEADER, "ars")?;
     let bar = crate::progress::bar(
         cfg.max_env_steps,
         "env steps",
@@ -293,20 +312,6 @@ fn train(a: TrainArgs) -> Result<()> {
             format!("N(mean, {variance} I)")
         } else {
             "mean action".to_string()
-        }
-    };
-    let evaluation = |ev: &[EpisodeStats], seed: u64, actions: String| {
-        let rets: Vec<f64> = ev.iter().map(|r| r.ret).collect();
-        let (mean, std, min, max) = summarize(&rets);
-        Evaluation {
-            episodes: ev.len(),
-            mean,
-            std,
-            min,
-            max,
-            mean_length: ev.iter().map(|r| r.len as f64).sum::<f64>() / ev.len().max(1) as f64,
-            actions,
-            seed,
         }
     };
 
@@ -525,11 +530,7 @@ fn train_ppo(a: TrainArgs) -> Result<()> {
             .open(&curve)
             .with_context(|| format!("opening {}", curve.display()))?,
     );
-    let tb_dir = curve.with_extension("tb");
-    std::fs::create_dir_all(&tb_dir).with_context(|| format!("creating {}", tb_dir.display()))?;
-    let mut tb =
-        anneal_tblog::CsvMirror::open(&tb_dir, "curve", &curve, CURVE_HEADER, "env_steps", "ppo")
-            .with_context(|| format!("creating the TensorBoard events in {}", tb_dir.display()))?;
+    let mut tb = curve_mirror(&curve, CURVE_HEADER, "ppo")?;
     let bar = crate::progress::bar(
         cfg.max_env_steps,
         "env steps",
@@ -577,29 +578,16 @@ fn train_ppo(a: TrainArgs) -> Result<()> {
         "evaluating θ_opt (iteration {}, {:.1} under N(mean, {} I) on {} periodic episodes) over {} episodes (mean action, then N(mean, {} I)) ...",
         best.iteration, best.eval_return, a.behavior_variance, cfg.eval_episodes, a.eval_episodes, a.behavior_variance
     );
-    let summary = |ev: &[EpisodeStats], actions: String| {
-        let rets: Vec<f64> = ev.iter().map(|r| r.ret).collect();
-        let (mean, std, min, max) = summarize(&rets);
-        Evaluation {
-            episodes: ev.len(),
-            mean,
-            std,
-            min,
-            max,
-            mean_length: ev.iter().map(|r| r.len as f64).sum::<f64>() / ev.len().max(1) as f64,
-            actions,
-            seed: 0,
-        }
-    };
     let seeds: Vec<u64> = (0..a.eval_episodes as u64).collect();
-    let ev = summary(
+    let ev = evaluation(
         &ars::evaluate(&mut eval_pool, &best.policy, &seeds)?,
+        0,
         "mean action".into(),
     );
     let noisy = (a.behavior_variance > 0.0)
         .then(|| {
             ars::evaluate_noisy(&mut eval_pool, &best.policy, &seeds, a.behavior_variance)
-                .map(|v| summary(&v, format!("N(mean, {} I)", a.behavior_variance)))
+                .map(|v| evaluation(&v, 0, format!("N(mean, {} I)", a.behavior_variance)))
         })
         .transpose()?;
     let checkpoints: Vec<serde_json::Value> = state

@@ -605,10 +605,8 @@ fn collect(state: &mut PpoState, pool: &mut VecEnv, it: usize) -> Result<Rollout
             disc[g] = disc[g] * cfg.gamma + r;
             ro.done[t * e + g] = out.terminated[g] || out.truncated[g];
         }
-        if cfg.normalize_reward {
-            state.ret_rms.update(&disc, e);
-        }
         let scale = if cfg.normalize_reward {
+            state.ret_rms.update(&disc, e);
             state.ret_rms.std(0)
         } else {
             1.0

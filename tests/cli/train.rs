@@ -1583,6 +1583,66 @@ fn reproduce_says_a_run_reproduces_here_and_names_the_first_difference_when_not(
 }
 
 #[test]
+fn pinned_runs_reproduce_against_each_other_and_another_seed_is_refused() {
+    // `--backend fused-pinned` twice, compared with `reproduce --against` (as a run copied
+    // back from another machine would be): the same bits, said so with both fingerprints.
+    let dir = crate::util::tempdir().unwrap();
+    let ds = dir.path().join("lin.anneal");
+    synthetic(&ds, 3000, false);
+    let run = |name: &str, extra: &[&str]| {
+        let r = dir.path().join(name);
+        ok(&train(&quick(), &ds, &r, extra));
+        r
+    };
+    let pinned = ["--backend", "fused-pinned", "--seed", "2"];
+    let (a, b) = (run("a", &pinned), run("b", &pinned));
+    let info: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(a.join("run.json")).unwrap()).unwrap();
+    assert_eq!(info["backend"], "fused-pinned", "{info}");
+    let against = |other: &Path| {
+        anneal()
+            .arg("reproduce")
+            .arg(&a)
+            .arg("--against")
+            .arg(other)
+            .output()
+            .unwrap()
+    };
+    let o = against(&b);
+    ok(&o);
+    let text = String::from_utf8_lossy(&o.stdout).into_owned();
+    for want in [
+        "machine against: ",
+        "numerics against: the run's CPU, features and kernel",
+        "training:        metrics identical through update 1400",
+        "reproduces in ",
+    ] {
+        assert!(text.contains(want), "{want}: {text}");
+    }
+    // The gemm kernels on the same seed: compared, with the backends named.
+    let g = run("g", &["--seed", "2"]);
+    let text = String::from_utf8_lossy(&against(&g).stdout).into_owned();
+    assert!(
+        text.contains("backend:         fused in --against, fused-pinned in the run"),
+        "{text}"
+    );
+    // Another seed is another run, not the same run made elsewhere.
+    let c = run("c", &["--backend", "fused-pinned", "--seed", "3"]);
+    let o = against(&c);
+    assert!(!o.status.success());
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(err.contains("not the same run made elsewhere"), "{err}");
+    // A pinned run resumes only pinned.
+    let o = train(&quick(), &ds, &a, &["--resume", "--seed", "2"]);
+    assert!(!o.status.success());
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        err.contains("--backend was fused-pinned, now fused"),
+        "{err}"
+    );
+}
+
+#[test]
 fn a_run_in_progress_is_named_once_and_told_apart_from_a_stopped_one() {
     let dir = crate::util::tempdir().unwrap();
     let ds = dir.path().join("lin.anneal");

@@ -451,6 +451,172 @@ fn fused_engine_equals_burn_autodiff() {
     fused_engine_equals_burn_autodiff_with(TrainConfig::default());
 }
 
+/// BC on `a = tanh(W s + c)` (no noise) with `objective`: the RMS error of its exported
+/// policy's action on fresh states, and the export.
+fn bc_on_a_tanh_mapping(
+    objective: anneal_learners::BcObjective,
+    policy: anneal_learners::PolicyKind,
+) -> (f64, anneal_learners::models::PolicyExport) {
+    let (od, ad, b) = (4usize, 2usize, 64usize);
+    let cfg = TrainConfig {
+        algo: Algo::Bc,
+        bc_objective: objective,
+        policy,
+        policy_hidden: vec![32],
+        batch_size: b,
+        actor_lr: 1e-2,
+        ..TrainConfig::default()
+    };
+    cfg.validate().expect("a valid config");
+    // Saturating on purpose: |W s + c| reaches about 3, where tanh is flat.
+    let w = [[1.5f32, -1.0, 0.5, 0.8], [-0.7, 1.2, 1.1, -0.9]];
+    let c = [0.3f32, -0.2];
+    let target = |s: &[f32]| -> Vec<f32> {
+        (0..ad)
+            .map(|j| (c[j] + (0..od).map(|i| w[j][i] * s[i]).sum::<f32>()).tanh())
+            .collect()
+    };
+    let mut l = learner(&cfg, Algo::Bc, od, ad, 1, false);
+    let mut rng = rand::rngs::StdRng::seed_from_u64(9);
+    let mut batch = Batch::new(b, od, ad);
+    let noise = Noise::new(b, ad);
+    for j in 0..1500u64 {
+        crate::util::learners::random_batch(&mut batch, &mut rng);
+        for r in 0..b {
+            let a = target(&batch.obs[r * od..(r + 1) * od]);
+            batch.actions[r * ad..(r + 1) * ad].copy_from_slice(&a);
+        }
+        l.update(j, &batch, &noise);
+    }
+    let export = l.actor().expect("BC has π");
+    let (mut se, mut n) = (0.0f64, 0usize);
+    for _ in 0..500 {
+        let s: Vec<f32> = (0..od).map(|_| rng.random_range(-1.0f32..1.0)).collect();
+        for (x, y) in export.mean(&s).iter().zip(target(&s)) {
+            se += ((x - y) as f64).powi(2);
+            n += 1;
+        }
+    }
+    ((se / n as f64).sqrt(), export)
+}
+
+#[test]
+fn bc_with_the_mse_objective_fits_a_deterministic_tanh_mapping_and_exports_its_tanh() {
+    use anneal_learners::{BcObjective, PolicyKind};
+    for policy in [PolicyKind::Linear, PolicyKind::Mlp] {
+        let (rms, export) = bc_on_a_tanh_mapping(BcObjective::Mse, policy);
+        assert!(
+            rms < 0.05,
+            "{policy:?}: RMS error {rms:.4} of tanh μ(s) against a"
+        );
+        assert!(export.tanh, "the export acts with tanh μ(s)");
+        assert!(
+            export.linear().is_none(),
+            "a tanh policy is not LinearPolicy's θᵀs + b"
+        );
+        let back: anneal_learners::models::PolicyExport =
+            serde_json::from_str(&serde_json::to_string(&export).unwrap()).unwrap();
+        assert_eq!(back, export, "policy.json keeps the tanh");
+    }
+    // The paper's MLE BC on the same data: a linear Gaussian mean cannot bend into the tanh,
+    // and its export has none.
+    let (rms, export) = bc_on_a_tanh_mapping(BcObjective::Mle, PolicyKind::Linear);
+    assert!(!export.tanh && export.linear().is_some());
+    assert!(
+        rms > 0.1,
+        "a linear mean fits the saturating tanh to RMS {rms:.4}"
+    );
+}
+
+#[test]
+fn the_mse_objective_is_refused_where_pi_must_be_gaussian() {
+    use anneal_learners::BcObjective;
+    for algo in [Algo::Continuation, Algo::Constant, Algo::Cql, Algo::Crr] {
+        let cfg = TrainConfig {
+            algo,
+            bc_objective: BcObjective::Mse,
+            ..TrainConfig::default()
+        };
+        let e = cfg.validate().unwrap_err().to_string();
+        assert!(e.contains("an objective of BC alone"), "{algo:?}: {e}");
+    }
+    // An unknown objective is refused by name when the config is read.
+    let e = toml::from_str::<TrainConfig>("algo = \"bc\"\nbc_objective = \"l1\"\n")
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("l1") && e.contains("mse"), "{e}");
+    // MLE, the default, writes no key: configs and hashes of earlier runs are unchanged.
+    assert!(!TrainConfig::default().to_toml().contains("bc_objective"));
+    let mse = TrainConfig {
+        algo: Algo::Bc,
+        bc_objective: BcObjective::Mse,
+        ..TrainConfig::default()
+    };
+    assert!(mse.to_toml().contains("bc_objective = \"mse\""));
+}
+
+#[test]
+fn the_pinned_engine_gives_the_same_bits_on_every_path_and_the_same_math() {
+    // `--backend fused-pinned`: the critics' sgemm is one FMA chain per element, so the
+    // AVX-512, AVX2 and scalar paths (those this CPU has) must train to the same bits, and
+    // to burn's autodiff within rounding.
+    use anneal_learners::fused::Kernels;
+    use anneal_learners::pinned::Path;
+    let (od, ad, b) = (5usize, 2usize, 16usize);
+    let cfg = TrainConfig {
+        bc_updates: 10,
+        var_window: 5,
+        tau_every: 5,
+        tau0: 2.0,
+        tau_decay: 0.5,
+        // 24 and 12 units: the lanes' edges and masks of both vector widths are crossed.
+        critic_hidden: vec![24, 12],
+        batch_size: b,
+        ..TrainConfig::default()
+    };
+    let on = |kernels: Option<Kernels>| {
+        let mut ctx = Ctx::new(&cfg, od, ad, &dev());
+        if let Some(k) = kernels {
+            ctx.kernels = k;
+        }
+        let mut l = Continuation::new(ctx, Algo::Continuation, 7, kernels.is_some());
+        let mut rng = rand::rngs::StdRng::seed_from_u64(3);
+        let mut batch = Batch::new(b, od, ad);
+        let mut noise = Noise::new(b, ad);
+        for j in 0..25u64 {
+            crate::util::learners::random_batch(&mut batch, &mut rng);
+            noise.fill(1, j);
+            l.update(j, &batch, &noise);
+        }
+        params(&l)
+    };
+    let scalar = on(Some(Kernels::Pinned(Path::Scalar)));
+    let mut paths = 0;
+    for path in [Path::Avx512, Path::Avx2] {
+        if !path.available() {
+            continue;
+        }
+        paths += 1;
+        let v = on(Some(Kernels::Pinned(path)));
+        let same = v
+            .iter()
+            .zip(&scalar)
+            .all(|(x, y)| x.to_bits() == y.to_bits());
+        assert!(same, "{path:?} trains to other bits than the scalar chain");
+    }
+    assert!(
+        paths > 0 || !cfg!(target_arch = "x86_64"),
+        "no vector path here"
+    );
+    let burn = on(None);
+    let worst = burn
+        .iter()
+        .zip(&scalar)
+        .map(|(a, b)| (a - b).abs())
+        .fold(0.0f32, f32::max);
+    assert!(worst < 1e-4, "pinned and burn differ by up to {worst}");
+}
+
 #[test]
 fn the_ablations_run_the_same_on_both_engines_and_hold_sigma_after_cloning() {
     // The claim's ablations: no KL term in the critics' target, π's log-std held after J.

@@ -108,7 +108,15 @@ fn cql_learns_a_policy_clearly_better_than_the_data_on_a_known_task() {
         total_updates: 1500,
         ..TrainConfig::default()
     };
-    let mut l = registry::build(&cfg, Algo::Cql, common::OBS, common::ACT, 3, &dev(), false);
+    let mut l = registry::build(
+        &cfg,
+        Algo::Cql,
+        common::OBS,
+        common::ACT,
+        3,
+        &dev(),
+        anneal_learners::Backend::Flex,
+    );
     toy.train(l.as_mut(), cfg.total_updates, 3);
     let p = l.actor().unwrap();
     let starts = toy.starts();

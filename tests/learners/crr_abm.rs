@@ -144,7 +144,15 @@ fn toy_cfg(algo: Algo) -> TrainConfig {
 /// Trains `cfg` on the toy task and checks the learned mean action against the data.
 fn learns(name: &str, cfg: &TrainConfig, updates: u64) -> Box<dyn Algorithm> {
     let mut toy = common::Toy::new(20_000, 5);
-    let mut l = registry::build(cfg, cfg.algo, common::OBS, common::ACT, 3, &dev(), false);
+    let mut l = registry::build(
+        cfg,
+        cfg.algo,
+        common::OBS,
+        common::ACT,
+        3,
+        &dev(),
+        anneal_learners::Backend::Flex,
+    );
     let t = Instant::now();
     toy.train(l.as_mut(), updates, 3);
     let secs = t.elapsed().as_secs_f64();

@@ -186,7 +186,19 @@ fn short_run(algo: Algo, fused: bool, updates: u64) -> Content {
     cfg.bear.warmup = 30;
     cfg.brac.behavior_updates = 30;
     cfg.cql.samples = 4;
-    let mut l = registry::build(&cfg, algo, OBS, ACT, 11, &Device::flex(), fused);
+    let mut l = registry::build(
+        &cfg,
+        algo,
+        OBS,
+        ACT,
+        11,
+        &Device::flex(),
+        if fused {
+            anneal_learners::Backend::Fused
+        } else {
+            anneal_learners::Backend::Flex
+        },
+    );
     let mut toy = Toy::new(2000, 5);
     toy.train(l.as_mut(), updates, 7);
     l.content()

@@ -7,6 +7,7 @@
 
 use anneal_datasets::sample::Batch;
 use anneal_learners::algorithm::Algorithm;
+use anneal_learners::Backend;
 use rand::{Rng, SeedableRng};
 use rand_distr::{Distribution, StandardNormal};
 
@@ -172,8 +173,8 @@ pub fn assert_engines_agree(
     let dev = burn::prelude::Device::flex();
     let algo = cfg.algo;
     cfg.validate().expect("a valid config");
-    let mut burn_l = registry::build(cfg, algo, od, ad, 7, &dev, false);
-    let mut fused_l = registry::build(cfg, algo, od, ad, 7, &dev, true);
+    let mut burn_l = registry::build(cfg, algo, od, ad, 7, &dev, Backend::Flex);
+    let mut fused_l = registry::build(cfg, algo, od, ad, 7, &dev, Backend::Fused);
     assert_eq!(
         burn_l.content().floats,
         fused_l.content().floats,
@@ -187,7 +188,7 @@ pub fn assert_engines_agree(
     for j in 0..updates {
         if j == save_at {
             fused_l.save(ckpt.path()).unwrap();
-            let mut r = registry::build(cfg, algo, od, ad, 99, &dev, true);
+            let mut r = registry::build(cfg, algo, od, ad, 99, &dev, Backend::Fused);
             r.load(ckpt.path()).unwrap();
             resumed = Some(r);
         }

@@ -229,6 +229,7 @@ pub fn run(a: &Options, out: &mut dyn Output) -> Result<String> {
             ],
             peers: Peer::ALL.to_vec(),
             cql_updates: if a.quick { 3 } else { 30 },
+            policy: anneal_learners::PolicyKind::Linear,
             atari_updates: if a.quick { 2 } else { 20 },
             atari_algos: vec![
                 DiscreteAlgo::Continuation,

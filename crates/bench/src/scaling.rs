@@ -110,7 +110,14 @@ pub fn run(o: &Options, out: &mut dyn Output) -> Result<serde_json::Value> {
             }));
         }
     }
-    let peak_1 = anneal_learners::fused::sgemm_gflops(100, 300, 400, 200, 5);
+    let peak_1 = anneal_learners::fused::sgemm_gflops(
+        anneal_learners::fused::Kernels::Gemm,
+        100,
+        300,
+        400,
+        200,
+        5,
+    );
     let doc = serde_json::json!({
         "threads": threads, "rounds": o.rounds.max(1), "obs_dim": obs, "act_dim": act,
         "num_critics": TrainConfig::default().num_critics,

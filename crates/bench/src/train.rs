@@ -15,7 +15,7 @@ use crate::peers::{self, Peer};
 use crate::{median, Output};
 use anneal_datasets::sample::Batch;
 use anneal_learners::discrete::DiscreteAlgo;
-use anneal_learners::{Algo, Backend, TrainConfig};
+use anneal_learners::{Algo, Backend, PolicyKind, TrainConfig};
 use anyhow::{Context, Result};
 use rand::{Rng, SeedableRng};
 use std::path::PathBuf;
@@ -47,6 +47,9 @@ pub struct Options {
     pub atari_algos: Vec<DiscreteAlgo>,
     /// Timed updates of each baseline per configuration.
     pub cql_updates: u64,
+    /// π's and β's mean: the paper's linear one, or the MLP option (issue 42: what it adds to
+    /// an update next to the critics). The peers implement the linear one only.
+    pub policy: PolicyKind,
 }
 
 /// Updates/s of `algo` on `backend` at `obs` × `act` and `cfg`'s sizes, past its warm-up, on
@@ -62,7 +65,7 @@ pub fn measure(
     n: u64,
 ) -> Result<f64> {
     let device = backend.device()?;
-    let mut l = anneal_learners::registry::build(cfg, algo, obs, act, 0, &device, backend.fused());
+    let mut l = anneal_learners::registry::build(cfg, algo, obs, act, 0, &device, backend);
     let mut rng = rand::rngs::StdRng::seed_from_u64(1);
     let mut batch = Batch::new(cfg.batch_size, obs, act);
     for v in batch
@@ -145,8 +148,15 @@ fn peer_docs(peers: &[Peer], rates: &[PeerRates], rate: f64) -> Vec<serde_json::
 pub fn run(o: &Options, out: &mut dyn Output) -> Result<serde_json::Value> {
     let cfg = TrainConfig {
         bc_updates: 1000,
+        policy: o.policy,
         ..TrainConfig::default()
     };
+    if o.policy != PolicyKind::Linear && !o.peers.is_empty() {
+        anyhow::bail!(
+            "the peers implement the paper's linear policy only: measure --policy mlp with \
+             --peers none (against --policy linear in a second run)"
+        );
+    }
     let threads = peers::thread_count(o.threads);
     let python = peers::peer_python(o.python.clone());
     if o.atari_algos.contains(&DiscreteAlgo::Constant) {
@@ -166,6 +176,13 @@ pub fn run(o: &Options, out: &mut dyn Output) -> Result<serde_json::Value> {
         "full update (behavior + {} critics {:?} + actor + targets), batch {}, {} threads, {} timed updates ({} for the baselines)",
         cfg.num_critics, cfg.critic_hidden, cfg.batch_size, threads, o.updates, o.cql_updates
     );
+    if o.policy != PolicyKind::Linear {
+        outln!(
+            out,
+            "policy: MLP {:?}, ReLU (π and β; not the paper's linear one)",
+            cfg.policy_hidden
+        );
+    }
     outln!(
         out,
         "{:<10} {:<18} {:>10} {:>10}   peers (updates/s, anneal's ratio)",
@@ -241,7 +258,7 @@ pub fn run(o: &Options, out: &mut dyn Output) -> Result<serde_json::Value> {
             }
             for (i, b) in bks.iter().enumerate() {
                 let rate = median(&rates[i]);
-                let name = format!("{b:?}").to_lowercase();
+                let name = b.name().to_string();
                 let gf = if flops.is_nan() {
                     "-".to_string()
                 } else {
@@ -353,7 +370,8 @@ pub fn run(o: &Options, out: &mut dyn Output) -> Result<serde_json::Value> {
     }
     outln!(out, "medians of {} interleaved rounds; targets: the continuation update ≥ 2× PyTorch and ≥ 1.5× JAX, a baseline ≥ 1.5× its peers; GFLOP/s counts the least matmul work of each update (flops_per_update, atari_flops)", o.rounds.max(1));
     // The machine's sgemm rate for the critics' largest product, for the GFLOP/s above.
-    let peak_1 = anneal_learners::fused::sgemm_gflops(cfg.batch_size, 300, 400, 200, 5);
+    use anneal_learners::fused::{sgemm_gflops, Kernels};
+    let peak_1 = sgemm_gflops(Kernels::Gemm, cfg.batch_size, 300, 400, 200, 5);
     outln!(
         out,
         "sgemm [{}×400]·[400×300] through the same kernel: {peak_1:.1} GFLOP/s on one core, \
@@ -361,10 +379,24 @@ pub fn run(o: &Options, out: &mut dyn Output) -> Result<serde_json::Value> {
         cfg.batch_size,
         peak_1 * threads as f64
     );
+    let pinned_1 = o
+        .backends
+        .contains(&Backend::FusedPinned)
+        .then(|| sgemm_gflops(Kernels::pinned(), cfg.batch_size, 300, 400, 200, 5));
+    if let Some(p) = pinned_1 {
+        outln!(
+            out,
+            "the same product through the pinned sgemm (fused-pinned): {p:.1} GFLOP/s on one \
+             core, {:.2}× gemm's",
+            p / peak_1
+        );
+    }
     let doc = serde_json::json!({
         "threads": threads, "updates": o.updates, "cql_updates": o.cql_updates, "rows": rows,
         "atari": atari,
         "sgemm_gflops_one_core": peak_1, "sgemm_gflops_peak": peak_1 * threads as f64,
+        "pinned_sgemm_gflops_one_core": pinned_1,
+        "policy": if o.policy == PolicyKind::Linear { "linear" } else { "mlp" },
     });
     let doc = crate::with_fingerprint(doc);
     if let Some(p) = &o.json {

@@ -166,8 +166,12 @@ pub struct BenchTrainArgs {
     /// Interleaved rounds (peer, then each backend); the median of each is reported.
     #[arg(long, default_value_t = 3)]
     pub rounds: usize,
-    /// Backends to measure (comma-separated; `ndarray` needs a build with
-    /// `--features anneal-learners/ndarray`).
+    /// π's and β's mean: `linear` (the paper's) or `mlp` (the config's `policy_hidden`,
+    /// 256-256; with `--peers none`, since the peers implement the linear one).
+    #[arg(long, default_value = "linear", value_parser = policy_kind)]
+    pub policy: anneal_learners::PolicyKind,
+    /// Backends to measure (comma-separated: `fused`, `fused-pinned`, `flex`; `ndarray` needs
+    /// a build with `--features anneal-learners/ndarray`).
     #[arg(long, default_value = "fused,flex")]
     pub backends: String,
     /// Python with torch for the peer (default: $ANNEAL_PEER_PYTHON, then .venv-peers/bin/python
@@ -346,6 +350,7 @@ impl BenchTrainArgs {
             threads: self.threads,
             atari_updates: self.atari_updates,
             cql_updates: self.cql_updates,
+            policy: self.policy,
         })
     }
 }
@@ -366,5 +371,13 @@ impl BenchScalingArgs {
             python: self.python,
             threads: self.threads,
         })
+    }
+}
+
+fn policy_kind(s: &str) -> Result<anneal_learners::PolicyKind, String> {
+    match s {
+        "linear" => Ok(anneal_learners::PolicyKind::Linear),
+        "mlp" => Ok(anneal_learners::PolicyKind::Mlp),
+        o => Err(format!("unknown policy {o:?}: expected linear or mlp")),
     }
 }

@@ -2,8 +2,9 @@
 //! machine's fingerprint with the run's, checks the run's dataset against the content hash the
 //! run trained on (and, with `--collect`, collects it again from its header and compares the
 //! two transition by transition), then trains the run's first N updates again with its
-//! config and seed and compares the metrics row by row and the policies of the checkpoints
-//! both have, byte for byte. It reports the first difference, and fails when there is one.
+//! config and seed (or takes `--against`, the same run made elsewhere) and compares the
+//! metrics row by row and the policies of the checkpoints both have, byte for byte. It
+//! reports the first difference, and fails when there is one.
 
 use anneal_datasets::machine::Machine;
 use anneal_datasets::Dataset;
@@ -34,6 +35,11 @@ pub struct ReproduceArgs {
     /// RUN-reproduce beside RUN.
     #[arg(long)]
     pub out: Option<PathBuf>,
+    /// Compare with this run instead of training again: the same config, seed and data
+    /// trained elsewhere (on another machine, or with another --backend), copied here. Its
+    /// fingerprint is printed beside RUN's; --updates and --collect do not apply.
+    #[arg(long, value_name = "OTHER_RUN", conflicts_with = "collect")]
+    pub against: Option<PathBuf>,
 }
 
 pub fn run(a: ReproduceArgs) -> Result<()> {
@@ -129,10 +135,67 @@ pub fn run(a: ReproduceArgs) -> Result<()> {
         }
     }
 
-    // 3. Training.
-    let n = retrain(&a, &info, &cfg, &ds_path, &out)?;
-    let mine = out.join("run");
-    match first_metrics_difference(&a.run.join("metrics.csv"), &mine.join("metrics.csv"), n)? {
+    // 3. Training: again here, or the other run's.
+    let (n, mine) = match &a.against {
+        None => (retrain(&a, &info, &cfg, &ds_path, &out)?, out.join("run")),
+        Some(other) => {
+            run::verify_finished(other)
+                .with_context(|| format!("--against {}", other.display()))?;
+            let theirs = RunInfo::load(other)?;
+            let their_cfg = TrainConfig::load(&other.join("config.toml"))?;
+            for m in theirs.machines() {
+                println!("machine against: {}", m.summary());
+            }
+            if (theirs.algo, theirs.seed) != (info.algo, info.seed)
+                || theirs.dataset_sha256 != info.dataset_sha256
+            {
+                bail!(
+                    "--against {}: another algorithm, seed or dataset ({} seed {} against {} \
+                     seed {}): not the same run made elsewhere",
+                    other.display(),
+                    theirs.algo,
+                    theirs.seed,
+                    info.algo,
+                    info.seed
+                );
+            }
+            let alike = theirs
+                .machines()
+                .iter()
+                .any(|t| recorded.iter().any(|m| m.numerics() == t.numerics()));
+            println!(
+                "numerics against: {}",
+                if alike {
+                    "the run's CPU, features and kernel"
+                } else {
+                    "another CPU, features or kernel than the run's"
+                }
+            );
+            if theirs.backend != info.backend {
+                println!(
+                    "backend:         {} in --against, {} in the run",
+                    theirs.backend.as_deref().unwrap_or("unrecorded"),
+                    info.backend.as_deref().unwrap_or("unrecorded")
+                );
+            }
+            (
+                their_cfg.total_updates.min(cfg.total_updates),
+                other.clone(),
+            )
+        }
+    };
+    let theirs = if a.against.is_some() {
+        "in --against"
+    } else {
+        "here"
+    };
+    let metrics = first_metrics_difference(
+        &a.run.join("metrics.csv"),
+        &mine.join("metrics.csv"),
+        n,
+        theirs,
+    )?;
+    match metrics {
         None => println!("training:        metrics identical through update {n}"),
         Some(d) => {
             let d = format!("training: {d}");
@@ -149,12 +212,16 @@ pub fn run(a: ReproduceArgs) -> Result<()> {
             differences.push(d);
         }
     }
+    let whereto = match &a.against {
+        None => "here".to_string(),
+        Some(o) => format!("in {}", o.display()),
+    };
     if differences.is_empty() {
-        println!("{} reproduces here", a.run.display());
+        println!("{} reproduces {whereto}", a.run.display());
         Ok(())
     } else {
         bail!(
-            "{} does not reproduce here: {}",
+            "{} does not reproduce {whereto}: {}",
             a.run.display(),
             differences[0]
         )
@@ -192,10 +259,13 @@ fn collect_again(ds: &Dataset, expert: Option<&Path>, out: &Path) -> Result<()> 
     }
     // The collection's own options, as the header's command gave them.
     let words: Vec<&str> = m.command.split_whitespace().collect();
-    let variance = words
-        .windows(2)
-        .find(|w| w[0] == "--action-variance")
-        .map(|w| w[1].to_string());
+    let option = |name: &str| {
+        words
+            .windows(2)
+            .find(|w| w[0] == name)
+            .map(|w| w[1].to_string())
+    };
+    let variance = option("--action-variance");
     let mut c = Command::new(std::env::current_exe()?);
     c.args(["collect", "--env", &m.env_id])
         .args(["--alpha", &alpha.to_string()])
@@ -207,6 +277,13 @@ fn collect_again(ds: &Dataset, expert: Option<&Path>, out: &Path) -> Result<()> 
         .arg(out);
     if let Some(v) = variance {
         c.args(["--action-variance", &v]);
+    }
+    // The layout decides the order of the episodes in the file (each is written as it
+    // ends), so the same episodes under another layout are another file.
+    for name in ["--workers", "--envs-per-worker"] {
+        if let Some(v) = option(name) {
+            c.args([name, &v]);
+        }
     }
     let o = c.output().context("running anneal collect")?;
     if !o.status.success() {
@@ -313,7 +390,17 @@ fn retrain(
         }
         None => 0,
     };
-    let end = (start + a.updates).min(cfg.total_updates);
+    let mut end = (start + a.updates).min(cfg.total_updates);
+    if end < cfg.bc_updates {
+        // A config whose run ends inside behavior cloning is refused (J ≥ the variance
+        // window): train through J, the shortest run the config allows.
+        println!(
+            "training:        through J = {} (the shortest run its config allows; --updates {} \
+             ends inside cloning)",
+            cfg.bc_updates, a.updates
+        );
+        end = cfg.bc_updates.min(cfg.total_updates);
+    }
     let short = TrainConfig {
         total_updates: end,
         // A gated run decides its J as it clones; kept, it may end cloning later than `end`.
@@ -348,7 +435,7 @@ fn retrain(
 
 /// The first row (through update `upto`) and column where two metrics.csv differ, wall time
 /// (`updates_per_s`) aside.
-fn first_metrics_difference(a: &Path, b: &Path, upto: u64) -> Result<Option<String>> {
+fn first_metrics_difference(a: &Path, b: &Path, upto: u64, theirs: &str) -> Result<Option<String>> {
     let read = |p: &Path| -> Result<Vec<Vec<String>>> {
         let text = std::fs::read_to_string(p).with_context(|| format!("{}", p.display()))?;
         Ok(text
@@ -371,7 +458,7 @@ fn first_metrics_difference(a: &Path, b: &Path, upto: u64) -> Result<Option<Stri
         for (c, (u, v)) in p.iter().zip(q).enumerate() {
             if Some(c) != wall && u != v {
                 return Ok(Some(format!(
-                    "first difference at update {} in {}: {v} here against {u} in the run",
+                    "first difference at update {} in {}: {v} {theirs} against {u} in the run",
                     p[0],
                     header.get(c).map_or("?", String::as_str)
                 )));
@@ -383,7 +470,7 @@ fn first_metrics_difference(a: &Path, b: &Path, upto: u64) -> Result<Option<Stri
     }
     if x.len() != y.len() {
         return Ok(Some(format!(
-            "{} metrics rows through update {upto} here against {} in the run",
+            "{} metrics rows through update {upto} {theirs} against {} in the run",
             y.len(),
             x.len()
         )));

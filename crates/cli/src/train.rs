@@ -34,8 +34,10 @@ pub struct TrainArgs {
     #[arg(long, value_name = "CHECKPOINT")]
     pub from: Option<PathBuf>,
     /// Compute backend: fused (default, CPU: the critics on the fused engine, the rest on
-    /// burn-flex), flex or ndarray (CPU, all through burn's autodiff), wgpu or cuda (builds
-    /// with the `wgpu` / `cuda` feature of anneal-learners).
+    /// burn-flex), fused-pinned (the same with the engine's sgemm pinned to one FMA chain per
+    /// element: the critics' bits no longer follow the CPU's vector width; FORMAT.md),
+    /// flex or ndarray (CPU, all through burn's autodiff), wgpu or cuda (builds with the
+    /// `wgpu` / `cuda` feature of anneal-learners).
     #[arg(long, default_value = "fused")]
     pub backend: Backend,
     /// Evaluate π through the sidecars every N updates in a background thread while training

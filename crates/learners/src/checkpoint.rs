@@ -296,5 +296,8 @@ pub fn load_policy(
     let p = crate::models::GaussianPolicy::init(cfg, obs_dim, act_dim, 0, &device)
         .try_load_file(dir.join("actor.bpk"))
         .map_err(|e| LearnerError::ckpt(dir, e))?;
-    Ok(crate::models::export(&p))
+    Ok(crate::models::PolicyExport {
+        tanh: cfg.bc_objective == crate::BcObjective::Mse,
+        ..crate::models::export(&p)
+    })
 }

@@ -145,6 +145,27 @@ pub enum PolicyKind {
     Mlp,
 }
 
+/// What BC fits (`bc_objective`; BC only: the continuation family's KL(π ‖ β) and every
+/// baseline need π Gaussian).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum BcObjective {
+    /// Maximum likelihood of the data's actions under π's Gaussian, `−mean log π(a|s)` (the
+    /// paper's BC, C.2.7): π keeps a learned variance, the same class as every other method.
+    #[default]
+    Mle,
+    /// Mean squared error of a deterministic, tanh-bounded mean, `mean (tanh μ(s) − a)²`
+    /// (d3rlpy's default BC): π acts with `tanh μ(s)`, its log-std unused. Not in the paper;
+    /// for the question of what the data allow beyond its policy class (issue 42).
+    Mse,
+}
+
+impl BcObjective {
+    fn is_mle(&self) -> bool {
+        *self == BcObjective::Mle
+    }
+}
+
 /// The convergence gate's default window (updates).
 pub const DEFAULT_GATE_WINDOW: u64 = 10_000;
 
@@ -212,6 +233,10 @@ pub struct TrainConfig {
     pub policy: PolicyKind,
     /// Hidden layers of the MLP policy option (not in the paper).
     pub policy_hidden: Vec<usize>,
+    /// BC's objective: `"mle"` (the paper's, default) or `"mse"` (a deterministic
+    /// tanh-bounded mean, d3rlpy's default; `BcObjective`). BC only.
+    #[serde(skip_serializing_if = "BcObjective::is_mle")]
+    pub bc_objective: BcObjective,
     /// Initial state-independent log standard deviation of π and β (not in the paper; 0 = σ 1).
     pub init_log_std: f64,
     /// Clamp of the learned log-std, low and high (not in the paper; SAC's -5 / 2 style bound).
@@ -542,6 +567,7 @@ impl Default for TrainConfig {
             critic_hidden: vec![400, 300],
             policy: PolicyKind::Linear,
             policy_hidden: vec![256, 256],
+            bc_objective: BcObjective::Mle,
             init_log_std: 0.0,
             log_std_min: -5.0,
             log_std_max: 2.0,
@@ -845,6 +871,23 @@ impl TrainConfig {
                      cloning (continuation, constant), not of {}",
                     self.algo.name()
                 ));
+            }
+        }
+        if self.bc_objective == BcObjective::Mse {
+            if self.algo != Algo::Bc {
+                return bad(format!(
+                    "bc_objective = \"mse\" is an objective of BC alone (--algo bc), not of \
+                     {}: its π is deterministic, and the continuation family's KL(π ‖ β) and \
+                     every baseline need a Gaussian π",
+                    self.algo.name()
+                ));
+            }
+            if self.actor_log_std.is_some() {
+                return bad(
+                    "actor_log_std fixes a Gaussian π's variance; bc_objective = \"mse\" \
+                     has none"
+                        .into(),
+                );
             }
         }
         if !self.target_kl && !self.algo.uses_tau() {

@@ -32,13 +32,13 @@
 //! ([`Continuation::hold_actor_log_std`]).
 
 use crate::algorithm::{Algorithm, Content, Noise, UpdateStats};
-use crate::config::Algo;
+use crate::config::{Algo, BcObjective};
 use crate::gaussian;
 use crate::models::{export, CriticEnsemble, PolicyExport};
 use crate::monitor::{Phase, TauSchedule};
 use crate::parts::{
-    concat_rows, ensemble_figures, floats_of, next_side, policy_terms, to_vec, Ctx, NextSide,
-    Policies, PolicyTerms, POLICY_FILES,
+    concat_rows, ensemble_figures, floats_of, host_mean, next_side, policy_terms, to_vec, Ctx,
+    NextSide, Policies, PolicyTerms, POLICY_FILES,
 };
 pub use crate::parts::{CriticLoss, Critics, QAtPi};
 use crate::LearnerError;
@@ -106,7 +106,7 @@ impl Continuation {
             true,
         );
         let Some(critics) = self.critics.as_mut() else {
-            return bc_update(pol, t);
+            return bc_update(pol, t, ctx.cfg.bc_objective);
         };
         let tau = match phase {
             Phase::BehaviorCloning => None,
@@ -165,24 +165,34 @@ impl Continuation {
     }
 }
 
-/// BC: no critic; π by maximum likelihood on the dataset's actions, like β.
-fn bc_update(pol: &mut Policies, t: PolicyTerms) -> UpdateStats {
-    let actor_loss = gaussian::log_prob(t.mu, t.log_std, t.a).mean().neg();
+/// BC: no critic; π fitted to the dataset's actions, by maximum likelihood like β (the
+/// paper's), or by the squared error of its tanh-bounded mean (`bc_objective = "mse"`).
+fn bc_update(pol: &mut Policies, t: PolicyTerms, objective: BcObjective) -> UpdateStats {
+    let b = t.a.dims()[0];
+    let actor_rows = match objective {
+        BcObjective::Mle => gaussian::log_prob(t.mu, t.log_std.clone(), t.a).neg(),
+        BcObjective::Mse => (t.mu.tanh() - t.a)
+            .powi_scalar(2)
+            .mean_dim(1)
+            .squeeze_dim::<1>(1),
+    };
+    let actor_loss = match objective {
+        BcObjective::Mle => actor_rows.clone().mean(),
+        // π's log-std takes no part; the zero term lets the backward pass reach it, since
+        // autodiff nodes on a parameter no backward pass reaches pile up (`behavior_loss`).
+        BcObjective::Mse => actor_rows.clone().mean() + t.log_std.sum().mul_scalar(0.0),
+    };
     let figures = Tensor::cat(
-        vec![
-            t.bc_loss.clone().detach(),
-            actor_loss.clone().detach(),
-            t.kl.detach().mean(),
-        ],
+        vec![t.bc_rows.detach(), actor_rows.detach(), t.kl.detach()],
         0,
     );
     let mut grads = (t.bc_loss + actor_loss).backward();
     pol.step(&mut grads);
     let f: Vec<f32> = figures.into_data().try_into_vec::<f32>().expect("f32");
     UpdateStats {
-        bc_loss: f[0] as f64,
-        actor_loss: f[1] as f64,
-        kl: f[2] as f64,
+        bc_loss: host_mean(&f[..b]),
+        actor_loss: host_mean(&f[b..2 * b]),
+        kl: host_mean(&f[2 * b..]),
         ..UpdateStats::default()
     }
 }
@@ -229,7 +239,10 @@ impl Algorithm for Continuation {
         &POLICY_FILES
     }
     fn actor(&self) -> Option<PolicyExport> {
-        Some(export(&self.pol.actor.module))
+        Some(PolicyExport {
+            tanh: self.ctx.cfg.bc_objective == BcObjective::Mse,
+            ..export(&self.pol.actor.module)
+        })
     }
     fn behavior(&self) -> PolicyExport {
         export(&self.pol.behavior.module)
@@ -356,10 +369,8 @@ impl Figures {
                 ],
                 0,
             ),
-            _ => Tensor::cat(
-                vec![t.bc_loss.clone().detach(), t.kl.clone().detach().mean()],
-                0,
-            ),
+            // The fused engine's: β's loss and the KL per row, averaged on the host.
+            _ => Tensor::cat(vec![t.bc_rows.clone().detach(), t.kl.clone().detach()], 0),
         })
     }
 
@@ -370,9 +381,10 @@ impl Figures {
         match (critic_loss, &view.q) {
             (CriticLoss::Stepped(critic_loss), QAtPi::Numbers(q_pi, k)) => {
                 let (q_mean, var_q) = ensemble_figures(q_pi, *k);
-                let kl = f[1] as f64;
+                let b = f.len() / 2;
+                let kl = host_mean(&f[b..]);
                 UpdateStats {
-                    bc_loss: f[0] as f64,
+                    bc_loss: host_mean(&f[..b]),
                     critic_loss: *critic_loss,
                     actor_loss: match tau {
                         None => kl,

@@ -50,12 +50,32 @@ struct Critic {
     dz: Vec<Vec<f32>>,
     /// ∂q/∂x of the actor pass `[B, in_0]`.
     dx: Vec<f32>,
+    kernels: Kernels,
+}
+
+/// The sgemm the engine calls: the `gemm` crate's (the default: its fastest kernel for this
+/// CPU, whose bits follow the CPU), or the pinned one (`crate::pinned`: one FMA chain per
+/// element, the same bits on every x86-64 CPU with AVX2 and FMA; `--backend fused-pinned`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum Kernels {
+    #[default]
+    Gemm,
+    /// On the given path; `Kernels::pinned()` takes this CPU's widest.
+    Pinned(crate::pinned::Path),
+}
+
+impl Kernels {
+    /// The pinned kernels on this CPU's widest path.
+    pub fn pinned() -> Kernels {
+        Kernels::Pinned(crate::pinned::Path::detect())
+    }
 }
 
 /// `dst[m×n] (+)= a[m×k] · b[k×n]`, row-major `dst`, strides given for `a` and `b`.
 #[allow(clippy::too_many_arguments)]
 #[inline]
 fn mm(
+    kernels: Kernels,
     m: usize,
     n: usize,
     k: usize,
@@ -69,6 +89,9 @@ fn mm(
     b_cs: isize,
 ) {
     debug_assert!(dst.len() >= m * n);
+    if let Kernels::Pinned(path) = kernels {
+        return crate::pinned::mm(path, m, n, k, dst, accumulate, a, a_rs, a_cs, b, b_rs, b_cs);
+    }
     // SAFETY: the slices cover the strided ranges (checked by the callers' shapes).
     unsafe {
         gemm::gemm(
@@ -99,12 +122,21 @@ fn mm(
 /// through the same kernel, best of `reps` timings of `iters` products (warm cache). The
 /// machine's peak for the critics' shapes is this × the cores (`anneal bench train` prints it
 /// beside the achieved rate).
-pub fn sgemm_gflops(m: usize, n: usize, k: usize, iters: usize, reps: usize) -> f64 {
+pub fn sgemm_gflops(
+    kernels: Kernels,
+    m: usize,
+    n: usize,
+    k: usize,
+    iters: usize,
+    reps: usize,
+) -> f64 {
     let a: Vec<f32> = (0..m * k).map(|i| ((i % 7) as f32 - 3.0) * 0.01).collect();
     let b: Vec<f32> = (0..k * n).map(|i| ((i % 5) as f32 - 2.0) * 0.01).collect();
     let mut c = vec![0f32; m * n];
     let run = |c: &mut [f32]| {
-        mm(m, n, k, c, false, &a, k as isize, 1, &b, n as isize, 1);
+        mm(
+            kernels, m, n, k, c, false, &a, k as isize, 1, &b, n as isize, 1,
+        );
     };
     for _ in 0..iters.min(20) {
         run(&mut c);
@@ -154,6 +186,7 @@ impl Critic {
             }
             let a: &[f32] = if l == 0 { x } else { &prev[l - 1] };
             mm(
+                self.kernels,
                 bsz,
                 out,
                 inp,
@@ -193,6 +226,7 @@ impl Critic {
                 let a: &[f32] = if l == 0 { x } else { &self.h[l - 1] };
                 // ∂W = aᵀ ∂z: [inp × out] = [inp × B] · [B × out].
                 mm(
+                    self.kernels,
                     inp,
                     out,
                     wrows,
@@ -218,6 +252,7 @@ impl Critic {
                 let (lo, hi) = self.dz.split_at_mut(l);
                 let dprev = &mut lo[l - 1];
                 mm(
+                    self.kernels,
                     bsz,
                     inp,
                     out,
@@ -236,6 +271,7 @@ impl Critic {
                 }
             } else if let Some(from) = input {
                 mm(
+                    self.kernels,
                     bsz - from,
                     inp,
                     out,
@@ -449,6 +485,7 @@ impl FusedCritics {
                 b: b[c].clone(),
                 tw: tw[c].clone(),
                 tb: tb[c].clone(),
+                kernels: Kernels::Gemm,
             })
             .collect();
         FusedCritics {
@@ -458,6 +495,19 @@ impl FusedCritics {
             step: 0,
             stacked: Vec::new(),
         }
+    }
+
+    /// The same engine on `kernels` (`Kernels::Gemm` from [`Self::from_modules`]).
+    pub fn with_kernels(mut self, kernels: Kernels) -> Self {
+        for c in &mut self.critics {
+            c.kernels = kernels;
+        }
+        self
+    }
+
+    /// The sgemm it calls.
+    pub fn kernels(&self) -> Kernels {
+        self.critics.first().map_or(Kernels::Gemm, |c| c.kernels)
     }
 
     pub fn num_critics(&self) -> usize {

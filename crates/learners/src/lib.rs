@@ -38,11 +38,12 @@ pub mod gaussian;
 pub mod models;
 pub mod monitor;
 pub mod parts;
+pub mod pinned;
 pub mod registry;
 pub mod run;
 pub mod training;
 
-pub use config::{Algo, BracVariant, CqlVariant, MmdKernel, PolicyKind, TrainConfig};
+pub use config::{Algo, BcObjective, BracVariant, CqlVariant, MmdKernel, PolicyKind, TrainConfig};
 
 use std::path::{Path, PathBuf};
 
@@ -54,6 +55,11 @@ pub enum Backend {
     /// algorithms it serves (the continuation family and CQL, `registry::has_fused_critics`;
     /// the other baselines run on burn-flex); see `anneal bench train`.
     Fused,
+    /// `fused` with the engine's sgemm pinned (`crate::pinned`): each element one FMA chain
+    /// in a fixed order, so training on one dataset gives the same bits on every x86-64 CPU
+    /// with AVX2 and FMA, at some cost in speed (`anneal bench train`; FORMAT.md says what
+    /// else must match).
+    FusedPinned,
     /// burn-flex, pure-Rust CPU, everything through burn's autodiff (faster than NdArray here).
     Flex,
     /// burn-ndarray, pure-Rust CPU (deprecated upstream; kept to measure against Flex).
@@ -69,12 +75,13 @@ impl std::str::FromStr for Backend {
     fn from_str(s: &str) -> Result<Self, String> {
         match s {
             "fused" => Ok(Backend::Fused),
+            "fused-pinned" => Ok(Backend::FusedPinned),
             "flex" => Ok(Backend::Flex),
             "ndarray" => Ok(Backend::NdArray),
             "wgpu" => Ok(Backend::Wgpu),
             "cuda" => Ok(Backend::Cuda),
             o => Err(format!(
-                "unknown backend {o:?}: expected fused, flex, ndarray, wgpu or cuda"
+                "unknown backend {o:?}: expected fused, fused-pinned, flex, ndarray, wgpu or cuda"
             )),
         }
     }
@@ -85,6 +92,7 @@ impl Backend {
     pub fn name(self) -> &'static str {
         match self {
             Backend::Fused => "fused",
+            Backend::FusedPinned => "fused-pinned",
             Backend::Flex => "flex",
             Backend::NdArray => "ndarray",
             Backend::Wgpu => "wgpu",
@@ -94,14 +102,30 @@ impl Backend {
 
     /// Whether the critics run on the fused CPU engine.
     pub fn fused(self) -> bool {
-        self == Backend::Fused
+        matches!(self, Backend::Fused | Backend::FusedPinned)
+    }
+
+    /// The fused engine's sgemm on this backend.
+    pub fn kernels(self) -> crate::fused::Kernels {
+        match self {
+            Backend::FusedPinned => crate::fused::Kernels::pinned(),
+            _ => crate::fused::Kernels::Gemm,
+        }
     }
 
     /// The plain (non-autodiff) device of this backend.
     pub fn device(self) -> Result<burn::prelude::Device, LearnerError> {
         use burn::prelude::Device;
         match self {
-            Backend::Fused | Backend::Flex => Ok(Device::flex()),
+            Backend::FusedPinned if crate::pinned::Path::detect() == crate::pinned::Path::Scalar => {
+                Err(LearnerError::Config(
+                    "--backend fused-pinned needs a CPU with AVX2 and FMA (this one has neither \
+                     AVX-512 nor both): its scalar path gives the same bits but is far too slow \
+                     to train; use --backend fused"
+                        .into(),
+                ))
+            }
+            Backend::Fused | Backend::FusedPinned | Backend::Flex => Ok(Device::flex()),
             #[cfg(feature = "ndarray")]
             #[allow(deprecated)]
             Backend::NdArray => Ok(Device::ndarray()),

@@ -382,17 +382,20 @@ pub fn polyak(target: Mlp, online: &Mlp, rho: f64) -> Mlp {
     Mlp { layers }
 }
 
-/// A policy as plain numbers: its layers (`w` row-major `[in, out]`, `b`) and its log-std.
+/// A policy as plain numbers: its layers (`w` row-major `[in, out]`, `b`) and its log-std;
+/// with `tanh`, its action is `tanh` of the last layer (BC with `bc_objective = "mse"`).
 #[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct PolicyExport {
     pub layers: Vec<(usize, usize, Vec<f32>, Vec<f32>)>,
     pub log_std: Vec<f32>,
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub tanh: bool,
 }
 
 impl PolicyExport {
     /// The linear policy `W s + b` (`W` `[act, obs]`), if the policy has one layer.
     pub fn linear(&self) -> Option<anneal_datasets::policy::LinearPolicy> {
-        if self.layers.len() != 1 {
+        if self.layers.len() != 1 || self.tanh {
             return None;
         }
         let (inp, out, w, b) = &self.layers[0];
@@ -426,6 +429,9 @@ impl PolicyExport {
             }
             x = y;
         }
+        if self.tanh {
+            x.iter_mut().for_each(|v| *v = v.tanh());
+        }
         x
     }
 }
@@ -457,5 +463,6 @@ pub fn export(p: &GaussianPolicy) -> PolicyExport {
             .into_data()
             .try_into_vec::<f32>()
             .expect("f32"),
+        tanh: false,
     }
 }

@@ -34,6 +34,8 @@ pub struct Ctx {
     pub device: Device,
     /// The same device without autodiff, for TD targets and target networks.
     pub plain: Device,
+    /// The fused engine's sgemm (`--backend fused-pinned` pins it).
+    pub kernels: crate::fused::Kernels,
 }
 
 impl Ctx {
@@ -45,6 +47,7 @@ impl Ctx {
             act_dim,
             device: device.clone().autodiff(),
             plain: device.clone(),
+            kernels: crate::fused::Kernels::Gemm,
         }
     }
 
@@ -344,11 +347,10 @@ impl Critics {
     pub fn init(ctx: &Ctx, seed: u64, fused: bool) -> Self {
         let burn = BurnCritics::init(ctx, seed);
         if fused {
-            Critics::Fused(FusedCritics::from_modules(
-                burn.q(),
-                &burn.target,
-                ctx.cfg.batch_size,
-            ))
+            Critics::Fused(
+                FusedCritics::from_modules(burn.q(), &burn.target, ctx.cfg.batch_size)
+                    .with_kernels(ctx.kernels),
+            )
         } else {
             Critics::Burn(burn)
         }
@@ -424,7 +426,8 @@ impl Critics {
                 let (online, target) = f.to_modules(&ctx.device);
                 let online = crate::parts::load_module(online, dir, "critic")?;
                 let target = crate::parts::load_module(target, dir, "target")?;
-                let mut g = FusedCritics::from_modules(&online, &target, ctx.cfg.batch_size);
+                let mut g = FusedCritics::from_modules(&online, &target, ctx.cfg.batch_size)
+                    .with_kernels(f.kernels());
                 g.load_state(&bytes)
                     .map_err(|e| LearnerError::ckpt(&dir.join(FUSED_STATE), e))?;
                 *f = g;
@@ -562,7 +565,9 @@ pub fn policy_terms(
             Tensor::from_inner(beta.log_std()),
         )
     };
-    let bc_loss = behavior_loss(beta_mean.clone(), beta_log_std.clone(), a.clone());
+    // `behavior_loss` per row, so that the figure can be averaged in a fixed order.
+    let bc_rows = gaussian::log_prob(beta_mean.clone(), beta_log_std.clone(), a.clone()).neg();
+    let bc_loss = bc_rows.clone().mean();
     let mu = actor.mean(s.clone());
     let log_std = actor.log_std();
     let eps = ctx.tensor2(&noise.eps, b, ad, &ctx.device);
@@ -576,6 +581,7 @@ pub fn policy_terms(
     PolicyTerms {
         s,
         a,
+        bc_rows,
         bc_loss,
         mu,
         log_std,
@@ -589,6 +595,8 @@ pub fn policy_terms(
 pub struct PolicyTerms {
     pub s: Tensor<2>,
     pub a: Tensor<2>,
+    /// β's loss per row `[B]`, and its mean.
+    pub bc_rows: Tensor<1>,
     pub bc_loss: Tensor<1>,
     pub mu: Tensor<2>,
     pub log_std: Tensor<1>,
@@ -639,6 +647,12 @@ pub struct NextSide {
     pub a2: Tensor<2>,
     /// τ and `KL(π(·|s') ‖ β(·|s'))` `[B]`, when the soft value has the KL term.
     pub kl: Option<(f64, Tensor<1>)>,
+}
+
+/// The mean of `rows` in f64, summed in order: a figure whose bits do not follow the CPU's
+/// vector width, as burn-flex's reductions do (docs/results/reproducibility).
+pub fn host_mean(rows: &[f32]) -> f64 {
+    rows.iter().map(|&x| x as f64).sum::<f64>() / rows.len().max(1) as f64
 }
 
 /// A baseline's figures of one update as one tensor, read back in one transfer by

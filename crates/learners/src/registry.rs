@@ -20,9 +20,9 @@ use burn::prelude::Device;
 use std::path::Path;
 
 /// The learner of `algo` for data of `obs_dim × act_dim`, its networks drawn from `seed`, on
-/// the plain `device` (autodiff is added inside). With `fused`, the critics of the algorithms
-/// in [`has_fused_critics`] run on the fused CPU engine (`crate::fused`); the other
-/// algorithms run on burn's autodiff either way.
+/// the plain `device` (autodiff is added inside). On a fused `backend`, the critics of the
+/// algorithms in [`has_fused_critics`] run on the fused CPU engine (`crate::fused`, its
+/// sgemm pinned on `fused-pinned`); the other algorithms run on burn's autodiff either way.
 pub fn build(
     cfg: &TrainConfig,
     algo: Algo,
@@ -30,9 +30,11 @@ pub fn build(
     act_dim: usize,
     seed: u64,
     device: &Device,
-    fused: bool,
+    backend: crate::Backend,
 ) -> Box<dyn Algorithm> {
-    let ctx = Ctx::new(cfg, obs_dim, act_dim, device);
+    let mut ctx = Ctx::new(cfg, obs_dim, act_dim, device);
+    ctx.kernels = backend.kernels();
+    let fused = backend.fused();
     match algo {
         Algo::Continuation | Algo::Constant | Algo::Bc => {
             Box::new(Continuation::new(ctx, algo, seed, fused))

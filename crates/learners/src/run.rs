@@ -108,7 +108,7 @@ pub fn train(
         ds.act_dim,
         opts.seed,
         &opts.device,
-        opts.backend.fused(),
+        opts.backend,
     );
     let mut at = resume::Start::new(cfg, opts, ds);
     let ckpt_root = out.join("checkpoints");

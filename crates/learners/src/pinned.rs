@@ -274,7 +274,8 @@ mod x86 {
     }
 
     /// The tile at rows `i0..i0+MR`, columns `j0..j0+cols` (`cols` ≤ NV·W; the last vector
-    /// masked).
+    /// masked). Pointers move by `wrapping_add`: a masked-off vector's address, or `a`'s after
+    /// its last column, may lie past the slice, and is never read.
     #[inline(always)]
     unsafe fn tile<L: Lanes, const MR: usize, const NV: usize>(
         g: &Geometry,
@@ -291,39 +292,39 @@ mod x86 {
             for (r, row) in acc.iter_mut().enumerate() {
                 for (v, x) in row.iter_mut().enumerate() {
                     *x = if g.d_cs == 1 {
-                        L::load(dst.add((i0 + r) * g.d_rs + j0 + v * L::W), lens[v])
+                        L::load(dst.wrapping_add((i0 + r) * g.d_rs + j0 + v * L::W), lens[v])
                     } else {
                         let mut t = [0f32; 16];
                         for (l, t) in t.iter_mut().enumerate().take(lens[v]) {
-                            *t = *dst.add((i0 + r) * g.d_rs + (j0 + v * L::W + l) * g.d_cs);
+                            *t = *dst.wrapping_add((i0 + r) * g.d_rs + (j0 + v * L::W + l) * g.d_cs);
                         }
                         L::load(t.as_ptr(), L::W)
                     };
                 }
             }
         }
-        let mut ap = a.add(i0 * g.a_rs);
-        let mut bp = b.add(j0);
+        let mut ap = a.wrapping_add(i0 * g.a_rs);
+        let mut bp = b.wrapping_add(j0);
         for _ in 0..g.k {
-            let bv: [L::V; NV] = std::array::from_fn(|v| L::load(bp.add(v * L::W), lens[v]));
+            let bv: [L::V; NV] = std::array::from_fn(|v| L::load(bp.wrapping_add(v * L::W), lens[v]));
             for (r, row) in acc.iter_mut().enumerate() {
-                let av = L::splat(*ap.add(r * g.a_rs));
+                let av = L::splat(*ap.wrapping_add(r * g.a_rs));
                 for (x, &bv) in row.iter_mut().zip(&bv) {
                     *x = L::fma(av, bv, *x);
                 }
             }
-            ap = ap.add(g.a_cs);
-            bp = bp.add(g.b_rs);
+            ap = ap.wrapping_add(g.a_cs);
+            bp = bp.wrapping_add(g.b_rs);
         }
         for (r, row) in acc.iter().enumerate() {
             for (v, &x) in row.iter().enumerate() {
                 if g.d_cs == 1 {
-                    L::store(dst.add((i0 + r) * g.d_rs + j0 + v * L::W), x, lens[v]);
+                    L::store(dst.wrapping_add((i0 + r) * g.d_rs + j0 + v * L::W), x, lens[v]);
                 } else {
                     let mut t = [0f32; 16];
                     L::store(t.as_mut_ptr(), x, L::W);
                     for (l, t) in t.iter().enumerate().take(lens[v]) {
-                        *dst.add((i0 + r) * g.d_rs + (j0 + v * L::W + l) * g.d_cs) = *t;
+                        *dst.wrapping_add((i0 + r) * g.d_rs + (j0 + v * L::W + l) * g.d_cs) = *t;
                     }
                 }
             }

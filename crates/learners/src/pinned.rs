@@ -296,7 +296,8 @@ mod x86 {
                     } else {
                         let mut t = [0f32; 16];
                         for (l, t) in t.iter_mut().enumerate().take(lens[v]) {
-                            *t = *dst.wrapping_add((i0 + r) * g.d_rs + (j0 + v * L::W + l) * g.d_cs);
+                            *t =
+                                *dst.wrapping_add((i0 + r) * g.d_rs + (j0 + v * L::W + l) * g.d_cs);
                         }
                         L::load(t.as_ptr(), L::W)
                     };
@@ -306,7 +307,8 @@ mod x86 {
         let mut ap = a.wrapping_add(i0 * g.a_rs);
         let mut bp = b.wrapping_add(j0);
         for _ in 0..g.k {
-            let bv: [L::V; NV] = std::array::from_fn(|v| L::load(bp.wrapping_add(v * L::W), lens[v]));
+            let bv: [L::V; NV] =
+                std::array::from_fn(|v| L::load(bp.wrapping_add(v * L::W), lens[v]));
             for (r, row) in acc.iter_mut().enumerate() {
                 let av = L::splat(*ap.wrapping_add(r * g.a_rs));
                 for (x, &bv) in row.iter_mut().zip(&bv) {
@@ -319,7 +321,11 @@ mod x86 {
         for (r, row) in acc.iter().enumerate() {
             for (v, &x) in row.iter().enumerate() {
                 if g.d_cs == 1 {
-                    L::store(dst.wrapping_add((i0 + r) * g.d_rs + j0 + v * L::W), x, lens[v]);
+                    L::store(
+                        dst.wrapping_add((i0 + r) * g.d_rs + j0 + v * L::W),
+                        x,
+                        lens[v],
+                    );
                 } else {
                     let mut t = [0f32; 16];
                     L::store(t.as_mut_ptr(), x, L::W);

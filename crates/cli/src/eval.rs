@@ -142,9 +142,15 @@ pub fn run(a: EvalArgs) -> Result<()> {
     } else {
         "sampled actions"
     };
+    // EnvPool's resets take no seed: its episodes have none to name.
+    let seeds = if a.engine == Engine::Envpool {
+        "unseeded (envpool)".to_string()
+    } else {
+        format!("seed {}", r.seed)
+    };
     println!(
-        "{} {what} ({mode}), {} episodes, seed {}:\n  return {:.1} ± {:.1} (min {:.1}, max {:.1}), mean length {:.1}",
-        r.env_id, r.episodes, r.seed, r.mean, r.std, r.min, r.max, r.mean_length
+        "{} {what} ({mode}), {} episodes, {seeds}:\n  return {:.1} ± {:.1} (min {:.1}, max {:.1}), mean length {:.1}",
+        r.env_id, r.episodes, r.mean, r.std, r.min, r.max, r.mean_length
     );
     if let Some((m, s)) = r.normalized {
         println!("  D4RL-normalised score {m:.1} ± {s:.1}");

@@ -563,17 +563,8 @@ fn the_pinned_engine_gives_the_same_bits_on_every_path_and_the_same_math() {
     use anneal_learners::fused::Kernels;
     use anneal_learners::pinned::Path;
     let (od, ad, b) = (5usize, 2usize, 16usize);
-    let cfg = TrainConfig {
-        bc_updates: 10,
-        var_window: 5,
-        tau_every: 5,
-        tau0: 2.0,
-        tau_decay: 0.5,
-        // 24 and 12 units: the lanes' edges and masks of both vector widths are crossed.
-        critic_hidden: vec![24, 12],
-        batch_size: b,
-        ..TrainConfig::default()
-    };
+    // 24 and 12 units: the lanes' edges and masks of both vector widths are crossed.
+    let cfg = across_cloning(TrainConfig::default(), b);
     let on = |kernels: Option<Kernels>| {
         let mut ctx = Ctx::new(&cfg, od, ad, &dev());
         if let Some(k) = kernels {
@@ -662,13 +653,10 @@ fn the_ablations_run_the_same_on_both_engines_and_hold_sigma_after_cloning() {
     );
 }
 
-/// Runs `base` (with small shapes) on both engines across the end of behavior cloning and
-/// checks that every figure and parameter agrees; returns the burn learner.
-fn fused_engine_equals_burn_autodiff_with(base: TrainConfig) -> Continuation {
-    // The same learner twice, one with its critics on the fused engine, on the same batches
-    // across the end of behavior cloning (τ = ∞ for the actor, then τ finite in the value).
-    let (od, ad, b) = (5usize, 2usize, 16usize);
-    let cfg = TrainConfig {
+/// `base` at small shapes (critics 24-12, batch `b`) on a schedule whose 25 updates cross the
+/// end of behavior cloning (J = 10) and two τ stages.
+fn across_cloning(base: TrainConfig, b: usize) -> TrainConfig {
+    TrainConfig {
         bc_updates: 10,
         var_window: 5,
         tau_every: 5,
@@ -677,7 +665,16 @@ fn fused_engine_equals_burn_autodiff_with(base: TrainConfig) -> Continuation {
         critic_hidden: vec![24, 12],
         batch_size: b,
         ..base
-    };
+    }
+}
+
+/// Runs `base` (with small shapes) on both engines across the end of behavior cloning and
+/// checks that every figure and parameter agrees; returns the burn learner.
+fn fused_engine_equals_burn_autodiff_with(base: TrainConfig) -> Continuation {
+    // The same learner twice, one with its critics on the fused engine, on the same batches
+    // across the end of behavior cloning (τ = ∞ for the actor, then τ finite in the value).
+    let (od, ad, b) = (5usize, 2usize, 16usize);
+    let cfg = across_cloning(base, b);
     cfg.validate().expect("a valid config");
     let mut burn_l = learner(&cfg, Algo::Continuation, od, ad, 7, false);
     let mut fused_l = learner(&cfg, Algo::Continuation, od, ad, 7, true);

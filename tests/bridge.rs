@@ -372,7 +372,7 @@ fn protocol_version_mismatch_and_garbage_are_refused_by_the_sidecar() {
     let (code, text) = protocol::decode_error(&reply).unwrap();
     assert_eq!(code, 2, "{text}");
     assert!(
-        text.contains('7') && text.contains('1'),
+        text.contains('7') && text.contains('2'),
         "names both versions: {text}"
     );
 
@@ -564,4 +564,81 @@ fn envpool_engine_serves_hopper_and_refuses_seeded_resets_unless_told() {
         err.contains("engine_threads is for Engine::Envpool"),
         "{err}"
     );
+}
+
+#[test]
+fn step_some_holds_envs_and_the_held_ones_go_on_where_they_were() {
+    // Counting-v0: obs [seed, e, t, a]; episodes of 2 steps terminate (even e) or are
+    // truncated at 3 (odd e).
+    let mut pool = start(
+        config("anneal/Counting-v0")
+            .workers(2)
+            .envs_per_worker(2)
+            .env_kwargs(r#"{"term_len": 2, "trunc_len": 3}"#),
+    );
+    let seeds: Vec<Option<u64>> = (0..4).map(|g| Some(10 + g)).collect();
+    pool.reset(&seeds).unwrap();
+    let row = |o: &[f32], g: usize| o[g * 4..g * 4 + 4].to_vec();
+    // Env 0 steps; env 1 is held beside it; worker 1's envs are all held (no request).
+    let out = pool
+        .step_some(
+            Actions::Box(&[1.0, 0.0, 0.0, 0.0]),
+            &[true, false, false, false],
+        )
+        .unwrap();
+    assert_eq!(row(out.next_obs.f32(), 0), [10.0, 0.0, 1.0, 1.0]);
+    for g in 1..4 {
+        let start = [10.0 + g as f32, 0.0, 0.0, 0.0];
+        assert_eq!(row(out.next_obs.f32(), g), start, "held env {g}: next_obs");
+        assert_eq!(row(out.obs.f32(), g), start, "held env {g}: obs");
+        assert_eq!(
+            (out.reward[g], out.terminated[g], out.truncated[g]),
+            (0.0, false, false),
+            "held env {g}"
+        );
+    }
+    assert_eq!(out.reward[0], 1.0 + 1.0);
+    // Env 0 terminates at t = 2 inside a STEP_SOME: reset at once, as in a STEP.
+    let out = pool
+        .step_some(
+            Actions::Box(&[2.0, 0.0, 0.0, 0.0]),
+            &[true, false, true, false],
+        )
+        .unwrap();
+    assert!(out.terminated[0] && out.ended == vec![0], "{:?}", out.ended);
+    assert_eq!(row(out.next_obs.f32(), 0), [10.0, 0.0, 2.0, 2.0]);
+    assert_eq!(row(out.obs.f32(), 0), [10.0, 1.0, 0.0, 0.0]);
+    assert_eq!(row(out.next_obs.f32(), 2), [12.0, 0.0, 1.0, 0.0]);
+    assert_eq!(row(out.obs.f32(), 1), [11.0, 0.0, 0.0, 0.0]);
+    // A STEP of all: the held envs take their first step now.
+    let out = pool.step(Actions::Box(&[0.0; 4])).unwrap();
+    assert_eq!(row(out.next_obs.f32(), 1), [11.0, 0.0, 1.0, 0.0]);
+    assert_eq!(row(out.next_obs.f32(), 3), [13.0, 0.0, 1.0, 0.0]);
+    assert_eq!(row(out.next_obs.f32(), 0), [10.0, 1.0, 1.0, 0.0]);
+    assert!(out.terminated[2], "env 2's second step ends its episode");
+
+    // Bad masks: the wrong length on the Rust side; straight to the sidecar, a byte that is
+    // not 0 or 1 and a mask with no env active.
+    let err = pool
+        .step_some(Actions::Box(&[0.0; 4]), &[true; 3])
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("mask of 3 for 4 envs"), "{err}");
+    for (mask, what) in [([1u8, 2], "neither 0 nor 1"), ([0, 0], "no env active")] {
+        let mut msg = Vec::new();
+        protocol::encode_step_some(
+            &mut msg,
+            50,
+            2,
+            protocol::ActionsRef::Box(&[0.0, 0.0]),
+            &[true, true],
+        );
+        let len = msg.len();
+        msg[len - 2..].copy_from_slice(&mask);
+        let reply = pool.request_raw(0, &msg).unwrap();
+        let (code, text) = protocol::decode_error(&reply).unwrap();
+        assert_eq!(code, 4, "{text}");
+        assert!(text.contains(what), "{text}");
+    }
+    pool.close().unwrap();
 }

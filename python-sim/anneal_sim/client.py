@@ -236,6 +236,12 @@ class Client:
         msg = P.encode_step_request(self.next_seq(), actions, spec)
         return P.decode_step_reply(self.request(msg), spec)
 
+    def step_some(self, actions, active) -> P.StepReply:
+        """STEP_SOME: only the envs with ``active[i]`` true step; the others are held."""
+        spec = self._spec or self.spec()
+        msg = P.encode_step_some_request(self.next_seq(), actions, active, spec)
+        return P.decode_step_reply(self.request(msg), spec, P.OP_STEP_SOME)
+
     def close(self) -> None:
         P.expect_reply(self.request(P.encode_close_request(self.next_seq())), P.OP_CLOSE)
 

@@ -208,23 +208,34 @@ class EnvPoolServer(Server):
         MAGIC, VERSION, OP_REPLY, HEADER_LEN = P.MAGIC, P.VERSION, P.OP_STEP | P.REPLY_BIT, P.HEADER_LEN
         ERR_ENV_EXCEPTION = P.ERR_ENV_EXCEPTION
 
-        def handle_step(seq: int, count: int, body_len: int) -> None:
+        def handle_step(seq: int, count: int, body_len: int, idx: Any = None, op_reply: int = OP_REPLY) -> None:
+            """STEP over all envs, or (``idx``: the active envs, increasing) STEP_SOME, which
+            steps only those (EnvPool's ``step(actions, env_id)`` of a subset)."""
             if count != N or body_len != step_body_len or needs_reset:
                 return step_error(seq, count, body_len)
             if check_finite and not isfinite(actions_flat.dot(zeros_f32)):
                 return step_error(seq, count, body_len)
+            ids = all_ids if idx is None else np.asarray(idx, dtype=np.int32)
             try:
                 # EnvPool converts the f32 actions to its f64 action array (a copy).
-                obs, r, te, tr, info = pool_step(actions, all_ids)
-                obs, r, te, tr = in_order(info["env_id"], all_ids, obs, r, te, tr)
+                obs, r, te, tr, info = pool_step(actions if idx is None else actions[ids], ids)
+                obs, r, te, tr = in_order(info["env_id"], ids, obs, r, te, tr)
             except Exception as e:
                 needs_reset.update(range(N))
                 return error(seq, ERR_ENV_EXCEPTION, f"envpool step raised {type(e).__name__}: {e}")
-            copyto(obs_block, obs)
-            copyto(rew, r)
-            copyto(term, te)
-            copyto(trunc, tr)
-            ended = flatnonzero(te | tr)
+            ended: np.ndarray
+            if idx is None:
+                copyto(obs_block, obs)
+                copyto(rew, r)
+                copyto(term, te)
+                copyto(trunc, tr)
+                ended = flatnonzero(te | tr)
+            else:
+                obs_block[ids] = obs
+                rew[ids] = r
+                term[ids] = te
+                trunc[ids] = tr
+                ended = ids[flatnonzero(te | tr)]
             if ended.size == 0:
                 nend_view[0] = 0
                 total = step_total0
@@ -233,7 +244,7 @@ class EnvPoolServer(Server):
                 if t is None:
                     return
                 total = t
-            pack_header(rsp, 0, MAGIC, VERSION, OP_REPLY, seq, N, total - HEADER_LEN, 0)
+            pack_header(rsp, 0, MAGIC, VERSION, op_reply, seq, N, total - HEADER_LEN, 0)
             publish_rsp(total)
 
         return handle_step

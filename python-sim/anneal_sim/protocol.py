@@ -24,17 +24,18 @@ import numpy as np
 
 MAGIC = b"ANSB"
 MAGIC_U32 = 0x42534E41  # MAGIC read as a little-endian u32
-VERSION = 1
+VERSION = 2
 HEADER_LEN = 24
 
 OP_SPEC = 1
 OP_RESET = 2
 OP_STEP = 3
 OP_CLOSE = 4
+OP_STEP_SOME = 5
 REPLY_BIT = 0x80
 OP_ERROR = 0xFF
 
-OP_NAMES = {OP_SPEC: "SPEC", OP_RESET: "RESET", OP_STEP: "STEP", OP_CLOSE: "CLOSE"}
+OP_NAMES = {OP_SPEC: "SPEC", OP_RESET: "RESET", OP_STEP: "STEP", OP_CLOSE: "CLOSE", OP_STEP_SOME: "STEP_SOME"}
 
 OBS_F32 = 1
 OBS_U8 = 2
@@ -438,6 +439,47 @@ def encode_step_request(seq: int, actions, spec: Spec) -> bytes:
     return w.finish()
 
 
+def step_some_active_offset(step_body_len: int) -> int:
+    """Offset (from the start of the message) of a STEP_SOME request's ``active`` mask."""
+    return pad8(HEADER_LEN + step_body_len)
+
+
+def step_some_request_len(step_body_len: int, num_envs: int) -> int:
+    """Length of a whole STEP_SOME request for ``num_envs`` envs."""
+    return step_some_active_offset(step_body_len) + num_envs
+
+
+def encode_step_some_request(seq: int, actions, active, spec: Spec) -> bytes:
+    """STEP_SOME: ``actions`` as :func:`encode_step_request`'s, ``active`` one bool per env."""
+    a = np.asarray(actions)
+    n = a.shape[0] if a.ndim else 1
+    w = _Writer(OP_STEP_SOME, seq, n)
+    w.arr(a, "<f4" if spec.act_kind == ACT_BOX else "<i8")
+    w.align8()
+    w.arr(np.asarray(active, dtype=bool), "u1")
+    return w.finish()
+
+
+def decode_step_some_mask(msg, step_body_len: int, num_envs: int) -> np.ndarray:
+    """The indices of the active envs of a STEP_SOME request whose header was checked;
+    raises ProtocolError (code 4) for a bad length, a mask byte other than 0 or 1, or no env
+    active."""
+    want = step_some_request_len(step_body_len, num_envs)
+    if len(msg) != want:
+        raise ProtocolError(
+            ERR_BAD_ACTION,
+            f"STEP_SOME for {num_envs} envs must be {want} bytes (actions, then a pad8 u8 mask), got {len(msg)}",
+        )
+    off = step_some_active_offset(step_body_len)
+    mask = np.frombuffer(msg, dtype="u1", count=num_envs, offset=off)
+    if (mask > 1).any():
+        raise ProtocolError(ERR_BAD_ACTION, f"STEP_SOME mask byte is neither 0 nor 1: {mask.tolist()}")
+    active = np.flatnonzero(mask)
+    if active.size == 0:
+        raise ProtocolError(ERR_BAD_ACTION, "STEP_SOME with no env active (send no request instead)")
+    return active
+
+
 class StepLayout(NamedTuple):
     """Offsets of a STEP reply for ``n`` envs (from the start of the message)."""
 
@@ -498,8 +540,9 @@ def encode_step_reply(seq: int, obs, reward, terminated, truncated, ended, reset
     return w.finish()
 
 
-def decode_step_reply(msg, spec: Spec) -> StepReply:
-    h = expect_reply(msg, OP_STEP)
+def decode_step_reply(msg, spec: Spec, op: int = OP_STEP) -> StepReply:
+    """A STEP reply (or, with ``op=OP_STEP_SOME``, a STEP_SOME reply, the same layout)."""
+    h = expect_reply(msg, op)
     n = h.count
     r = _Reader(msg)
     shape = tuple(spec.obs_shape)

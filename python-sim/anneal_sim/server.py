@@ -295,7 +295,7 @@ class Server:
         N, inf = self.N, info
         # Request buffer: large enough for every valid request.
         self.step_body_len = 4 * N * inf.act_len if inf.act_kind == P.ACT_BOX else 8 * N
-        cap = max(P.HEADER_LEN + self.step_body_len, P.reset_request_layout(N).total, 4096)
+        cap = max(P.step_some_request_len(self.step_body_len, N), P.reset_request_layout(N).total, 4096)
         self.req = bytearray(cap)
         self.req_addr = ctypes.addressof((ctypes.c_char * cap).from_buffer(self.req))
         if inf.act_kind == P.ACT_BOX:
@@ -481,8 +481,27 @@ class Server:
             raise _Exit(0)
         elif op == P.OP_STEP:
             self.handle_step(seq, h.count, h.body_len)
+        elif op == P.OP_STEP_SOME:
+            self.handle_step_some(msg, seq, h.count, h.body_len)
         else:
-            self.error(seq, P.ERR_UNKNOWN_OP, f"unknown op {op:#x} (known: 1 SPEC, 2 RESET, 3 STEP, 4 CLOSE)")
+            self.error(
+                seq, P.ERR_UNKNOWN_OP, f"unknown op {op:#x} (known: 1 SPEC, 2 RESET, 3 STEP, 4 CLOSE, 5 STEP_SOME)"
+            )
+
+    def handle_step_some(self, msg, seq: int, count: int, body_len: int) -> None:
+        """STEP_SOME: the STEP path over the active envs only. Held envs are not touched; their
+        reply rows get reward 0 and both flags 0 (their observation rows are left as they are)."""
+        if count != self.N:
+            return self._step_error(seq, count, body_len)
+        try:
+            active = P.decode_step_some_mask(msg, self.step_body_len, self.N)
+        except P.ProtocolError as e:
+            return self.error(seq, e.code, e.message)
+        self.rew_view[:] = 0.0
+        self.term_view[:] = 0
+        self.trunc_view[:] = 0
+        # The actions sit where a STEP's do, so the STEP handler reads them from the same view.
+        self.handle_step(seq, count, self.step_body_len, active.tolist(), P.OP_STEP_SOME | P.REPLY_BIT)
 
     def handle_reset(self, msg: bytes, seq: int) -> None:
         try:
@@ -576,7 +595,8 @@ class Server:
         ERR_ENV_EXCEPTION = P.ERR_ENV_EXCEPTION
         rng = range(N)
 
-        def handle_step(seq: int, count: int, body_len: int) -> None:
+        def handle_step(seq: int, count: int, body_len: int, idx: Any = rng, op_reply: int = OP_REPLY) -> None:
+            """STEP over all envs, or (``idx``: the active envs, in increasing order) STEP_SOME."""
             if count != N or body_len != step_body_len or needs_reset:
                 return step_error(seq, count, body_len)
             if is_box:
@@ -593,7 +613,7 @@ class Server:
                 if min(acts) < act_lo or max(acts) >= act_hi:
                     return step_error(seq, count, body_len)
             ended = None
-            for i in rng:
+            for i in idx:
                 try:
                     obs, r, te, tr, _ = envs[i].step(acts[i])
                     copyto(obs_views[i], obs)
@@ -616,7 +636,7 @@ class Server:
                 if t is None:
                     return
                 total = t
-            pack_header(rsp, 0, MAGIC, VERSION, OP_REPLY, seq, N, total - HEADER_LEN, 0)
+            pack_header(rsp, 0, MAGIC, VERSION, op_reply, seq, N, total - HEADER_LEN, 0)
             publish_rsp(total)
 
         return handle_step

@@ -95,7 +95,7 @@ def test_counting_end_to_end(counting):
     assert spec.act_kind == P.ACT_BOX and spec.act_shape == (1,)
     assert spec.act_low.tolist() == [-1e6] and spec.act_high.tolist() == [1e6]
     assert spec.env_id == "anneal/Counting-v0"
-    assert spec.info["versions"]["protocol"] == 1 and spec.info["env_kwargs"] == {"term_len": 3, "trunc_len": 4}
+    assert spec.info["versions"]["protocol"] == 2 and spec.info["env_kwargs"] == {"term_len": 3, "trunc_len": 4}
 
     models = [CountingModel(3, 4), CountingModel(3, 4)]
     # Request order is kept; env 1's first unseeded reset uses 10 + 1; env 0 gets seed 42.
@@ -136,6 +136,28 @@ def test_counting_end_to_end(counting):
     assert car.wait(timeout=5) == 0
 
 
+def test_step_some_holds_envs(counting):
+    """STEP_SOME: the held env is not stepped (reward 0, no end) and goes on where it was."""
+    _, c = counting
+    spec = c.spec()
+    c.reset([0, 1], [3, 4])
+    rep = c.step_some(np.array([[1.0], [5.0]], np.float32), [1, 0])
+    assert P.unpack_header(P.encode_step_some_request(0, np.zeros((2, 1)), [1, 0], spec)).op == P.OP_STEP_SOME
+    assert rep.obs[0].tolist() == [3, 0, 1, 1] and rep.reward.tolist() == [2.0, 0.0]
+    assert not rep.terminated.any() and not rep.truncated.any() and rep.ended.size == 0
+    rep = c.step_some(np.array([[0.0], [2.0]], np.float32), [0, 1])
+    assert rep.obs[1].tolist() == [4, 0, 1, 2] and rep.reward.tolist() == [0.0, 3.0]
+    # bad masks: a byte other than 0 or 1, none active, the wrong length.
+    for mask, text in (([1, 2], "neither 0 nor 1"), ([0, 0], "no env active")):
+        raw = bytearray(P.encode_step_some_request(c.next_seq(), np.zeros((2, 1)), [1, 1], spec))
+        raw[-2:] = bytes(mask)
+        expect_error(c, bytes(raw), P.ERR_BAD_ACTION, text)
+    raw = P.encode_step_some_request(c.next_seq(), np.zeros((2, 1)), [1, 1], spec)
+    short = raw[:-1]
+    short = short[:16] + struct.pack("<I", len(short) - P.HEADER_LEN) + short[20:]
+    expect_error(c, short, P.ERR_BAD_ACTION, "pad8 u8 mask")
+
+
 def test_error_codes(counting):
     car, c = counting
     step_ok = P.encode_step_request(0, np.zeros((2, 1), np.float32), c.spec())
@@ -158,7 +180,7 @@ def test_error_codes(counting):
     # 2: version mismatch names both versions.
     bad = bytearray(with_seq(step_ok))
     struct.pack_into("<H", bad, 4, 3)
-    expect_error(c, bytes(bad), P.ERR_VERSION, "version 3", "version 1")
+    expect_error(c, bytes(bad), P.ERR_VERSION, "version 3", "version 2")
     # 3: unknown op (a reply op is not a request op either).
     for op in (9, P.OP_STEP | P.REPLY_BIT):
         expect_error(c, with_seq(P.pack_header(op, 0, 0, 0)), P.ERR_UNKNOWN_OP, "unknown op")

@@ -243,6 +243,33 @@ def test_sidecar_serves_envpool_batches_as_envpool_steps_them(hopper3):
     assert ends > 0
 
 
+def test_step_some_steps_only_the_active_envs_as_envpool_steps_a_subset(hopper3):
+    """STEP_SOME under EnvPool: ``step(actions[active], active)``; held envs report reward 0
+    and no end, and step on from where they were when next active."""
+    _, c = hopper3
+    c.spec()
+    ref = envpool.make_gymnasium("Hopper-v5", num_envs=3, seed=4)
+    ref.reset()
+    c.reset([0, 1, 2])
+    rng = np.random.default_rng(1)
+    masks = [[1, 0, 1], [0, 1, 0], [1, 1, 1], [0, 0, 1]] * 10
+    for mask in masks:
+        a = rng.uniform(-1, 1, (3, 3)).astype(np.float32)
+        active = np.flatnonzero(mask).astype(np.int32)
+        rep = c.step_some(a, mask)
+        o, r, te, tr, info = ref.step(a[active].astype(np.float64), active)
+        np.testing.assert_array_equal(info["env_id"], active)
+        np.testing.assert_array_equal(rep.obs[active], o.astype(np.float32))
+        np.testing.assert_array_equal(rep.reward[active], r)
+        held = np.flatnonzero(np.logical_not(mask))
+        assert (rep.reward[held] == 0).all() and not rep.terminated[held].any() and not rep.truncated[held].any()
+        ended = active[np.flatnonzero(te | tr)]
+        np.testing.assert_array_equal(rep.ended, ended)
+        if ended.size:
+            ro, _ = ref.reset(ended)
+            np.testing.assert_array_equal(rep.reset_obs, ro.astype(np.float32))
+
+
 def test_sidecar_refuses_seeded_resets_unless_told_to_ignore_them(hopper3):
     _, c = hopper3
     c.reset([0, 1, 2])

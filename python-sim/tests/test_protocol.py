@@ -17,8 +17,8 @@ def test_header_round_trip_and_layout():
     assert len(b) == 32
     assert b[:4] == b"ANSB"
     assert struct.unpack_from("<I", b, 0)[0] == P.MAGIC_U32 == 0x42534E41
-    assert struct.unpack_from("<HHIIII", b, 4) == (1, 3, 7, 2, 8, 0)
-    assert P.unpack_header(b) == P.Header(1, P.OP_STEP, 7, 2, 8)
+    assert struct.unpack_from("<HHIIII", b, 4) == (2, 3, 7, 2, 8, 0)
+    assert P.unpack_header(b) == P.Header(2, P.OP_STEP, 7, 2, 8)
     assert P.peek_seq(b) == 7
     assert P.peek_seq(b[:11]) == 0
 
@@ -40,7 +40,7 @@ def test_header_errors(mutate, code, text):
     assert e.value.code == code
     assert text in e.value.message
     if code == P.ERR_VERSION:
-        assert "version 1" in e.value.message  # names both versions
+        assert "version 2" in e.value.message  # names both versions
 
 
 def test_reset_request_layout_matches_the_rust_test():
@@ -170,12 +170,22 @@ def test_reset_reply_round_trip():
 def test_step_request_encoding():
     s = _box_spec()
     b = P.encode_step_request(3, np.array([[[1.0], [2.0]], [[3.0], [4.0]]]), s)
-    assert P.unpack_header(b) == P.Header(1, P.OP_STEP, 3, 2, 16)
+    assert P.unpack_header(b) == P.Header(P.VERSION, P.OP_STEP, 3, 2, 16)
     assert np.frombuffer(b, "<f4", 4, 24).tolist() == [1, 2, 3, 4]
     assert P.step_request_body_len(s, 2) == 16
     d = P.Spec(3, -1, P.OBS_U8, (1,), np.zeros(1), np.ones(1), P.ACT_DISCRETE, act_n=4)
     b = P.encode_step_request(3, np.array([0, 3, -1]), d)
     assert P.unpack_header(b).body_len == 24 and np.frombuffer(b, "<i8", 3, 24).tolist() == [0, 3, -1]
+
+
+def test_step_some_request_layout_matches_the_rust_test():
+    s = P.Spec(3, -1, P.OBS_F32, (1,), np.zeros(1), np.ones(1), P.ACT_BOX, (1,), np.zeros(1), np.ones(1))
+    b = P.encode_step_some_request(3, np.array([[1.0], [2.0], [3.0]]), [True, False, True], s)
+    # header 24, actions 12 -> 36, pad to 40, mask 3 -> 43
+    assert len(b) == 43 == P.step_some_request_len(12, 3) and P.step_some_active_offset(12) == 40
+    assert P.unpack_header(b) == P.Header(P.VERSION, P.OP_STEP_SOME, 3, 3, 19)
+    assert b[36:40] == bytes(4) and b[40:43] == bytes([1, 0, 1])
+    assert P.decode_step_some_mask(b, 12, 3).tolist() == [0, 2]
 
 
 def test_step_reply_layout():

@@ -263,6 +263,19 @@ pub struct StepOutput {
     pub ended: Vec<usize>,
 }
 
+impl StepOutput {
+    /// Envs `envs` held through a step: observation kept, reward 0, no episode end.
+    fn hold(&mut self, envs: std::ops::Range<usize>, obs_len: usize) {
+        self.next_obs
+            .copy_rows(&self.obs, envs.start * obs_len, envs.end * obs_len);
+        for g in envs {
+            self.reward[g] = 0.0;
+            self.terminated[g] = false;
+            self.truncated[g] = false;
+        }
+    }
+}
+
 struct Worker {
     sidecar: Sidecar,
     chan: Channel,
@@ -587,6 +600,26 @@ impl VecEnv {
     /// Steps every env with its action. Envs whose episode ends are reset by their sidecar
     /// at once; see [`StepOutput`] for what each field holds.
     pub fn step(&mut self, actions: Actions<'_>) -> Result<&StepOutput> {
+        self.step_inner(actions, None)
+    }
+
+    /// Steps only the envs with `active[g]` true; the others are held: not stepped, their
+    /// observation kept, their reward 0 and both flags false (PROTOCOL.md, STEP_SOME).
+    /// `actions` still covers every env, and a held env's action must still be valid (zeros
+    /// are). A worker whose envs are all held gets no request at all. A rollout with a fixed
+    /// number of episodes uses this for envs with no episode left, so that they cost nothing.
+    pub fn step_some(&mut self, actions: Actions<'_>, active: &[bool]) -> Result<&StepOutput> {
+        if active.len() != self.num_envs() {
+            return Err(BridgeError::BadAction(format!(
+                "an active mask of {} for {} envs",
+                active.len(),
+                self.num_envs()
+            )));
+        }
+        self.step_inner(actions, Some(active))
+    }
+
+    fn step_inner(&mut self, actions: Actions<'_>, active: Option<&[bool]>) -> Result<&StepOutput> {
         self.check_usable()?;
         if let Some(g) = self.was_reset.iter().position(|r| !r) {
             return Err(BridgeError::BadAction(format!(
@@ -645,13 +678,27 @@ impl VecEnv {
                 ))
             }
         }
+        // Per worker: None for a plain STEP, Some(mask) for STEP_SOME, skipped if all held.
+        let masks: Vec<Option<&[bool]>> = (0..self.workers.len())
+            .map(|w| active.map(|a| &a[w * n..(w + 1) * n]))
+            .collect();
+        let sent: Vec<bool> = masks
+            .iter()
+            .map(|m| m.is_none_or(|m| m.iter().any(|&x| x)))
+            .collect();
         for w in 0..self.workers.len() {
+            if !sent[w] {
+                continue;
+            }
             let seq = self.next_seq(w);
             let chunk = match actions {
                 Actions::Box(a) => ActionsRef::Box(&a[w * n * act_len..(w + 1) * n * act_len]),
                 Actions::Discrete(a) => ActionsRef::Discrete(&a[w * n..(w + 1) * n]),
             };
-            protocol::encode_step(&mut self.buf, seq, n as u32, chunk);
+            match masks[w] {
+                None => protocol::encode_step(&mut self.buf, seq, n as u32, chunk),
+                Some(m) => protocol::encode_step_some(&mut self.buf, seq, n as u32, chunk, m),
+            }
             self.send(w)?;
         }
         self.out.ended.clear();
@@ -659,11 +706,25 @@ impl VecEnv {
         let dtype = self.spec.obs.dtype;
         for w in 0..self.workers.len() {
             let (lo, hi) = (w * n, (w + 1) * n);
-            self.receive(w, protocol::OP_STEP, |msg, h, out| {
+            if !sent[w] {
+                self.out.hold(lo..hi, obs_len);
+                continue;
+            }
+            let mask = masks[w];
+            let op = if mask.is_some() {
+                protocol::OP_STEP_SOME
+            } else {
+                protocol::OP_STEP
+            };
+            self.receive(w, op, |msg, h, out| {
                 if h.count as usize != n {
-                    return Err(format!("STEP reply for {} envs, expected {n}", h.count));
+                    return Err(format!(
+                        "{} reply for {} envs, expected {n}",
+                        protocol::op_name(op),
+                        h.count
+                    ));
                 }
-                decode_step_into(msg, dtype, obs_len, lo, hi, out).map_err(|e| e.0)
+                decode_step_into(msg, dtype, obs_len, lo, hi, mask, out).map_err(|e| e.0)
             })?;
         }
         Ok(&self.out)
@@ -832,17 +893,29 @@ impl VecEnv {
 }
 
 /// Decodes worker-local envs `lo..hi` of a STEP reply into the pool's buffers.
+/// Decodes worker `lo..hi`'s STEP (or, with `active`, STEP_SOME) reply into `out`. A held
+/// env's row keeps its current observation (in both `next_obs` and `obs`), and its reward and
+/// flags must be 0.
 fn decode_step_into(
     msg: &[u8],
     dtype: ObsDtype,
     obs_len: usize,
     lo: usize,
     hi: usize,
+    active: Option<&[bool]>,
     out: &mut StepOutput,
 ) -> Result<(), protocol::DecodeError> {
     let n = hi - lo;
     let mut r = Reader::body(msg);
     r.obs_into(dtype, out.next_obs.rows_mut(lo * obs_len, hi * obs_len))?;
+    if let Some(active) = active {
+        // `obs` still holds each env's current observation: put it back for the held ones.
+        for (i, _) in active.iter().enumerate().filter(|(_, &a)| !a) {
+            let g = lo + i;
+            out.next_obs
+                .copy_rows(&out.obs, g * obs_len, (g + 1) * obs_len);
+        }
+    }
     r.align8();
     r.f64s_into(&mut out.reward[lo..hi])?;
     r.align8();
@@ -877,6 +950,16 @@ fn decode_step_into(
         }
         r.obs_into(dtype, out.obs.rows_mut(g * obs_len, (g + 1) * obs_len))?;
         out.ended.push(g);
+    }
+    if let Some(active) = active {
+        if let Some(i) = (0..n).find(|&i| {
+            !active[i]
+                && (out.reward[lo + i] != 0.0 || out.terminated[lo + i] || out.truncated[lo + i])
+        }) {
+            return Err(protocol::DecodeError(format!(
+                "held env {i} came back with a reward or an episode end"
+            )));
+        }
     }
     let flagged = (lo..hi)
         .filter(|&g| out.terminated[g] || out.truncated[g])

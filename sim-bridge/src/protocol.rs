@@ -8,7 +8,7 @@ use crate::spec::{ActionSpace, EnvSpec, ObsDtype, ObsSpace};
 /// The bytes `A N S B` read as a little-endian u32.
 pub const MAGIC: [u8; 4] = *b"ANSB";
 /// Protocol version spoken by this crate.
-pub const VERSION: u16 = 1;
+pub const VERSION: u16 = 2;
 /// Size of the fixed header in bytes.
 pub const HEADER_LEN: usize = 24;
 
@@ -17,6 +17,7 @@ pub const OP_SPEC: u16 = 1;
 pub const OP_RESET: u16 = 2;
 pub const OP_STEP: u16 = 3;
 pub const OP_CLOSE: u16 = 4;
+pub const OP_STEP_SOME: u16 = 5;
 pub const REPLY_BIT: u16 = 0x80;
 pub const OP_ERROR: u16 = 0xFF;
 
@@ -27,6 +28,7 @@ pub fn op_name(op: u16) -> &'static str {
         OP_RESET => "RESET",
         OP_STEP => "STEP",
         OP_CLOSE => "CLOSE",
+        OP_STEP_SOME => "STEP_SOME",
         0x7F => "ERROR",
         _ => "UNKNOWN",
     }
@@ -216,6 +218,25 @@ pub fn encode_step(buf: &mut Vec<u8>, seq: u32, count: u32, actions: ActionsRef<
         ActionsRef::Box(a) => w.f32s(a),
         ActionsRef::Discrete(a) => w.i64s(a),
     }
+    w.finish();
+}
+
+/// Encodes a STEP_SOME request for `count` envs: the actions, then the `active` mask (held
+/// envs are not stepped; their actions are still sent, and must still be valid).
+pub fn encode_step_some(
+    buf: &mut Vec<u8>,
+    seq: u32,
+    count: u32,
+    actions: ActionsRef<'_>,
+    active: &[bool],
+) {
+    let mut w = RequestWriter::new(buf, OP_STEP_SOME, seq, count);
+    match actions {
+        ActionsRef::Box(a) => w.f32s(a),
+        ActionsRef::Discrete(a) => w.i64s(a),
+    }
+    w.align8();
+    w.u8s(active.iter().map(|&a| a as u8));
     w.finish();
 }
 
@@ -434,6 +455,24 @@ mod tests {
             .0
             .contains("body_len"));
         assert!(Header::parse(&buf[..10]).unwrap_err().0.contains("shorter"));
+    }
+
+    #[test]
+    fn step_some_layout_is_padded() {
+        let mut buf = Vec::new();
+        encode_step_some(
+            &mut buf,
+            3,
+            3,
+            ActionsRef::Box(&[1.0, 2.0, 3.0]),
+            &[true, false, true],
+        );
+        // header 24, actions 12 -> 36, pad to 40, mask 3 -> 43
+        assert_eq!(buf.len(), 43);
+        let h = Header::parse(&buf).unwrap();
+        assert_eq!((h.op, h.count, h.body_len), (OP_STEP_SOME, 3, 19));
+        assert_eq!(&buf[36..40], &[0; 4]);
+        assert_eq!(&buf[40..43], &[1, 0, 1]);
     }
 
     #[test]

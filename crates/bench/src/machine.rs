@@ -4,17 +4,20 @@
 use serde_json::{json, Value};
 use std::path::Path;
 
-/// The CPU's model name, its cores and the memory in GiB (from /proc; "unknown" elsewhere).
+/// The CPU (its model name with family and model numbers, and the ISA features that change
+/// speed and results: a model name alone can be as vague as "AMD EPYC"), its cores and the
+/// memory in GiB (from /proc; "unknown" elsewhere).
 pub(crate) fn machine() -> Value {
-    let cpu = std::fs::read_to_string("/proc/cpuinfo")
-        .ok()
-        .and_then(|s| {
-            s.lines()
-                .find(|l| l.starts_with("model name"))
-                .and_then(|l| l.split(':').nth(1))
-                .map(|s| s.trim().to_string())
-        })
-        .unwrap_or_else(|| "unknown".into());
+    let m = anneal_datasets::machine::Machine::this();
+    let cpu = format!(
+        "{}, {}",
+        m.cpu,
+        if m.features.is_empty() {
+            "no AVX2/FMA/AVX-512".to_string()
+        } else {
+            m.features.join(" ")
+        }
+    );
     let mem_gib = std::fs::read_to_string("/proc/meminfo")
         .ok()
         .and_then(|s| {

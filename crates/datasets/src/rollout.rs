@@ -3,7 +3,8 @@
 //!
 //! Episodes are handed to envs as they free up, so W × N envs stay busy. When episode `i` is
 //! given a seed, it starts from `reset(seed_i)` on whichever env runs it, so its result does
-//! not depend on how many workers or envs there are.
+//! not depend on how many workers or envs there are; and once no seeded episode is left to
+//! hand out, the idle envs are held (`VecEnv::step_some`), not stepped.
 
 #![allow(clippy::needless_range_loop)] // index-parallel numeric loops read best with indices
 
@@ -117,6 +118,7 @@ pub fn run_episodes_batched(
     }
     let mut actions = vec![0.0f32; n_envs * act_dim];
     let mut episodes: Vec<Option<usize>> = vec![None; n_envs];
+    let mut active: Vec<bool> = Vec::with_capacity(n_envs);
     let mut done = 0usize;
     while done < n_episodes {
         {
@@ -131,7 +133,17 @@ pub fn run_episodes_batched(
                 }
             }
         }
-        let out = pool.step(Actions::Box(&actions))?;
+        // Envs with no episode left are held, not stepped (the tail of the last wave). Only
+        // with seeds: unseeded episodes continue each env's own stream, which stepping the
+        // idle envs moves on (through their resets), so holding them would change the next
+        // call's episodes (ARS's training rollouts).
+        let out = if seeds.is_none() || episodes.iter().all(Option::is_some) {
+            pool.step(Actions::Box(&actions))?
+        } else {
+            active.clear();
+            active.extend(episodes.iter().map(Option::is_some));
+            pool.step_some(Actions::Box(&actions), &active)?
+        };
         let mut reseed: Vec<(usize, u64)> = Vec::new();
         for g in 0..n_envs {
             if let Some((ep, ret, len)) = running[g].as_mut() {

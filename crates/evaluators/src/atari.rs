@@ -124,7 +124,13 @@ pub fn evaluate(
                 None => 0,
             };
         }
-        let out = pool.step(Actions::Discrete(&actions))?;
+        // Envs with no episode left are held, not stepped (the tail of the last wave).
+        let out = if running.iter().all(Option::is_some) {
+            pool.step(Actions::Discrete(&actions))?
+        } else {
+            let active: Vec<bool> = running.iter().map(Option::is_some).collect();
+            pool.step_some(Actions::Discrete(&actions), &active)?
+        };
         let mut reseed: Vec<(usize, u64)> = Vec::new();
         for g in 0..n_envs {
             let frame = &out.obs.u8()[g * FRAME_LEN..(g + 1) * FRAME_LEN];

@@ -819,3 +819,40 @@ fn behavior_table_matches_eval_and_writes_its_files() {
     let err = String::from_utf8_lossy(&st.stderr);
     assert!(!st.status.success() && err.contains("--alphas"), "{err}");
 }
+
+#[test]
+fn bench_collect_times_collection_without_the_start_up_and_refuses_zero_samples() {
+    let dir = crate::util::tempdir().unwrap();
+    let json = dir.path().join("collect.json");
+    let out = anneal()
+        .args(["bench", "collect", "--samples", "3000", "--json"])
+        .arg(&json)
+        .output()
+        .unwrap();
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        out.status.success(),
+        "{text}\n{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let doc: serde_json::Value = serde_json::from_slice(&std::fs::read(&json).unwrap()).unwrap();
+    let ours = &doc["anneal"];
+    assert_eq!(ours["loaded"].as_u64(), Some(3000), "{ours}");
+    let (start, secs) = (
+        ours["sidecar_start_seconds"].as_f64().unwrap(),
+        ours["seconds"].as_f64().unwrap(),
+    );
+    assert!(start > 0.0 && secs > 0.0, "{ours}");
+    // The rate is the samples over the timed span alone (collection and save).
+    let rate = ours["transitions_per_s"].as_f64().unwrap();
+    assert!((rate - 3000.0 / secs).abs() < 1e-6 * rate, "{ours}");
+    assert!(doc["ratios"]["transitions_per_s"].as_f64().unwrap() > 0.0);
+    assert!(doc["fingerprint"]["cpu"].as_str().is_some(), "{doc}");
+    assert!(text.contains("transitions/s: anneal"), "{text}");
+    let out = anneal()
+        .args(["bench", "collect", "--samples", "0"])
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("--samples must be at least 1"));
+}

@@ -72,6 +72,39 @@ fn verdict(x: Option<f64>, target: f64) -> &'static str {
     }
 }
 
+/// `anneal bench collect`: [`bench_collect`] alone, its figures to `out` and, with `json`,
+/// the JSON (with the machine's fingerprint) to that file. Returns the JSON.
+pub fn run_collect(
+    expert: &Path,
+    samples: usize,
+    json: Option<&Path>,
+    out: &mut dyn Output,
+) -> Result<Value> {
+    let dir = std::env::temp_dir().join(format!("anneal-bench-collect-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
+    let col = bench_collect(expert, samples, &dir, out);
+    let _ = std::fs::remove_dir_all(&dir);
+    let col = crate::with_fingerprint(col?);
+    outln!(
+        out,
+        "{} transitions of {} (β, α = {}), anneal {}×{} envs into a dataset file, the peer one env into np.savez; both include the save, neither the env start-up (ours: sidecars up in {} s)\n\ntransitions/s: anneal {}, plain gymnasium loop {}, ratio {}",
+        col["samples"],
+        col["env"].as_str().unwrap_or("?"),
+        col["alpha"],
+        col["workers"],
+        col["envs_per_worker"],
+        fmt(f(&col, &["anneal", "sidecar_start_seconds"]), 2),
+        fmt(f(&col, &["anneal", "transitions_per_s"]), 0),
+        fmt(f(&col, &["peer", "transitions_per_s"]), 0),
+        ratio(f(&col, &["ratios", "transitions_per_s"])),
+    );
+    if let Some(p) = json {
+        crate::write_json(p, &col)?;
+        outln!(out, "\nwrote {}", p.display());
+    }
+    Ok(col)
+}
+
 /// Collection through the bridge (as `anneal collect` does it) and the plain-loop peer.
 fn bench_collect(
     expert_path: &Path,
@@ -95,18 +128,22 @@ fn bench_collect(
         "bench all: collecting {samples} transitions of {} through the bridge ({w}×{n}) ...",
         expert.env_id
     );
-    let t0 = Instant::now();
+    // The sidecars' start-up (a Python process each: imports, gymnasium.make) is timed apart,
+    // as the peer's is (its clock starts after its env is made) and as `bench eval` does.
+    let t_start = Instant::now();
     let mut pool = VecEnv::start(
         PoolConfig::new(&expert.env_id)
             .workers(w)
             .envs_per_worker(n)
             .seed(0),
     )?;
+    let start_s = t_start.elapsed().as_secs_f64();
+    let t0 = Instant::now();
     let ds = collect(&cfg, &expert, &mut pool, |_| {})?;
-    pool.close()?;
     let collect_s = t0.elapsed().as_secs_f64();
     ds.save(&file)?;
     let secs = t0.elapsed().as_secs_f64();
+    pool.close()?;
     drop(ds);
     let t1 = Instant::now();
     let back = Dataset::load(&file)?;
@@ -148,6 +185,7 @@ fn bench_collect(
         "benchmark": "collect", "env": expert.env_id, "alpha": alpha, "samples": samples,
         "workers": w, "envs_per_worker": n,
         "anneal": {"seconds": secs, "collect_seconds": collect_s, "transitions_per_s": ours,
+                   "sidecar_start_seconds": start_s,
                    "load_seconds": load_s, "file_bytes": bytes, "loaded": n_loaded},
         "peer": peer,
         "ratios": {"transitions_per_s": p.map(|p| ours / p)},
@@ -455,8 +493,9 @@ fn report(
     let _ = writeln!(s, "\n## Collection (`anneal collect`'s path)\n");
     let _ = writeln!(
         s,
-        "{} transitions of {} from β with α = {} (θ_opt mixed with θ_0, σ² = 0.5): anneal through the bridge ({}×{} envs) into a checksummed dataset file, saved; the peer is a plain gymnasium loop with one env filling numpy arrays, saved with `np.savez`. Both times include the save.\n",
-        col["samples"], col["env"].as_str().unwrap_or("?"), col["alpha"], col["workers"], col["envs_per_worker"]
+        "{} transitions of {} from β with α = {} (θ_opt mixed with θ_0, σ² = 0.5): anneal through the bridge ({}×{} envs) into a checksummed dataset file, saved; the peer is a plain gymnasium loop with one env filling numpy arrays, saved with `np.savez`. Both times include the save; neither includes making the envs (the peer's clock starts after `gymnasium.make`, ours after the sidecars are up: {} s here).\n",
+        col["samples"], col["env"].as_str().unwrap_or("?"), col["alpha"], col["workers"], col["envs_per_worker"],
+        fmt(f(col, &["anneal", "sidecar_start_seconds"]), 2)
     );
     let _ = writeln!(s, "| measurement | anneal | peer | ratio |");
     let _ = writeln!(s, "|---|---|---|---|");

@@ -17,6 +17,9 @@ pub enum BenchCmd {
     Env(BenchEnvArgs),
     /// Batch evaluation through the bridge against a plain gymnasium loop with a numpy policy.
     Eval(BenchEvalArgs),
+    /// Collection (`anneal collect`'s path, into a dataset file) against a plain gymnasium
+    /// loop filling numpy arrays: the collection figure of `bench all`, alone.
+    Collect(BenchCollectArgs),
     /// `expert train --algo ppo`'s learner through the bridge against the same PPO in PyTorch
     /// (CleanRL's, with AsyncVectorEnv): env steps/s and the wall time to a training return.
     Ppo(BenchPpoArgs),
@@ -106,6 +109,17 @@ pub struct BenchEvalArgs {
     pub workers: usize,
     #[arg(long, default_value_t = 4)]
     pub envs_per_worker: usize,
+    #[arg(long)]
+    pub json: Option<PathBuf>,
+}
+
+#[derive(Args)]
+pub struct BenchCollectArgs {
+    /// The expert whose β (α = 0.6) is collected.
+    #[arg(long, default_value = "assets/experts/Hopper-v5.json")]
+    pub expert: PathBuf,
+    #[arg(long, default_value_t = 100_000)]
+    pub samples: usize,
     #[arg(long)]
     pub json: Option<PathBuf>,
 }
@@ -253,6 +267,10 @@ pub fn run(cmd: BenchCmd) -> Result<()> {
         BenchCmd::All(a) => all::run(&a.options(), out).map(drop),
         BenchCmd::Env(a) => env::run(&a.options(), out).map(drop),
         BenchCmd::Eval(a) => eval::run(&a.options(), out).map(drop),
+        BenchCmd::Collect(a) => {
+            anyhow::ensure!(a.samples > 0, "--samples must be at least 1");
+            all::run_collect(&a.expert, a.samples, a.json.as_deref(), out).map(drop)
+        }
         BenchCmd::Ppo(a) => ppo::run(&a.options(), out).map(drop),
         BenchCmd::Train(a) => train::run(&a.options()?, out).map(drop),
         BenchCmd::Scaling(a) => scaling::run(&a.options()?, out).map(drop),

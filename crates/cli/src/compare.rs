@@ -15,7 +15,9 @@ pub struct CompareArgs {
     pub markdown: Option<PathBuf>,
     /// Also draw learning curves like the paper's Figure 3 into this directory, one PNG per
     /// dataset: each method's return at every evaluated checkpoint, mean ± std over seeds,
-    /// with gray vertical lines where the stopping rule took the continuation method's policy.
+    /// with gray vertical lines where the stopping rule took the continuation method's policy;
+    /// the IQM intervals (`DATASET-iqm.png`); and, for runs with several τ stages, KL(π‖β),
+    /// mean Q and y/x against τ (`DATASET-tau.png`, each stage's mean, mean ± std over seeds).
     #[arg(long)]
     pub curves: Option<PathBuf>,
     /// Keep each family's best hyper-parameter per dataset, as the paper's grid search did

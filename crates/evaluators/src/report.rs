@@ -22,7 +22,8 @@ pub struct CompareArgs<'a> {
     pub runs: &'a [PathBuf],
     /// The table as markdown, with the statistics.
     pub markdown: Option<&'a Path>,
-    /// A directory for the curves: `DATASET.png` and `DATASET-iqm.png` per dataset.
+    /// A directory for the curves: `DATASET.png`, `DATASET-iqm.png` and (when a method has
+    /// several τ stages) `DATASET-tau.png` per dataset.
     pub curves: Option<&'a Path>,
     /// Each baseline family's best hyper-parameter per dataset.
     pub best: bool,
@@ -42,6 +43,9 @@ struct Evaluated {
     dataset: String,
     method: String,
     eval: RunEval,
+    /// The run's directory (its metrics.csv) and its stopping rule's threshold on y/x.
+    dir: PathBuf,
+    var_threshold: f64,
 }
 
 /// The method's column name (`anneal_learners::registry::column_name`). A continuation run
@@ -212,6 +216,8 @@ pub fn compare(a: &CompareArgs, say: &mut dyn FnMut(&str)) -> Result<()> {
             dataset: ds,
             method: m,
             eval: ev,
+            dir: run.clone(),
+            var_threshold: cfg.var_threshold,
         });
     }
     // --best: each family's best member per dataset becomes the family's cell.
@@ -391,9 +397,153 @@ pub fn compare(a: &CompareArgs, say: &mut dyn FnMut(&str)) -> Result<()> {
             let png = dir.join(format!("{ds}-iqm.png"));
             intervals(ds, &iqms[ds], &methods, &png)?;
             say(&format!("wrote {}", png.display()));
+            let png = dir.join(format!("{ds}-tau.png"));
+            if tau_diagnostics(ds, &runs, &methods, &png)? {
+                say(&format!("wrote {}", png.display()));
+            }
         }
     }
     Ok(())
+}
+
+/// Per τ stage of one run's metrics.csv (its regularised rows, grouped by τ): the stage's
+/// mean KL(π‖β), mean Q and y/x (the stopping rule's variance ratio), in training order.
+fn stage_diagnostics(dir: &Path) -> Result<Vec<(f64, [f64; 3])>> {
+    let p = dir.join("metrics.csv");
+    let text = std::fs::read_to_string(&p).with_context(|| format!("reading {}", p.display()))?;
+    let mut lines = text.lines();
+    let head: Vec<&str> = lines.next().unwrap_or("").split(',').collect();
+    let col = |name: &str| {
+        head.iter()
+            .position(|h| *h == name)
+            .with_context(|| format!("{}: no column {name}", p.display()))
+    };
+    let (phase, tau) = (col("phase")?, col("tau")?);
+    let cols = [col("kl")?, col("q_mean")?, col("var_ratio")?];
+    let mut out: Vec<(f64, [f64; 3], usize)> = Vec::new();
+    for l in lines {
+        let f: Vec<&str> = l.split(',').collect();
+        if f.get(phase) != Some(&"regularised") {
+            continue;
+        }
+        let num = |i: usize| f.get(i).and_then(|x| x.parse::<f64>().ok());
+        let (Some(t), Some(v)) = (
+            num(tau),
+            cols.map(num).into_iter().collect::<Option<Vec<_>>>(),
+        ) else {
+            continue;
+        };
+        match out.last_mut() {
+            Some((lt, sum, n)) if *lt == t => {
+                for k in 0..3 {
+                    sum[k] += v[k];
+                }
+                *n += 1;
+            }
+            _ => out.push((t, [v[0], v[1], v[2]], 1)),
+        }
+    }
+    Ok(out
+        .into_iter()
+        .map(|(t, sum, n)| (t, sum.map(|x| x / n as f64)))
+        .collect())
+}
+
+/// KL(π‖β), mean Q and y/x against τ for each method whose runs have several τ stages (the
+/// continuation method's), one panel each: the stage means, mean ± std over seeds at the τ
+/// every seed reached, and the stopping rule's threshold on y/x. False when no run has
+/// several stages (nothing drawn).
+fn tau_diagnostics(ds: &str, runs: &[&Evaluated], methods: &[String], png: &Path) -> Result<bool> {
+    use anneal_plot::{Figure, Legend, LineChart, Series, PALETTE};
+    let names = [
+        "KL(π‖β), stage mean",
+        "mean Q, stage mean",
+        "y/x (var of Q / mean var), stage mean",
+    ];
+    let mut panels: Vec<LineChart> = names
+        .iter()
+        .map(|n| {
+            LineChart::new(format!("{ds}: {n}"))
+                .x_label("τ (log; training runs from right to left)")
+                .x_log(true)
+                .legend(Legend::Outside)
+        })
+        .collect();
+    // KL and y/x on log axes (both positive; both blow up when a run diverges); mean Q too when
+    // every value drawn is positive.
+    let mut q_min = f64::INFINITY;
+    let mut drawn = false;
+    let mut threshold: Option<f64> = None;
+    let (mut t_lo, mut t_hi) = (f64::INFINITY, f64::NEG_INFINITY);
+    for (i, m) in methods.iter().enumerate() {
+        let rs: Vec<&Evaluated> = runs.iter().copied().filter(|r| &r.method == m).collect();
+        let stages: Vec<Vec<(f64, [f64; 3])>> = rs
+            .iter()
+            .map(|r| stage_diagnostics(&r.dir))
+            .collect::<Result<_>>()?;
+        if stages.is_empty() || stages.iter().any(|s| s.len() < 2) {
+            continue;
+        }
+        threshold = threshold.or(Some(rs[0].var_threshold));
+        let c = PALETTE[i % PALETTE.len()];
+        // The τ values every seed reached (their schedules are the same; their lengths differ).
+        let taus: Vec<f64> = stages[0]
+            .iter()
+            .map(|s| s.0)
+            .filter(|t| stages.iter().all(|st| st.iter().any(|s| s.0 == *t)))
+            .collect();
+        for k in 0..3 {
+            let (mut mean, mut dn, mut up) = (Vec::new(), Vec::new(), Vec::new());
+            for &t in &taus {
+                let v: Vec<f64> = stages
+                    .iter()
+                    .map(|st| {
+                        st.iter()
+                            .find(|s| s.0 == t)
+                            .expect("kept taus are in every run")
+                            .1[k]
+                    })
+                    .collect();
+                let (mu, sd) = mean_std(&v);
+                if k == 1 {
+                    q_min = q_min.min(mu - sd);
+                }
+                mean.push((t, mu));
+                let floor = if k == 1 { f64::NEG_INFINITY } else { mu * 1e-3 };
+                dn.push((t, (mu - sd).max(floor)));
+                up.push((t, mu + sd));
+                t_lo = t_lo.min(t);
+                t_hi = t_hi.max(t);
+            }
+            let mut ch = std::mem::replace(&mut panels[k], LineChart::new(""));
+            if rs.len() > 1 {
+                ch.push(Series::band("", &dn, &up).colour(c));
+            }
+            ch.push(Series::line(format!("{m} (n={})", rs.len()), mean).colour(c));
+            panels[k] = ch;
+        }
+        drawn = true;
+    }
+    if !drawn {
+        return Ok(false);
+    }
+    if let Some(th) = threshold {
+        let ch = std::mem::replace(&mut panels[2], LineChart::new(""));
+        panels[2] = ch.series(
+            Series::dashed(
+                format!("stopping rule's threshold {th}"),
+                vec![(t_lo, th), (t_hi, th)],
+            )
+            .colour((128, 128, 128))
+            .width(1),
+        );
+    }
+    let mut fig = Figure::new(3, 1);
+    for (k, p) in panels.into_iter().enumerate() {
+        fig.push(p.y_log(k != 1 || q_min > 0.0));
+    }
+    fig.save_png(png, (1350, 1500))?;
+    Ok(true)
 }
 
 /// Mean and std over seeds of each method's return at each update evaluated in every seed.
@@ -648,4 +798,35 @@ fn intervals(ds: &str, row: &IqmRow, methods: &[String], png: &Path) -> Result<(
         .panel(ch)
         .save_png(png, (1100, 120 + 60 * present.len() as u32))?;
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn stage_diagnostics_average_each_tau_stage_of_the_regularised_rows() {
+        let dir = std::env::temp_dir().join(format!("anneal-stage-diag-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        std::fs::write(
+            dir.join("metrics.csv"),
+            "update,phase,tau,kl,q_mean,var_ratio,updates_per_s\n\
+             100,behavior_cloning,,9,9,9,1\n\
+             200,regularised,100,1,10,1.0,1\n\
+             300,regularised,100,3,20,2.0,1\n\
+             400,regularised,50,5,30,4.0,1\n\
+             500,regularised,25,nan,40,8.0,1\n",
+        )
+        .unwrap();
+        let st = stage_diagnostics(&dir).unwrap();
+        std::fs::remove_dir_all(&dir).ok();
+        // Cloning rows are left out; a row that does not parse (NaN parses as f64) still counts.
+        assert_eq!(st.len(), 3, "{st:?}");
+        assert_eq!(st[0], (100.0, [2.0, 15.0, 1.5]));
+        assert_eq!(st[1], (50.0, [5.0, 30.0, 4.0]));
+        assert_eq!(st[2].0, 25.0);
+        assert!(st[2].1[0].is_nan() && st[2].1[2] == 8.0);
+        let missing = std::env::temp_dir().join("anneal-stage-diag-none");
+        assert!(stage_diagnostics(&missing).is_err());
+    }
 }

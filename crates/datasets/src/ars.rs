@@ -575,9 +575,26 @@ mod tests {
     #[test]
     fn shipped_experts_theta_0_is_their_recorded_draw() {
         let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../assets/experts");
-        for env in ["Hopper-v5", "HalfCheetah-v5", "Walker2d-v5"] {
-            let f = crate::policy::ExpertFile::load(&dir.join(format!("{env}.json"))).unwrap();
-            // Walker2d-v5's stage 2 keeps stage 1's draw; the record is in stage 1's file.
+        // Walker2d-v5's shipped expert is PPO's, whose θ_0 is its first checkpoint, not an
+        // ARS draw: its ARS stage 3 (shipped before) is checked instead.
+        let ppo = crate::policy::ExpertFile::load(&dir.join("Walker2d-v5.json")).unwrap();
+        assert!(
+            ppo.training["method"]
+                .as_str()
+                .is_some_and(|m| m.starts_with("PPO"))
+                && ppo.training["theta_0"]
+                    .as_str()
+                    .is_some_and(|t| t.starts_with("the first checkpoint")),
+            "{}",
+            ppo.training
+        );
+        for (env, file) in [
+            ("Hopper-v5", "Hopper-v5.json"),
+            ("HalfCheetah-v5", "HalfCheetah-v5.json"),
+            ("Walker2d-v5", "Walker2d-v5-stages/3.json"),
+        ] {
+            let f = crate::policy::ExpertFile::load(&dir.join(file)).unwrap();
+            // Walker2d-v5's stages 2 and 3 keep stage 1's draw; the record is in stage 1's file.
             let stage1 = dir.join(format!("{env}-stages/1.json"));
             let rec = match f.training["theta_0"].get("seed") {
                 Some(_) => f.training["theta_0"].clone(),

@@ -492,7 +492,7 @@ fn tau_diagnostics(ds: &str, runs: &[&Evaluated], methods: &[String], png: &Path
             .map(|s| s.0)
             .filter(|t| stages.iter().all(|st| st.iter().any(|s| s.0 == *t)))
             .collect();
-        for k in 0..3 {
+        for (k, panel) in panels.iter_mut().enumerate() {
             let (mut mean, mut dn, mut up) = (Vec::new(), Vec::new(), Vec::new());
             for &t in &taus {
                 let v: Vec<f64> = stages
@@ -515,12 +515,10 @@ fn tau_diagnostics(ds: &str, runs: &[&Evaluated], methods: &[String], png: &Path
                 t_lo = t_lo.min(t);
                 t_hi = t_hi.max(t);
             }
-            let mut ch = std::mem::replace(&mut panels[k], LineChart::new(""));
             if rs.len() > 1 {
-                ch.push(Series::band("", &dn, &up).colour(c));
+                panel.push(Series::band("", &dn, &up).colour(c));
             }
-            ch.push(Series::line(format!("{m} (n={})", rs.len()), mean).colour(c));
-            panels[k] = ch;
+            panel.push(Series::line(format!("{m} (n={})", rs.len()), mean).colour(c));
         }
         drawn = true;
     }

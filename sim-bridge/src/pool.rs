@@ -678,16 +678,13 @@ impl VecEnv {
                 ))
             }
         }
-        // Per worker: None for a plain STEP, Some(mask) for STEP_SOME, skipped if all held.
-        let masks: Vec<Option<&[bool]>> = (0..self.workers.len())
-            .map(|w| active.map(|a| &a[w * n..(w + 1) * n]))
-            .collect();
-        let sent: Vec<bool> = masks
-            .iter()
-            .map(|m| m.is_none_or(|m| m.iter().any(|&x| x)))
-            .collect();
+        // Worker w's mask: None for a plain STEP, Some for STEP_SOME; a worker whose envs are
+        // all held gets no request.
+        let mask_of = |w: usize| active.map(|a| &a[w * n..(w + 1) * n]);
+        let all_held = |m: Option<&[bool]>| m.is_some_and(|m| !m.contains(&true));
         for w in 0..self.workers.len() {
-            if !sent[w] {
+            let mask = mask_of(w);
+            if all_held(mask) {
                 continue;
             }
             let seq = self.next_seq(w);
@@ -695,7 +692,7 @@ impl VecEnv {
                 Actions::Box(a) => ActionsRef::Box(&a[w * n * act_len..(w + 1) * n * act_len]),
                 Actions::Discrete(a) => ActionsRef::Discrete(&a[w * n..(w + 1) * n]),
             };
-            match masks[w] {
+            match mask {
                 None => protocol::encode_step(&mut self.buf, seq, n as u32, chunk),
                 Some(m) => protocol::encode_step_some(&mut self.buf, seq, n as u32, chunk, m),
             }
@@ -706,11 +703,11 @@ impl VecEnv {
         let dtype = self.spec.obs.dtype;
         for w in 0..self.workers.len() {
             let (lo, hi) = (w * n, (w + 1) * n);
-            if !sent[w] {
+            let mask = mask_of(w);
+            if all_held(mask) {
                 self.out.hold(lo..hi, obs_len);
                 continue;
             }
-            let mask = masks[w];
             let op = if mask.is_some() {
                 protocol::OP_STEP_SOME
             } else {

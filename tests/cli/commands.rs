@@ -829,12 +829,8 @@ fn bench_collect_times_collection_without_the_start_up_and_refuses_zero_samples(
         .arg(&json)
         .output()
         .unwrap();
+    ok(&out);
     let text = String::from_utf8_lossy(&out.stdout);
-    assert!(
-        out.status.success(),
-        "{text}\n{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
     let doc: serde_json::Value = serde_json::from_slice(&std::fs::read(&json).unwrap()).unwrap();
     let ours = &doc["anneal"];
     assert_eq!(ours["loaded"].as_u64(), Some(3000), "{ours}");

@@ -9,15 +9,7 @@ use std::path::Path;
 /// memory in GiB (from /proc; "unknown" elsewhere).
 pub(crate) fn machine() -> Value {
     let m = anneal_datasets::machine::Machine::this();
-    let cpu = format!(
-        "{}, {}",
-        m.cpu,
-        if m.features.is_empty() {
-            "no AVX2/FMA/AVX-512".to_string()
-        } else {
-            m.features.join(" ")
-        }
-    );
+    let cpu = format!("{}, {}", m.cpu, m.features_text());
     let mem_gib = std::fs::read_to_string("/proc/meminfo")
         .ok()
         .and_then(|s| {

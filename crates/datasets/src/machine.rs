@@ -58,16 +58,21 @@ impl Machine {
         }
     }
 
+    /// The features, space-separated (`no AVX2/FMA/AVX-512` when it has none).
+    pub fn features_text(&self) -> String {
+        if self.features.is_empty() {
+            "no AVX2/FMA/AVX-512".to_string()
+        } else {
+            self.features.join(" ")
+        }
+    }
+
     /// One line: `CPU; features; gemm KERNEL; commit C`.
     pub fn summary(&self) -> String {
         format!(
             "{}; {}; gemm {}; commit {}",
             self.cpu,
-            if self.features.is_empty() {
-                "no AVX2/FMA/AVX-512".to_string()
-            } else {
-                self.features.join(" ")
-            },
+            self.features_text(),
             self.gemm,
             self.commit.as_deref().unwrap_or("unknown")
         )

@@ -472,7 +472,7 @@ fn tau_diagnostics(ds: &str, runs: &[&Evaluated], methods: &[String], png: &Path
     // KL and y/x on log axes (both positive; both blow up when a run diverges); mean Q too when
     // every value drawn is positive.
     let mut q_min = f64::INFINITY;
-    let mut drawn = false;
+    // Set by the first method drawn: None means nothing was.
     let mut threshold: Option<f64> = None;
     let (mut t_lo, mut t_hi) = (f64::INFINITY, f64::NEG_INFINITY);
     for (i, m) in methods.iter().enumerate() {
@@ -520,22 +520,18 @@ fn tau_diagnostics(ds: &str, runs: &[&Evaluated], methods: &[String], png: &Path
             }
             panel.push(Series::line(format!("{m} (n={})", rs.len()), mean).colour(c));
         }
-        drawn = true;
     }
-    if !drawn {
+    let Some(th) = threshold else {
         return Ok(false);
-    }
-    if let Some(th) = threshold {
-        let ch = std::mem::replace(&mut panels[2], LineChart::new(""));
-        panels[2] = ch.series(
-            Series::dashed(
-                format!("stopping rule's threshold {th}"),
-                vec![(t_lo, th), (t_hi, th)],
-            )
-            .colour((128, 128, 128))
-            .width(1),
-        );
-    }
+    };
+    panels[2].push(
+        Series::dashed(
+            format!("stopping rule's threshold {th}"),
+            vec![(t_lo, th), (t_hi, th)],
+        )
+        .colour((128, 128, 128))
+        .width(1),
+    );
     let mut fig = Figure::new(3, 1);
     for (k, p) in panels.into_iter().enumerate() {
         fig.push(p.y_log(k != 1 || q_min > 0.0));

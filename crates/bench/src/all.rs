@@ -1,14 +1,14 @@
 //! `anneal bench all`: every benchmark in one run (the bridge, collection, training updates/s,
-//! evaluation), each against its peer measured in the same run, and one markdown report with
-//! the machine, every figure, every ratio and the target it answers to.
+//! evaluation, PPO for the experts), each against its peer measured in the same run, and one
+//! markdown report with the machine, every figure, every ratio and the target it answers to.
 //!
-//! The benchmarks are the other modules' (`env`, `eval`, `train`), run one after another so
+//! The benchmarks are the other modules' (`env`, `eval`, `train`, `ppo`), run one after another so
 //! that no two share the machine; their raw JSON is kept beside the report. Collection is
 //! measured here: `anneal collect`'s path (the behavior mixture through the bridge into a
 //! dataset file, saved and loaded back) against a plain gymnasium loop that fills numpy
 //! arrays and saves them with `np.savez`.
 
-use crate::{env, eval, machine, train, Output, Peer};
+use crate::{env, eval, machine, ppo, train, Output, Peer};
 use anneal_datasets::collect::{collect, CollectConfig};
 use anneal_datasets::policy::ExpertFile;
 use anneal_datasets::Dataset;
@@ -25,7 +25,8 @@ use std::time::Instant;
 #[derive(Debug, Clone)]
 pub struct Options {
     /// The markdown report; the raw JSON of each benchmark goes beside it
-    /// (`STEM-env.json`, `STEM-collect.json`, `STEM-train.json`, `STEM-eval.json`).
+    /// (`STEM-env.json`, `STEM-collect.json`, `STEM-train.json`, `STEM-eval.json`,
+    /// `STEM-ppo.json`).
     pub out: PathBuf,
     /// A short run (one round, small sizes) to check that everything runs.
     pub quick: bool,
@@ -35,6 +36,10 @@ pub struct Options {
     pub collect_samples: usize,
     /// Timed learner updates per configuration in the training benchmark.
     pub train_updates: u64,
+    /// Env steps per PPO run (each side, each round) in the PPO benchmark.
+    pub ppo_env_steps: u64,
+    /// The training return whose first crossing the PPO benchmark times.
+    pub ppo_target_return: f64,
     /// The expert whose behavior mixture (α = 0.6) is collected and whose θ_opt is evaluated.
     pub expert: PathBuf,
     /// The command line the report names as its command.
@@ -211,7 +216,7 @@ pub fn run(a: &Options, out: &mut dyn Output) -> Result<String> {
     let json_path = |what: &str| dir.join(format!("{stem}-{what}.json"));
     let rounds = if a.quick { 1 } else { a.rounds.max(1) };
 
-    progress!(out, "bench all: 1/4 the bridge (bench env)");
+    progress!(out, "bench all: 1/5 the bridge (bench env)");
     let env = env::run(
         &env::Options {
             env: "Hopper-v5".into(),
@@ -231,7 +236,7 @@ pub fn run(a: &Options, out: &mut dyn Output) -> Result<String> {
     )
     .context("bench env")?;
 
-    progress!(out, "bench all: 2/4 collection");
+    progress!(out, "bench all: 2/5 collection");
     let samples = if a.quick {
         a.collect_samples.min(10_000)
     } else {
@@ -241,7 +246,7 @@ pub fn run(a: &Options, out: &mut dyn Output) -> Result<String> {
     let col = crate::with_fingerprint(col);
     crate::write_json(&json_path("collect"), &col)?;
 
-    progress!(out, "bench all: 3/4 training updates/s (bench train)");
+    progress!(out, "bench all: 3/5 training updates/s (bench train)");
     let train = train::run(
         &train::Options {
             json: Some(json_path("train")),
@@ -281,7 +286,7 @@ pub fn run(a: &Options, out: &mut dyn Output) -> Result<String> {
     )
     .context("bench train")?;
 
-    progress!(out, "bench all: 4/4 evaluation (bench eval)");
+    progress!(out, "bench all: 4/5 evaluation (bench eval)");
     let eval = eval::run(
         &eval::Options {
             policy: a.expert.clone(),
@@ -294,13 +299,32 @@ pub fn run(a: &Options, out: &mut dyn Output) -> Result<String> {
     )
     .context("bench eval")?;
 
+    progress!(out, "bench all: 5/5 PPO for the experts (bench ppo)");
+    let ppo = ppo::run(
+        &ppo::Options {
+            env: "Hopper-v5".into(),
+            workers: 2,
+            envs_per_worker: 2,
+            rollout_steps: if a.quick { 256 } else { 1024 },
+            env_steps: if a.quick {
+                a.ppo_env_steps.min(4096)
+            } else {
+                a.ppo_env_steps
+            },
+            rounds,
+            target_return: a.ppo_target_return,
+            python: None,
+            peer_optional: true,
+            json: Some(json_path("ppo")),
+        },
+        out,
+    )
+    .context("bench ppo")?;
+
     let md = report(
         a,
         rounds,
-        &env,
-        &col,
-        &train,
-        &eval,
+        &[&env, &col, &train, &eval, &ppo],
         t_all.elapsed().as_secs_f64(),
     );
     std::fs::write(&a.out, &md).with_context(|| format!("writing {}", a.out.display()))?;
@@ -357,15 +381,9 @@ fn peer_cells(
     cells
 }
 
-fn report(
-    a: &Options,
-    rounds: usize,
-    env: &Value,
-    col: &Value,
-    train: &Value,
-    eval: &Value,
-    secs: f64,
-) -> String {
+/// The report from the five benchmarks' JSON (bridge, collection, training, evaluation, PPO).
+fn report(a: &Options, rounds: usize, figures: &[&Value; 5], secs: f64) -> String {
+    let [env, col, train, eval, ppo] = *figures;
     let mut s = String::new();
     let machine = &env["machine"];
     let git = machine::commit();
@@ -690,5 +708,80 @@ fn report(
         fmt(f(eval, &["anneal", "mean_return"]), 1),
         fmt(f(eval, &["peer", "mean_return"]), 1)
     );
+
+    // PPO.
+    let _ = writeln!(s, "\n## PPO for the experts (`anneal bench ppo`)\n");
+    let _ = writeln!(
+        s,
+        "`anneal expert train --algo ppo`'s learner (`anneal_datasets::ppo`) on {} through the bridge ({}×{} envs) against the same PPO configuration in PyTorch (`scripts/peers/bench_ppo_torch.py`: CleanRL's `ppo_continuous_action` with gymnasium's AsyncVectorEnv over {} envs): {} steps per env per iteration, {} env steps per run, the same seeds on both sides. Env steps/s counts rollouts and updates together; the return figures are the mean return of each iteration's training episodes, so that return per env step is compared as well as speed. The targets are issue 38's: ≥ 2× the peer's env steps/s, and no worse in return per env step.\n",
+        ppo["env"].as_str().unwrap_or("?"),
+        ppo["workers"],
+        ppo["envs_per_worker"],
+        ppo["workers"].as_u64().unwrap_or(0) * ppo["envs_per_worker"].as_u64().unwrap_or(0),
+        ppo["rollout_steps"],
+        ppo["env_steps"],
+    );
+    let pf = &ppo["figures"];
+    let target = ppo["target_return"].as_f64().unwrap_or(f64::NAN);
+    let peer_missing = !ppo["peer_error"].is_null();
+    let cell = |x: Option<f64>, d: usize, unit: &str| {
+        x.map_or("not reached".to_string(), |x| format!("{x:.d$}{unit}"))
+    };
+    let peer = |c: String| {
+        if peer_missing {
+            "missing".to_string()
+        } else {
+            c
+        }
+    };
+    let _ = writeln!(s, "| measurement | anneal | peer | ratio | target |");
+    let _ = writeln!(s, "|---|---|---|---|---|");
+    let rr = f(ppo, &["ratios", "env_steps_per_s"]);
+    let _ = writeln!(
+        s,
+        "| env steps/s | {} | {} | {} | ≥ 2×: {} |",
+        fmt(pf["anneal_env_steps_per_s"].as_f64(), 0),
+        peer(fmt(pf["peer_env_steps_per_s"].as_f64(), 0)),
+        ratio(rr),
+        verdict(rr, 2.0)
+    );
+    let (ot, pt) = (
+        pf["anneal_seconds_to_target"].as_f64(),
+        pf["peer_seconds_to_target"].as_f64(),
+    );
+    let _ = writeln!(
+        s,
+        "| wall time to a training return of {target} | {} | {} | {} | - |",
+        cell(ot, 1, " s"),
+        peer(cell(pt, 1, " s")),
+        ratio(ot.zip(pt).map(|(o, p)| p / o)),
+    );
+    let (on, pn) = (
+        pf["anneal_env_steps_to_target"].as_f64(),
+        pf["peer_env_steps_to_target"].as_f64(),
+    );
+    let _ = writeln!(
+        s,
+        "| env steps to a training return of {target} (fewer is better) | {} | {} | {} | - |",
+        cell(on, 0, ""),
+        peer(cell(pn, 0, "")),
+        ratio(on.zip(pn).map(|(o, p)| p / o)),
+    );
+    let rr = f(ppo, &["ratios", "final_return"]);
+    let _ = writeln!(
+        s,
+        "| training return at the end (last tenth of the iterations) | {} | {} | {} | no worse (≥ 0.9×, within the rounds' noise): {} |",
+        fmt(pf["anneal_final_return"].as_f64(), 1),
+        peer(fmt(pf["peer_final_return"].as_f64(), 1)),
+        ratio(rr),
+        verdict(rr, 0.9)
+    );
+    if let Some(e) = ppo["peer_error"].as_str() {
+        let _ = writeln!(
+            s,
+            "\nThe PyTorch peer did not run: {}.",
+            e.lines().next().unwrap_or("")
+        );
+    }
     s
 }

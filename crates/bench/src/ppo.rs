@@ -3,9 +3,11 @@
 //! (`scripts/peers/bench_ppo_torch.py`, CleanRL's `ppo_continuous_action` with
 //! gymnasium's AsyncVectorEnv), in interleaved rounds, same env count, same env steps.
 //!
-//! Two figures per side: env steps/s over the whole run (rollouts and updates), and the wall
-//! time until the mean return of an iteration's training episodes first reaches
-//! `target_return` (None where it never does). anneal's periodic evaluation is cut to its
+//! Four figures per side: env steps/s over the whole run (rollouts and updates); the wall
+//! time and the env steps until the mean return of an iteration's training episodes first
+//! reaches `target_return` (None where it never does); and the training return at the end
+//! (the mean over the last tenth of the iterations), so that return per env step is compared
+//! as well as speed. anneal's periodic evaluation is cut to its
 //! minimum (θ_0's and the last, one episode each) so that both sides spend their time on the
 //! same work; both clocks start after the envs are up.
 
@@ -32,18 +34,40 @@ pub struct Options {
     pub target_return: f64,
     /// The peer's Python (default: `.venv-peers`).
     pub python: Option<PathBuf>,
+    /// Where the peer cannot run, report anneal's side alone and name why (`bench all`),
+    /// instead of failing (`bench ppo`).
+    pub peer_optional: bool,
     pub json: Option<PathBuf>,
 }
 
-/// One side's run: env steps/s, and the curve as (seconds, mean training return).
+/// One side's run: env steps/s, and the curve as (seconds, env steps, mean training return)
+/// per iteration.
 struct Side {
     steps_per_s: f64,
-    curve: Vec<(f64, f64)>,
+    curve: Vec<(f64, u64, f64)>,
 }
 
 impl Side {
+    fn first(&self, target: f64) -> Option<&(f64, u64, f64)> {
+        self.curve.iter().find(|c| c.2 >= target)
+    }
     fn time_to(&self, target: f64) -> Option<f64> {
-        self.curve.iter().find(|(_, r)| *r >= target).map(|c| c.0)
+        self.first(target).map(|c| c.0)
+    }
+    fn steps_to(&self, target: f64) -> Option<f64> {
+        self.first(target).map(|c| c.1 as f64)
+    }
+    /// The mean training return over the last tenth of the iterations (at least one) that
+    /// ended an episode.
+    fn final_return(&self) -> Option<f64> {
+        let rets: Vec<f64> = self
+            .curve
+            .iter()
+            .map(|c| c.2)
+            .filter(|r| r.is_finite())
+            .collect();
+        let k = rets.len().div_ceil(10);
+        (k > 0).then(|| rets[rets.len() - k..].iter().sum::<f64>() / k as f64)
     }
 }
 
@@ -69,7 +93,7 @@ fn ours(a: &Options, seed: u64) -> Result<Side> {
     let mut curve = Vec::new();
     let t0 = Instant::now();
     ppo::train(&mut state, &mut pool, &mut eval_pool, |_, l| {
-        curve.push((t0.elapsed().as_secs_f64(), l.train_return));
+        curve.push((t0.elapsed().as_secs_f64(), l.env_steps, l.train_return));
         Ok(())
     })?;
     let secs = t0.elapsed().as_secs_f64();
@@ -108,6 +132,7 @@ fn peer(a: &Options, seed: u64) -> Result<(Side, Value)> {
         .map(|c| {
             (
                 c["seconds"].as_f64().unwrap_or(f64::NAN),
+                c["env_steps"].as_u64().unwrap_or(0),
                 c["train_return"].as_f64().unwrap_or(f64::NAN),
             )
         })
@@ -119,10 +144,18 @@ fn peer(a: &Options, seed: u64) -> Result<(Side, Value)> {
     Ok((side, v))
 }
 
+/// The median of `f` over the rounds where every round has it (None otherwise).
+fn median_all(v: &[Side], f: impl Fn(&Side) -> Option<f64>) -> Option<f64> {
+    let x: Vec<Option<f64>> = v.iter().map(f).collect();
+    (!x.is_empty() && x.iter().all(Option::is_some))
+        .then(|| median(&x.into_iter().flatten().collect::<Vec<_>>()))
+}
+
 /// Runs the benchmark: the table to `out`, then the JSON to `a.json`. Returns the JSON.
 pub fn run(a: &Options, out: &mut dyn Output) -> Result<Value> {
     let rounds = a.rounds.max(1);
     let (mut us, mut them, mut peer_info) = (vec![], vec![], Value::Null);
+    let mut peer_error: Option<String> = None;
     for r in 1..=rounds {
         let seed = r as u64 - 1;
         progress!(
@@ -133,42 +166,77 @@ pub fn run(a: &Options, out: &mut dyn Output) -> Result<Value> {
             a.env_steps
         );
         us.push(ours(a, seed)?);
+        if peer_error.is_some() {
+            continue;
+        }
         progress!(
             out,
             "bench ppo: round {r}/{rounds}: the PyTorch peer, {} envs ...",
             a.workers * a.envs_per_worker
         );
-        let (s, v) = peer(a, seed)?;
-        them.push(s);
-        peer_info = v;
+        match peer(a, seed) {
+            Ok((s, v)) => {
+                them.push(s);
+                peer_info = v;
+            }
+            Err(e) if a.peer_optional => peer_error = Some(format!("{e:#}")),
+            Err(e) => return Err(e),
+        }
     }
-    let sps = |v: &[Side]| median(&v.iter().map(|s| s.steps_per_s).collect::<Vec<_>>());
-    let times =
-        |v: &[Side]| -> Vec<Option<f64>> { v.iter().map(|s| s.time_to(a.target_return)).collect() };
+    let target = a.target_return;
+    let sps = |v: &[Side]| median_all(v, |s| Some(s.steps_per_s));
     let (ours_sps, peer_sps) = (sps(&us), sps(&them));
-    let (ours_t, peer_t) = (times(&us), times(&them));
-    let med_t = |v: &[Option<f64>]| -> Option<f64> {
-        v.iter()
-            .all(Option::is_some)
-            .then(|| median(&v.iter().flatten().copied().collect::<Vec<_>>()))
+    let (ot, pt) = (
+        median_all(&us, |s| s.time_to(target)),
+        median_all(&them, |s| s.time_to(target)),
+    );
+    let (on, pn) = (
+        median_all(&us, |s| s.steps_to(target)),
+        median_all(&them, |s| s.steps_to(target)),
+    );
+    let (of, pf) = (
+        median_all(&us, Side::final_return),
+        median_all(&them, Side::final_return),
+    );
+    let num = |x: Option<f64>, d: usize| x.map_or("-".to_string(), |x| format!("{x:.d$}"));
+    let reached = |x: Option<f64>, unit: &str, d: usize| {
+        x.map_or("not reached".to_string(), |x| format!("{x:.d$}{unit}"))
     };
-    let (ot, pt) = (med_t(&ours_t), med_t(&peer_t));
+    let peer_cell = |cell: String| {
+        if peer_error.is_some() {
+            "missing".to_string()
+        } else {
+            cell
+        }
+    };
+    let ratio = |x: Option<f64>, y: Option<f64>, what: &str| match (x, y) {
+        (Some(x), Some(y)) if y > 0.0 => format!("{:.2}×{what}", x / y),
+        _ => "-".into(),
+    };
     let mut t = Table::new(&["measurement", "anneal", "PyTorch peer", "ratio"]);
     t.row(vec![
         "env steps/s (rollouts and updates)".into(),
-        format!("{ours_sps:.0}"),
-        format!("{peer_sps:.0}"),
-        format!("{:.2}×", ours_sps / peer_sps),
+        num(ours_sps, 0),
+        peer_cell(num(peer_sps, 0)),
+        ratio(ours_sps, peer_sps, ""),
     ]);
-    let secs = |x: Option<f64>| x.map_or("not reached".to_string(), |s| format!("{s:.1} s"));
     t.row(vec![
-        format!("wall time to a training return of {}", a.target_return),
-        secs(ot),
-        secs(pt),
-        match (ot, pt) {
-            (Some(o), Some(p)) => format!("{:.2}× faster", p / o),
-            _ => "-".into(),
-        },
+        format!("wall time to a training return of {target}"),
+        reached(ot, " s", 1),
+        peer_cell(reached(pt, " s", 1)),
+        ratio(pt, ot, " faster"),
+    ]);
+    t.row(vec![
+        format!("env steps to a training return of {target}"),
+        reached(on, "", 0),
+        peer_cell(reached(pn, "", 0)),
+        ratio(pn, on, " fewer"),
+    ]);
+    t.row(vec![
+        "training return at the end (last tenth of the iterations)".into(),
+        num(of, 1),
+        peer_cell(num(pf, 1)),
+        ratio(of, pf, ""),
     ]);
     let m = machine::machine();
     outln!(
@@ -184,7 +252,13 @@ pub fn run(a: &Options, out: &mut dyn Output) -> Result<Value> {
         rounds - 1,
         t.render()
     );
+    if let Some(e) = &peer_error {
+        outln!(out, "\nthe PyTorch peer did not run: {e}");
+    }
     let curves = |v: &[Side]| -> Vec<Value> { v.iter().map(|s| json!(s.curve)).collect() };
+    let per = |v: &[Side], f: &dyn Fn(&Side) -> Option<f64>| -> Vec<Option<f64>> {
+        v.iter().map(f).collect()
+    };
     let doc = json!({
         "benchmark": "ppo",
         "machine": m,
@@ -194,12 +268,17 @@ pub fn run(a: &Options, out: &mut dyn Output) -> Result<Value> {
         "rollout_steps": a.rollout_steps,
         "env_steps": a.env_steps,
         "rounds": rounds,
-        "target_return": a.target_return,
+        "target_return": target,
+        "curve_columns": ["seconds", "env_steps", "train_return"],
         "per_round": {
-            "anneal_env_steps_per_s": us.iter().map(|s| s.steps_per_s).collect::<Vec<_>>(),
-            "peer_env_steps_per_s": them.iter().map(|s| s.steps_per_s).collect::<Vec<_>>(),
-            "anneal_seconds_to_target": ours_t,
-            "peer_seconds_to_target": peer_t,
+            "anneal_env_steps_per_s": per(&us, &|s| Some(s.steps_per_s)),
+            "peer_env_steps_per_s": per(&them, &|s| Some(s.steps_per_s)),
+            "anneal_seconds_to_target": per(&us, &|s| s.time_to(target)),
+            "peer_seconds_to_target": per(&them, &|s| s.time_to(target)),
+            "anneal_env_steps_to_target": per(&us, &|s| s.steps_to(target)),
+            "peer_env_steps_to_target": per(&them, &|s| s.steps_to(target)),
+            "anneal_final_return": per(&us, &Side::final_return),
+            "peer_final_return": per(&them, &Side::final_return),
             "anneal_curves": curves(&us),
             "peer_curves": curves(&them),
         },
@@ -208,9 +287,17 @@ pub fn run(a: &Options, out: &mut dyn Output) -> Result<Value> {
             "peer_env_steps_per_s": peer_sps,
             "anneal_seconds_to_target": ot,
             "peer_seconds_to_target": pt,
+            "anneal_env_steps_to_target": on,
+            "peer_env_steps_to_target": pn,
+            "anneal_final_return": of,
+            "peer_final_return": pf,
         },
-        "ratios": {"env_steps_per_s": ours_sps / peer_sps},
+        "ratios": {
+            "env_steps_per_s": ours_sps.zip(peer_sps).map(|(o, p)| o / p),
+            "final_return": of.zip(pf).map(|(o, p)| o / p),
+        },
         "peer": {"torch": peer_info["torch"], "threads": peer_info["threads"]},
+        "peer_error": peer_error,
     });
     let doc = crate::with_fingerprint(doc);
     if let Some(p) = &a.json {
@@ -218,4 +305,39 @@ pub fn run(a: &Options, out: &mut dyn Output) -> Result<Value> {
         outln!(out, "\nwrote {}", p.display());
     }
     Ok(doc)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn side(returns: &[f64]) -> Side {
+        Side {
+            steps_per_s: 1.0,
+            curve: returns
+                .iter()
+                .enumerate()
+                .map(|(i, &r)| (i as f64 + 0.5, 100 * (i as u64 + 1), r))
+                .collect(),
+        }
+    }
+
+    #[test]
+    fn the_first_crossing_and_the_last_tenth() {
+        // 21 iterations, one without an ended episode (NaN): 20 finite, the last 2 averaged.
+        let mut r: Vec<f64> = (0..21).map(|i| 10.0 * i as f64).collect();
+        r[3] = f64::NAN;
+        let s = side(&r);
+        assert_eq!(s.time_to(45.0), Some(5.5));
+        assert_eq!(s.steps_to(45.0), Some(600.0));
+        assert_eq!(s.time_to(1e9), None);
+        assert_eq!(s.final_return(), Some(195.0));
+        // One finite return is its own last tenth; none gives none.
+        assert_eq!(side(&[f64::NAN, 7.0]).final_return(), Some(7.0));
+        assert_eq!(side(&[f64::NAN]).final_return(), None);
+        // A round without the figure leaves the median undefined.
+        let both = [side(&[1.0, 60.0]), side(&[1.0, 2.0])];
+        assert_eq!(median_all(&both, |s| s.steps_to(50.0)), None);
+        assert_eq!(median_all(&both, |s| s.steps_to(1.0)), Some(100.0));
+    }
 }

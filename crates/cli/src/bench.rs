@@ -49,6 +49,12 @@ pub struct BenchAllArgs {
     /// Timed learner updates per configuration in the training benchmark.
     #[arg(long, default_value_t = 300)]
     pub train_updates: u64,
+    /// Env steps per PPO run in the PPO benchmark (each side, each round).
+    #[arg(long, default_value_t = 200_000)]
+    pub ppo_env_steps: u64,
+    /// The training return whose first crossing the PPO benchmark times.
+    #[arg(long, default_value_t = 500.0)]
+    pub ppo_target_return: f64,
     /// The expert whose behavior mixture (α = 0.6) is collected and whose θ_opt is evaluated.
     #[arg(long, default_value = "assets/experts/Hopper-v5.json")]
     pub expert: PathBuf,
@@ -162,6 +168,7 @@ impl BenchPpoArgs {
             rounds: self.rounds,
             target_return: self.target_return,
             python: self.python,
+            peer_optional: false,
             json: self.json,
         }
     }
@@ -316,6 +323,8 @@ impl BenchAllArgs {
             rounds: self.rounds,
             collect_samples: self.collect_samples,
             train_updates: self.train_updates,
+            ppo_env_steps: self.ppo_env_steps,
+            ppo_target_return: self.ppo_target_return,
             expert: self.expert,
             command: std::env::args().collect::<Vec<_>>().join(" "),
         }

@@ -85,13 +85,9 @@ def main() -> int:
         f"| d3rlpy 2.8.1 BC (its defaults; final) | {' | '.join(fmt(x) for x in d3)} | {fmt(d3m)} | - |"
     )
 
-    bcs = {
-        m: answers[m]
-        for m in ("bc-mle-mlp", "bc-mse-mlp")
-        if all(x is not None for x in answers[m])
-    }
+    bcs = {m: answers[m] for m in ("bc-mle-mlp", "bc-mse-mlp")}
     ours = answers["ours-mlp"]
-    if not bcs or any(x is None for x in ours):
+    if any(x is None for v in [ours, *bcs.values()] for x in v):
         print(
             "\nThe rule needs both BC-MLP rows and Ours-MLP on every seed: not all have run."
         )

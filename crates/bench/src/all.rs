@@ -721,61 +721,23 @@ fn report(a: &Options, rounds: usize, figures: &[&Value; 5], secs: f64) -> Strin
         ppo["rollout_steps"],
         ppo["env_steps"],
     );
-    let pf = &ppo["figures"];
-    let target = ppo["target_return"].as_f64().unwrap_or(f64::NAN);
-    let peer_missing = !ppo["peer_error"].is_null();
-    let cell = |x: Option<f64>, d: usize, unit: &str| {
-        x.map_or("not reached".to_string(), |x| format!("{x:.d$}{unit}"))
-    };
-    let peer = |c: String| {
-        if peer_missing {
-            "missing".to_string()
-        } else {
-            c
-        }
-    };
+    let targets = [
+        format!(
+            "≥ 2×: {}",
+            verdict(f(ppo, &["ratios", "env_steps_per_s"]), 2.0)
+        ),
+        "-".to_string(),
+        "-".to_string(),
+        format!(
+            "no worse (≥ 0.9×, within the rounds' noise): {}",
+            verdict(f(ppo, &["ratios", "final_return"]), 0.9)
+        ),
+    ];
     let _ = writeln!(s, "| measurement | anneal | peer | ratio | target |");
     let _ = writeln!(s, "|---|---|---|---|---|");
-    let rr = f(ppo, &["ratios", "env_steps_per_s"]);
-    let _ = writeln!(
-        s,
-        "| env steps/s | {} | {} | {} | ≥ 2×: {} |",
-        fmt(pf["anneal_env_steps_per_s"].as_f64(), 0),
-        peer(fmt(pf["peer_env_steps_per_s"].as_f64(), 0)),
-        ratio(rr),
-        verdict(rr, 2.0)
-    );
-    let (ot, pt) = (
-        pf["anneal_seconds_to_target"].as_f64(),
-        pf["peer_seconds_to_target"].as_f64(),
-    );
-    let _ = writeln!(
-        s,
-        "| wall time to a training return of {target} | {} | {} | {} | - |",
-        cell(ot, 1, " s"),
-        peer(cell(pt, 1, " s")),
-        ratio(ot.zip(pt).map(|(o, p)| p / o)),
-    );
-    let (on, pn) = (
-        pf["anneal_env_steps_to_target"].as_f64(),
-        pf["peer_env_steps_to_target"].as_f64(),
-    );
-    let _ = writeln!(
-        s,
-        "| env steps to a training return of {target} (fewer is better) | {} | {} | {} | - |",
-        cell(on, 0, ""),
-        peer(cell(pn, 0, "")),
-        ratio(on.zip(pn).map(|(o, p)| p / o)),
-    );
-    let rr = f(ppo, &["ratios", "final_return"]);
-    let _ = writeln!(
-        s,
-        "| training return at the end (last tenth of the iterations) | {} | {} | {} | no worse (≥ 0.9×, within the rounds' noise): {} |",
-        fmt(pf["anneal_final_return"].as_f64(), 1),
-        peer(fmt(pf["peer_final_return"].as_f64(), 1)),
-        ratio(rr),
-        verdict(rr, 0.9)
-    );
+    for ([what, ours, peer, r], target) in ppo::rows(ppo).into_iter().zip(targets) {
+        let _ = writeln!(s, "| {what} | {ours} | {peer} | {r} | {target} |");
+    }
     if let Some(e) = ppo["peer_error"].as_str() {
         let _ = writeln!(
             s,

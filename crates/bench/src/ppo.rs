@@ -151,6 +151,67 @@ fn median_all(v: &[Side], f: impl Fn(&Side) -> Option<f64>) -> Option<f64> {
         .then(|| median(&x.into_iter().flatten().collect::<Vec<_>>()))
 }
 
+/// The benchmark's table from its JSON (`run`'s document), one row per figure as
+/// (measurement, anneal, PyTorch peer, ratio), in this order: env steps/s, the wall time to
+/// the target return, the env steps to it, the training return at the end. `bench all`
+/// writes the same rows beside their targets.
+pub(crate) fn rows(doc: &Value) -> Vec<[String; 4]> {
+    let fig = |k: &str| doc["figures"][k].as_f64();
+    let target = doc["target_return"].as_f64().unwrap_or(f64::NAN);
+    let peer_missing = !doc["peer_error"].is_null();
+    let num = |x: Option<f64>, d: usize| x.map_or("-".to_string(), |x| format!("{x:.d$}"));
+    let reached = |x: Option<f64>, unit: &str, d: usize| {
+        x.map_or("not reached".to_string(), |x| format!("{x:.d$}{unit}"))
+    };
+    let peer = |cell: String| {
+        if peer_missing {
+            "missing".to_string()
+        } else {
+            cell
+        }
+    };
+    let ratio = |x: Option<f64>, y: Option<f64>, what: &str| match (x, y) {
+        (Some(x), Some(y)) if y > 0.0 => format!("{:.2}×{what}", x / y),
+        _ => "-".into(),
+    };
+    let (os, ps) = (fig("anneal_env_steps_per_s"), fig("peer_env_steps_per_s"));
+    let (ot, pt) = (
+        fig("anneal_seconds_to_target"),
+        fig("peer_seconds_to_target"),
+    );
+    let (on, pn) = (
+        fig("anneal_env_steps_to_target"),
+        fig("peer_env_steps_to_target"),
+    );
+    let (of, pf) = (fig("anneal_final_return"), fig("peer_final_return"));
+    vec![
+        [
+            "env steps/s (rollouts and updates)".into(),
+            num(os, 0),
+            peer(num(ps, 0)),
+            ratio(os, ps, ""),
+        ],
+        [
+            format!("wall time to a training return of {target}"),
+            reached(ot, " s", 1),
+            peer(reached(pt, " s", 1)),
+            ratio(pt, ot, " faster"),
+        ],
+        [
+            format!("env steps to a training return of {target}"),
+            reached(on, "", 0),
+            peer(reached(pn, "", 0)),
+            ratio(pn, on, " fewer"),
+        ],
+        [
+            "training return at the end (last tenth of the iterations)".into(),
+            num(of, 1),
+            peer(num(pf, 1)),
+            ratio(of, pf, ""),
+        ],
+    ]
+}
+
 /// Runs the benchmark: the table to `out`, then the JSON to `a.json`. Returns the JSON.
 pub fn run(a: &Options, out: &mut dyn Output) -> Result<Value> {
     let rounds = a.rounds.max(1);
@@ -198,63 +259,7 @@ pub fn run(a: &Options, out: &mut dyn Output) -> Result<Value> {
         median_all(&us, Side::final_return),
         median_all(&them, Side::final_return),
     );
-    let num = |x: Option<f64>, d: usize| x.map_or("-".to_string(), |x| format!("{x:.d$}"));
-    let reached = |x: Option<f64>, unit: &str, d: usize| {
-        x.map_or("not reached".to_string(), |x| format!("{x:.d$}{unit}"))
-    };
-    let peer_cell = |cell: String| {
-        if peer_error.is_some() {
-            "missing".to_string()
-        } else {
-            cell
-        }
-    };
-    let ratio = |x: Option<f64>, y: Option<f64>, what: &str| match (x, y) {
-        (Some(x), Some(y)) if y > 0.0 => format!("{:.2}×{what}", x / y),
-        _ => "-".into(),
-    };
-    let mut t = Table::new(&["measurement", "anneal", "PyTorch peer", "ratio"]);
-    t.row(vec![
-        "env steps/s (rollouts and updates)".into(),
-        num(ours_sps, 0),
-        peer_cell(num(peer_sps, 0)),
-        ratio(ours_sps, peer_sps, ""),
-    ]);
-    t.row(vec![
-        format!("wall time to a training return of {target}"),
-        reached(ot, " s", 1),
-        peer_cell(reached(pt, " s", 1)),
-        ratio(pt, ot, " faster"),
-    ]);
-    t.row(vec![
-        format!("env steps to a training return of {target}"),
-        reached(on, "", 0),
-        peer_cell(reached(pn, "", 0)),
-        ratio(pn, on, " fewer"),
-    ]);
-    t.row(vec![
-        "training return at the end (last tenth of the iterations)".into(),
-        num(of, 1),
-        peer_cell(num(pf, 1)),
-        ratio(of, pf, ""),
-    ]);
     let m = machine::machine();
-    outln!(
-        out,
-        "machine: {} ({} cores)\n{} with {}×{} envs, {} steps per env per iteration, {} env steps per run, median of {rounds} interleaved round(s) (seeds 0..{})\n\n{}",
-        m["cpu"].as_str().unwrap_or("?"),
-        m["cores"],
-        a.env,
-        a.workers,
-        a.envs_per_worker,
-        a.rollout_steps,
-        a.env_steps,
-        rounds - 1,
-        t.render()
-    );
-    if let Some(e) = &peer_error {
-        outln!(out, "\nthe PyTorch peer did not run: {e}");
-    }
     let curves = |v: &[Side]| -> Vec<Value> { v.iter().map(|s| json!(s.curve)).collect() };
     let per = |v: &[Side], f: &dyn Fn(&Side) -> Option<f64>| -> Vec<Option<f64>> {
         v.iter().map(f).collect()
@@ -300,6 +305,26 @@ pub fn run(a: &Options, out: &mut dyn Output) -> Result<Value> {
         "peer_error": peer_error,
     });
     let doc = crate::with_fingerprint(doc);
+    let mut table = Table::new(&["measurement", "anneal", "PyTorch peer", "ratio"]);
+    for row in rows(&doc) {
+        table.row(row.to_vec());
+    }
+    outln!(
+        out,
+        "machine: {} ({} cores)\n{} with {}×{} envs, {} steps per env per iteration, {} env steps per run, median of {rounds} interleaved round(s) (seeds 0..{})\n\n{}",
+        m["cpu"].as_str().unwrap_or("?"),
+        m["cores"],
+        a.env,
+        a.workers,
+        a.envs_per_worker,
+        a.rollout_steps,
+        a.env_steps,
+        rounds - 1,
+        table.render()
+    );
+    if let Some(e) = &peer_error {
+        outln!(out, "\nthe PyTorch peer did not run: {e}");
+    }
     if let Some(p) = &a.json {
         crate::write_json(p, &doc)?;
         outln!(out, "\nwrote {}", p.display());
@@ -339,5 +364,28 @@ mod tests {
         let both = [side(&[1.0, 60.0]), side(&[1.0, 2.0])];
         assert_eq!(median_all(&both, |s| s.steps_to(50.0)), None);
         assert_eq!(median_all(&both, |s| s.steps_to(1.0)), Some(100.0));
+    }
+
+    #[test]
+    fn rows_name_a_missing_peer_and_an_unreached_target() {
+        let doc = json!({
+            "target_return": 500.0,
+            "figures": {
+                "anneal_env_steps_per_s": 7860.0, "anneal_seconds_to_target": 16.5,
+                "anneal_env_steps_to_target": 131072.0, "anneal_final_return": 672.6,
+            },
+            "peer_error": "no torch",
+        });
+        let r = rows(&doc);
+        assert_eq!(r[0][1..], ["7860", "missing", "-"]);
+        assert_eq!(r[1][1..], ["16.5 s", "missing", "-"]);
+        assert_eq!(r[2][1..], ["131072", "missing", "-"]);
+        let mut both = doc.clone();
+        both["peer_error"] = Value::Null;
+        both["figures"]["peer_env_steps_per_s"] = json!(2815.0);
+        both["figures"]["anneal_seconds_to_target"] = Value::Null;
+        let r = rows(&both);
+        assert_eq!(r[0][1..], ["7860", "2815", "2.79×"]);
+        assert_eq!(r[1][1..], ["not reached", "not reached", "-"]);
     }
 }

@@ -1007,6 +1007,43 @@ fn on_a_collected_hopper_dataset_bc_recovers_beta_and_kl_grows_as_tau_decays() {
         table.contains(&format!("h: P(Ours > BC) = {want}")),
         "{x} vs {y}: {table}"
     );
+
+    // The evaluation is in the run's SHA256SUMS too: an edited eval.json is refused by
+    // `compare`, and `eval --run` (which checks the training's files, not the evaluation it
+    // replaces) mends it.
+    let sums = std::fs::read_to_string(bc.join("SHA256SUMS")).unwrap();
+    assert!(
+        sums.contains("  eval.json\n") && sums.contains("  eval.csv\n"),
+        "{sums}"
+    );
+    let p = bc.join("eval.json");
+    let edited = std::fs::read_to_string(&p)
+        .unwrap()
+        .replacen("\"mean\": ", "\"mean\": 1", 1);
+    std::fs::write(&p, edited).unwrap();
+    let o = anneal()
+        .arg("compare")
+        .arg(&cont)
+        .arg(&bc)
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        !o.status.success() && err.contains("eval.json does not match its checksum"),
+        "{err}"
+    );
+    ok(&anneal()
+        .args(["eval", "--run"])
+        .arg(&bc)
+        .args(["--episodes", "3", "--checkpoints", "selected"])
+        .output()
+        .unwrap());
+    ok(&anneal()
+        .arg("compare")
+        .arg(&cont)
+        .arg(&bc)
+        .output()
+        .unwrap());
 }
 
 #[test]

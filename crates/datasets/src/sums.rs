@@ -3,7 +3,7 @@
 //! hand too. Every checkpoint directory has one (written last, inside its atomic write: see
 //! `anneal_learners::checkpoint::write_dir_atomically`), and so has every run directory for
 //! its small files (`run.json`, `config.toml`, then `selection.json`, `policy.json`,
-//! `metrics.csv` once the run ends). Readers check what they read against it, so a flipped
+//! `metrics.csv` once the run ends, and `eval.json`, `eval.csv` once it is evaluated). Readers check what they read against it, so a flipped
 //! bit or an edited file is refused with its name instead of being resumed or evaluated.
 
 use sha2::{Digest, Sha256};
@@ -78,6 +78,46 @@ pub fn write(dir: &Path, names: &[String]) -> Result<(), String> {
             Err(e) => return Err(format!("{name}: {e}")),
         }
     }
+    crate::atomic_write(&dir.join(FILE), text.as_bytes()).map_err(|e| e.to_string())
+}
+
+/// Lists the files `names` of `dir` in its `SHA256SUMS` with their hashes now, keeping every
+/// other entry as it was: not hashed again, so a file that changed since it was listed stays a
+/// mismatch. A name whose file is missing is dropped from the list. A directory without a
+/// list is left without one (it was written before anneal kept checksums, and a partial list
+/// would read as a damaged one).
+pub fn relist(dir: &Path, names: &[&str]) -> Result<(), String> {
+    let Some(mut sums) = read(dir)? else {
+        return Ok(());
+    };
+    for name in names {
+        match hash_file(&dir.join(name)) {
+            Ok(h) => {
+                sums.insert(name.to_string(), h);
+            }
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => {
+                sums.remove(*name);
+            }
+            Err(e) => return Err(format!("{name}: {e}")),
+        }
+    }
+    rewrite(dir, &sums)
+}
+
+/// Drops `names` from `dir`'s `SHA256SUMS`, keeping every other entry as it was (no list: left
+/// without one).
+pub fn unlist(dir: &Path, names: &[&str]) -> Result<(), String> {
+    let Some(mut sums) = read(dir)? else {
+        return Ok(());
+    };
+    for name in names {
+        sums.remove(*name);
+    }
+    rewrite(dir, &sums)
+}
+
+fn rewrite(dir: &Path, sums: &BTreeMap<String, String>) -> Result<(), String> {
+    let text: String = sums.iter().map(|(n, h)| format!("{h}  {n}\n")).collect();
     crate::atomic_write(&dir.join(FILE), text.as_bytes()).map_err(|e| e.to_string())
 }
 
@@ -183,6 +223,39 @@ mod tests {
         std::fs::write(d.join(FILE), "zz  a.bin\n").unwrap();
         let e = verify(&d, None, true).unwrap_err();
         assert_eq!(e, "SHA256SUMS:1: not a `<sha256>  <name>` line");
+        std::fs::remove_dir_all(&d).unwrap();
+    }
+
+    #[test]
+    fn relisting_adds_what_is_asked_and_keeps_the_rest_as_it_was() {
+        let d = std::env::temp_dir().join(format!("anneal-relist-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&d);
+        std::fs::create_dir_all(&d).unwrap();
+        std::fs::write(d.join("a.bin"), [1u8, 2, 3]).unwrap();
+        // No list: none is made, since a partial one would read as damaged.
+        relist(&d, &["a.bin"]).unwrap();
+        assert!(!d.join(FILE).exists());
+        write(&d, &["a.bin".to_string()]).unwrap();
+        std::fs::write(d.join("e.json"), "{}").unwrap();
+        relist(&d, &["e.json", "gone.csv"]).unwrap();
+        assert_eq!(
+            read(&d).unwrap().unwrap().keys().collect::<Vec<_>>(),
+            ["a.bin", "e.json"]
+        );
+        assert_eq!(verify(&d, None, true), Ok(Verified::Ok));
+        // A file changed since it was listed is not blessed by relisting another.
+        std::fs::write(d.join("a.bin"), [9u8]).unwrap();
+        std::fs::write(d.join("e.json"), "[]").unwrap();
+        relist(&d, &["e.json"]).unwrap();
+        let e = verify(&d, None, false).unwrap_err();
+        assert!(e.starts_with("a.bin does not match its checksum"), "{e}");
+        assert_eq!(verify(&d, Some(&["e.json"]), false), Ok(Verified::Ok));
+        // Unlisting drops the name and keeps the rest.
+        unlist(&d, &["e.json"]).unwrap();
+        assert_eq!(
+            read(&d).unwrap().unwrap().keys().collect::<Vec<_>>(),
+            ["a.bin"]
+        );
         std::fs::remove_dir_all(&d).unwrap();
     }
 }

@@ -283,6 +283,7 @@ pub fn evaluate_run(
             r.update, r.mean, r.std, r.min, r.max, r.mean_length
         ));
     }
+    anneal_learners::run::record_eval_sums(&a.run, false)?;
     anneal_datasets::atomic_write(&a.run.join("eval.csv"), csv.as_bytes())?;
     let out = serde_json::json!({
         "algo": info.algo,
@@ -299,6 +300,7 @@ pub fn evaluate_run(
         &a.run.join("eval.json"),
         serde_json::to_string_pretty(&out)?.as_bytes(),
     )?;
+    anneal_learners::run::record_eval_sums(&a.run, true)?;
     plot_curve(&a.run, &rows, sel.selected_update, &info)?;
     let report = selected.or(last).expect("one checkpoint");
     Ok(RunEval {
@@ -424,6 +426,9 @@ pub fn table(root: &Path, out: &Path, best: bool) -> Result<(String, PathBuf, Pa
                 Some((m, s)) if s.parse::<u64>().is_ok() => m.to_string(),
                 _ => name.clone(),
             };
+            for f in anneal_learners::run::EVAL_FILES {
+                anneal_learners::run::verify_run_file(&r, f)?;
+            }
             let ev: serde_json::Value =
                 serde_json::from_str(&std::fs::read_to_string(r.join("eval.json"))?)?;
             let score = ev["selected"]["mean"]

@@ -159,7 +159,8 @@ pub fn evaluate_run(a: &RunArgs, say: &mut dyn FnMut(&str)) -> Result<RunEval> {
         }
     }
     let sel = Selection::load(a.run)?;
-    anneal_learners::run::verify_finished(a.run)?;
+    // The training's files; the evaluation's own are about to be replaced.
+    anneal_learners::run::verify_trained(a.run)?;
     let info = RunInfo::load(a.run)?;
     let cfg = TrainConfig::load(&a.run.join("config.toml"))?;
     let all = checkpoint::list(&a.run.join("checkpoints"))?;
@@ -291,6 +292,7 @@ pub fn evaluate_run(a: &RunArgs, say: &mut dyn FnMut(&str)) -> Result<RunEval> {
         checkpoints: rows,
     };
     let text = serde_json::to_string_pretty(&doc)? + "\n";
+    anneal_learners::run::record_eval_sums(a.run, false)?;
     anneal_datasets::atomic_write(&a.run.join("eval.json"), text.as_bytes())?;
     if let Some(p) = a.json {
         anneal_datasets::atomic_write(p, text.as_bytes())
@@ -319,6 +321,7 @@ pub fn evaluate_run(a: &RunArgs, say: &mut dyn FnMut(&str)) -> Result<RunEval> {
         ));
     }
     anneal_datasets::atomic_write(&a.run.join("eval.csv"), csv.as_bytes())?;
+    anneal_learners::run::record_eval_sums(a.run, true)?;
     let png = a.run.join("eval.png");
     plot(&doc, &png).context("drawing the figure")?;
     say(&format!(

@@ -30,11 +30,11 @@ pub use anneal_tblog::CsvMirror;
 pub use answer::continuation_answer;
 pub use checks::{
     available_memory, check_dataset, check_fork, check_resume, parameter_bytes, update_bytes,
-    verify_finished, verify_run_file, FORK_KEYS,
+    verify_finished, verify_run_file, verify_trained, FORK_KEYS,
 };
 pub use dir::{
-    metrics_mirror, record_sums, rule_event, truncate_csv, write_metrics_row, PolicyFile, RunInfo,
-    Selection, METRICS_HEADER, RUN_FILES,
+    metrics_mirror, record_eval_sums, record_sums, rule_event, truncate_csv, write_metrics_row,
+    PolicyFile, RunInfo, Selection, EVAL_FILES, METRICS_HEADER, RUN_FILES,
 };
 
 use crate::algorithm::{Algorithm, UpdateStats};

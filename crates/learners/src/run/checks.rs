@@ -3,7 +3,7 @@
 //! the same run ([`check_resume`], [`check_fork`], [`FORK_KEYS`]); and the checks of a run's
 //! files against its `SHA256SUMS` before a result is read from them ([`verify_finished`]).
 
-use super::{run_dir_err, RunInfo, RunOptions, RUN_FILES};
+use super::{run_dir_err, RunInfo, RunOptions, EVAL_FILES, RUN_FILES};
 use crate::checkpoint;
 use crate::config::{Algo, TrainConfig};
 use crate::LearnerError;
@@ -341,6 +341,17 @@ pub fn verify_run_file(run: &Path, name: &str) -> Result<(), LearnerError> {
 /// every run file ([`RUN_FILES`]) the run has, and match each file it lists. A damaged,
 /// missing, unlisted or edited file is refused by name, and so is a missing or malformed list.
 pub fn verify_finished(run: &Path) -> Result<(), LearnerError> {
+    verify_finished_but(run, &[])
+}
+
+/// What `anneal eval --run` checks before it evaluates: [`verify_finished`] on every listed
+/// file but the evaluation's own ([`EVAL_FILES`]), which it is about to replace, so that a
+/// damaged `eval.json` is mended by evaluating again.
+pub fn verify_trained(run: &Path) -> Result<(), LearnerError> {
+    verify_finished_but(run, &EVAL_FILES)
+}
+
+fn verify_finished_but(run: &Path, skip: &[&str]) -> Result<(), LearnerError> {
     let err = |msg: String| LearnerError::RunDir {
         path: run.to_path_buf(),
         msg,
@@ -361,7 +372,12 @@ pub fn verify_finished(run: &Path) -> Result<(), LearnerError> {
             )));
         }
     }
-    anneal_datasets::sums::verify(run, None, false)
+    let names: Vec<&str> = sums
+        .keys()
+        .map(String::as_str)
+        .filter(|f| !skip.contains(f))
+        .collect();
+    anneal_datasets::sums::verify(run, Some(&names), false)
         .map(|_| ())
         .map_err(err)
 }

@@ -131,6 +131,27 @@ pub struct PolicyFile {
 pub const METRICS_HEADER: &str =
     "update,phase,tau,bc_loss,critic_loss,actor_loss,q_mean,kl,var_q,var_avg,var_ratio,updates_per_s";
 
+/// The files `anneal eval --run` writes into a finished run that its `SHA256SUMS` lists once
+/// they are written ([`record_eval_sums`]), so that `compare`, `reproduce` and a sweep's
+/// restore check the scores they read (`eval.png` is drawn from them, and not listed).
+pub const EVAL_FILES: [&str; 2] = ["eval.json", "eval.csv"];
+
+/// Lists the evaluation's files ([`EVAL_FILES`]) in the run's `SHA256SUMS` once `written`,
+/// or drops them from it before they are rewritten (so that a crash between the two leaves
+/// them unlisted, never listed with another evaluation's hashes). Every other entry is kept as
+/// it was.
+pub fn record_eval_sums(run: &Path, written: bool) -> Result<(), LearnerError> {
+    let r = if written {
+        anneal_datasets::sums::relist(run, &EVAL_FILES)
+    } else {
+        anneal_datasets::sums::unlist(run, &EVAL_FILES)
+    };
+    r.map_err(|e| LearnerError::RunDir {
+        path: run.to_path_buf(),
+        msg: e,
+    })
+}
+
 /// Rewrites the run directory's `SHA256SUMS` for those of `names` that exist.
 pub fn record_sums(run: &Path, names: &[&str]) -> Result<(), LearnerError> {
     let names: Vec<String> = names.iter().map(|s| s.to_string()).collect();

@@ -4,7 +4,8 @@
 For each seed: the stopping rule's pick of Ours (selection.json's ``selected_update``, scored
 from its eval.json), BC's final policy, the final policy of every Constant τ present, and the
 best checkpoint of Ours' own run: the cloning run's checkpoints followed by the fork's (and,
-apart, the best after J). Prints a markdown table and each part of the rule. Standard library
+apart, the best after J). Prints a markdown table and each part of the rule, then each τ0's
+picks and "Ours as the paper reports it": the τ0 with the best mean pick (a hindsight choice). Standard library
 only; every score is a mean over the same 100 evaluation episodes.
 """
 
@@ -18,6 +19,7 @@ import sys
 RUNS = pathlib.Path(__file__).resolve().parent / "runs" / "Hopper-v5-a0.6"
 SEEDS = (0, 1, 2)
 CONSTANTS = {"constant10": "10", "constant1": "1", "constant0.1": "0.1"}
+TAU0 = {"ours": "100", "ours-tau1000": "1000", "ours-tau10000": "10000"}
 
 
 def scores(method: str, seed: int) -> dict[int, float] | None:
@@ -35,15 +37,23 @@ def final(method: str, seed: int) -> float | None:
 def main(ours_methods: list[str]) -> int:
     consts = {m: [final(m, k) for k in SEEDS] for m in CONSTANTS}
     consts = {m: v for m, v in consts.items() if all(x is not None for x in v)}
-    best_const = max(consts, key=lambda m: statistics.mean(consts[m])) if consts else None
+    best_const = (
+        max(consts, key=lambda m: statistics.mean(consts[m])) if consts else None
+    )
     for m, v in consts.items():
-        print(f"Constant τ = {CONSTANTS[m]}: finals {[round(x) for x in v]}, mean {statistics.mean(v):.0f}")
+        print(
+            f"Constant τ = {CONSTANTS[m]}: finals {[round(x) for x in v]}, mean {statistics.mean(v):.0f}"
+        )
     bc = [final("bc", k) for k in SEEDS]
     print(f"BC finals: {[None if x is None else round(x) for x in bc]}")
     for ours in ours_methods:
         print(f"\n### {ours}\n")
         bc_col = "BC final"
-        c_col = f"Constant τ = {CONSTANTS[best_const]} final" if best_const else "best Constant τ final"
+        c_col = (
+            f"Constant τ = {CONSTANTS[best_const]} final"
+            if best_const
+            else "best Constant τ final"
+        )
         print(
             f"| seed | pick (update) | {bc_col} | {c_col} | best of its run (update) | best after J (update) "
             "| 1. > BC | 2. > Constant | 3. within 10 % |"
@@ -54,7 +64,9 @@ def main(ours_methods: list[str]) -> int:
             if s is None:
                 print(f"| {k} | not run yet | | | | | | | |")
                 continue
-            sel = json.loads((RUNS / f"{ours}-s{k}" / "selection.json").read_text())["selected_update"]
+            sel = json.loads((RUNS / f"{ours}-s{k}" / "selection.json").read_text())[
+                "selected_update"
+            ]
             pick = s[sel]
             clone = scores("clone", k) or {}
             whole = {**clone, **s}
@@ -62,17 +74,49 @@ def main(ours_methods: list[str]) -> int:
             au = max(s, key=s.get)
             b, c = bc[k], (consts[best_const][k] if best_const else None)
 
-            def part(x: float | None) -> str:
+            def part(x: float | None, pick: float = pick) -> str:
                 return "?" if x is None else ("holds" if pick > x else "**fails**")
 
             gap = 1 - pick / whole[bu]
             p3 = "holds" if gap <= 0.10 else "**fails**"
-            fmt = lambda x: "?" if x is None else f"{x:.0f}"  # noqa: E731
+            fmt = lambda x: "?" if x is None else f"{x:.0f}"
             print(
                 f"| {k} | {pick:.0f} (u{sel}) | {fmt(b)} | {fmt(c)} | {whole[bu]:.0f} (u{bu}) | {s[au]:.0f} (u{au}) "
                 f"| {part(b)} | {part(c)} | {p3} ({gap:.1%}) |"
             )
+    hindsight()
     return 0
+
+
+def pick_of(method: str, seed: int) -> float | None:
+    s = scores(method, seed)
+    if s is None:
+        return None
+    sel = json.loads((RUNS / f"{method}-s{seed}" / "selection.json").read_text())[
+        "selected_update"
+    ]
+    return s[sel]
+
+
+def hindsight() -> None:
+    """ "Ours as the paper reports it": the τ0 with the best mean pick over seeds."""
+    picks = {m: [pick_of(m, k) for k in SEEDS] for m in TAU0}
+    done = {m: v for m, v in picks.items() if all(x is not None for x in v)}
+    print()
+    for m, v in picks.items():
+        got = [round(x) for x in v if x is not None]
+        mean = f", mean {statistics.mean(v):.1f}" if m in done else ""
+        print(f"τ0 = {TAU0[m]}: picks {got} ({len(got)} of {len(SEEDS)} seeds){mean}")
+    if len(done) < len(TAU0):
+        missing = ", ".join(TAU0[m] for m in TAU0 if m not in done)
+        print(
+            f"Ours as the paper reports it: not yet (τ0 = {missing} has seeds to run)"
+        )
+        return
+    best = max(done, key=lambda m: statistics.mean(done[m]))
+    print(
+        f"Ours as the paper reports it (a hindsight choice): τ0 = {TAU0[best]}, `rule.py {best}`"
+    )
 
 
 if __name__ == "__main__":

@@ -3,8 +3,9 @@
 //! hand too. Every checkpoint directory has one (written last, inside its atomic write: see
 //! `anneal_learners::checkpoint::write_dir_atomically`), and so has every run directory for
 //! its small files (`run.json`, `config.toml`, then `selection.json`, `policy.json`,
-//! `metrics.csv` once the run ends, and `eval.json`, `eval.csv` once it is evaluated). Readers check what they read against it, so a flipped
-//! bit or an edited file is refused with its name instead of being resumed or evaluated.
+//! `metrics.csv` once the run ends, and `eval.json`, `eval.csv` once it is evaluated).
+//! Readers check what they read against it, so a flipped bit or an edited file is refused
+//! with its name instead of being resumed or evaluated.
 
 use sha2::{Digest, Sha256};
 use std::collections::BTreeMap;
@@ -67,18 +68,9 @@ pub fn covered_files(dir: &Path) -> std::io::Result<Vec<String>> {
 /// Writes `dir/SHA256SUMS` for the files `names` of `dir` that exist, replacing the file
 /// atomically.
 pub fn write(dir: &Path, names: &[String]) -> Result<(), String> {
-    let mut text = String::new();
-    let mut sorted: Vec<&String> = names.iter().collect();
-    sorted.sort();
-    sorted.dedup();
-    for name in sorted {
-        match hash_file(&dir.join(name)) {
-            Ok(h) => text.push_str(&format!("{h}  {name}\n")),
-            Err(e) if e.kind() == std::io::ErrorKind::NotFound => {}
-            Err(e) => return Err(format!("{name}: {e}")),
-        }
-    }
-    crate::atomic_write(&dir.join(FILE), text.as_bytes()).map_err(|e| e.to_string())
+    let mut sums = BTreeMap::new();
+    hash_into(dir, &mut sums, names.iter().map(String::as_str))?;
+    rewrite(dir, &sums)
 }
 
 /// Lists the files `names` of `dir` in its `SHA256SUMS` with their hashes now, keeping every
@@ -90,18 +82,29 @@ pub fn relist(dir: &Path, names: &[&str]) -> Result<(), String> {
     let Some(mut sums) = read(dir)? else {
         return Ok(());
     };
+    hash_into(dir, &mut sums, names.iter().copied())?;
+    rewrite(dir, &sums)
+}
+
+/// Puts the hash of each file `names` of `dir` into `sums`, and drops a name whose file is
+/// missing from it.
+fn hash_into<'a>(
+    dir: &Path,
+    sums: &mut BTreeMap<String, String>,
+    names: impl IntoIterator<Item = &'a str>,
+) -> Result<(), String> {
     for name in names {
         match hash_file(&dir.join(name)) {
             Ok(h) => {
                 sums.insert(name.to_string(), h);
             }
             Err(e) if e.kind() == std::io::ErrorKind::NotFound => {
-                sums.remove(*name);
+                sums.remove(name);
             }
             Err(e) => return Err(format!("{name}: {e}")),
         }
     }
-    rewrite(dir, &sums)
+    Ok(())
 }
 
 /// Drops `names` from `dir`'s `SHA256SUMS`, keeping every other entry as it was (no list: left
@@ -116,6 +119,7 @@ pub fn unlist(dir: &Path, names: &[&str]) -> Result<(), String> {
     rewrite(dir, &sums)
 }
 
+/// Replaces `dir/SHA256SUMS` atomically with `sums`, in `sha256sum`'s format, sorted by name.
 fn rewrite(dir: &Path, sums: &BTreeMap<String, String>) -> Result<(), String> {
     let text: String = sums.iter().map(|(n, h)| format!("{h}  {n}\n")).collect();
     crate::atomic_write(&dir.join(FILE), text.as_bytes()).map_err(|e| e.to_string())
